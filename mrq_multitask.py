@@ -1,0 +1,1191 @@
+"""Multitask MR.Q: model-based representations for Q-learning, conditioned on language task embeddings.
+
+MR.Q (Fujimoto et al., 2025, "Towards General-Purpose Model-Free Reinforcement Learning") learns a state
+encoder zs = f(s) and a state-action encoder zsa = g(zs, za(a)) whose linear "model head" predicts the next
+latent, the reward and termination. The value functions and the deterministic policy are ordinary TD3-style
+networks that act on these frozen-for-RL embeddings, so the model is used only to shape the representation
+(no planning). The multitask port (ScaleMRL, Obando-Ceron et al.; evaluated on MMBench mixtures against Newt,
+Hansen et al., 2025) conditions f and the policy on a frozen task embedding e, trains on one env per task
+with per-task discounts and action masks, and replaces the hard target copies by EMA targets.
+
+Losses (B = batch, H_e = enc horizon, H_q = Q horizon, m_t = prod_{j<t} (1 - d_j) masks after terminations,
+sg = no gradient, bar = target network):
+
+    L_enc = sum_{t<H_e} m_t * [ w_dyn * ||zhat_{t+1} - sg(fbar(s_{t+1}, e))||^2
+                                + w_r * CE(rhat_t, twohot(r_t)) + w_d * (dhat_t - d_t)^2 ],
+            zhat_0 = f(s_0, e), (dhat_t, zhat_{t+1}, rhat_t) = head(g(zhat_t, a_t))
+    y     = [ sum_{t<H_q} gamma_k^t m_t r_t + m_{H_q} gamma_k^{H_q} * sbar * min_{2 of num_q} Qbar(gbar(zbar, a')) ] / s,
+            zbar = fbar(s_{H_q}, e), a' = mask_k * clip(pibar(zbar, e) + clip(N(0, 0.2^2), +-0.3), +-1)
+    L_Q   = mean_i Huber(Q_i(sg zsa), y)  (twin scalar, original)   or   mean_i CE(Q_i(sg zsa), twohot(y))
+    L_pi  = -mean(Q_avg(g(sg zs, a)) / S) + w_pre * mean_valid(pre^2),  a = mask_k * tanh(pre), pre = pi(sg zs, e)
+
+s / sbar are MR.Q's reward scale (mean |r| of the buffer, refreshed every target period, target one period
+behind); S is Newt's RunningScale (EMA of the P95-P5 range of the batch Q, at least 1).
+
+Replay: one buffer for all envs (a ring per env, each step stored once; an episode's last observation gets a
+record of its own), windows of consecutive steps inside an episode, LAP priorities
+p = max_i |Q_i - y| clipped below at min_priority, raised to alpha, new steps enter at the running maximum.
+
+Presets (`--preset`; every value is a flag of its own that overrides it; `config.json` has the resolved ones):
+
+| value                        | mmbench (ScaleMRL, tdmpc2/config.py)   | original (facebookresearch/MRQ, MRQ.py) |
+|------------------------------|----------------------------------------|-----------------------------------------|
+| arch                         | newt: NormedLinear+Mish, SimNorm zs,   | mrq: affine-free LN + ELU (policy ReLU), |
+|                              | trunc-normal(0.02) init                | zs = LN+ELU, Xavier (ReLU gain) init     |
+| Q                            | num_q from size, 101 symlog bins, CE   | twin scalar, Huber                      |
+| reward two-hot               | 101 bins, symlog space                 | 65 symexp bins, raw-space interpolation |
+| targets                      | EMA, tau 0.01, every update            | hard copy every 250 updates, with a     |
+|                              | (one encoder update per RL update,     | burst of 250 encoder updates on fresh   |
+|                              | on the same batch)                     | samples at each copy                    |
+| value normalisation          | newt (RunningScale in the policy loss) | mrq (lagged buffer mean |r|)            |
+| batch / buffer               | 1024 / 1M (ScaleMRL: 10M)              | 256 / 1M                                |
+| enc / Q horizon              | 5 / 5                                  | 5 / 3                                   |
+| lr / enc lr scale / wd       | 3e-4 / 0.3 / 1e-4                      | 3e-4 / 1/3 (enc 1e-4) / 1e-4            |
+| grad clip enc / value        | 20 / 20                                | off / 20                                |
+| utd                          | 0.075                                  | 1                                       |
+| discount                     | per task (envs.py)                     | 0.99                                    |
+| learning starts              | 5 x num_envs x longest episode         | 10,000                                  |
+| LAP prioritisation           | off (ScaleMRL samples uniform windows; | on (alpha 0.4, min priority 1)          |
+|                              | with the unnormalised distributional Q |                                         |
+|                              | the min priority 1 would be arbitrary) |                                         |
+| total timesteps              | 10M                                    | 500k (MR.Q's DMC budget)                |
+| shared by both               | exploration 0.2, target noise 0.2 clipped at 0.3, dyn/reward/done weights 1/0.1/0.1, |
+|                              | pre-activation weight 1e-5, za 256, two-hot range [-10, 10]                          |
+
+Model sizes (Newt's table, tdmpc2/common/__init__.py). `newt` layout: encoder max(num_enc_layers-1, 1) hidden
+layers of enc_dim, zsa/policy/Q 2 hidden of mlp_dim, zs = zsa = latent_dim. `mrq` layout (original MR.Q at
+base = 512 everywhere): encoder 2 hidden of mlp_dim, Q 3 hidden of mlp_dim, zs = zsa = latent_dim, twin Q.
+
+| size   | enc_dim | mlp_dim | latent_dim | num_enc_layers | num_q (newt) |
+|--------|---------|---------|------------|----------------|--------------|
+| small  | 128     | 256     | 384        | 2              | 3            |
+| base   | 256     | 512     | 512        | 2              | 5            |
+| large  | 1024    | 1024    | 512        | 3              | 5            |
+| xlarge | 2048    | 2048    | 704        | 4              | 7            |
+
+Deviations, on purpose: the multi-step return masks rewards after a termination by the product of earlier
+not-done flags (the original multiplies each reward by its own flag); a truncated episode keeps its last
+complete window sampleable; replay actions are stored multiplied by the task's action mask, so padded dims
+never reach za; the policy uses the mean of 2 random Q members also when num_q = 2 (ScaleMRL: member 0);
+LAP priorities use the TD error of the replayed action (MR.Q's code reuses the Q of the policy's action).
+A resumed run restarts the environments (env states are not saved); the buffer closes the open episodes.
+
+Usage:
+    python mrq_multitask.py --tasks cartpole-balance --preset original
+    python mrq_multitask.py --suite dmcontrol --model-size large --utd 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = "mrq_multitask"
+    """name of the experiment (first part of the default run dir)"""
+    suite: str = "dmcontrol"
+    """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld)"""
+    tasks: list[str] | None = None
+    """explicit task list; overrides --suite; one task = a single-task run"""
+    preset: Literal["mmbench", "original"] = "mmbench"
+    """hyperparameter preset: the multitask MR.Q of the paper, or MR.Q's own single-task values"""
+    model_size: Literal["small", "base", "large", "xlarge"] = "base"
+    """network widths/depths (table in the module docstring)"""
+    embedding: Literal["minilm", "clip", "onehot"] = "minilm"
+    """task-embedding encoder of the instructions (envs.task_embeddings)"""
+    envs_per_task: int = 1
+    """parallel training envs per task"""
+    total_timesteps: int = 10_000_000
+    """environment steps over all envs"""
+    learning_starts: int | None = None
+    """env steps of uniform random actions before the first update (None: 5 x num_envs x longest episode)"""
+    utd: float = 0.075
+    """gradient updates per env step, counted over all envs; fractions accumulate"""
+    seed: int = 1
+    """seeds python, numpy, torch and the envs"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """auto = CUDA when available"""
+    torch_threads: int = 0
+    """CPU threads for torch (0: $OMP_NUM_THREADS if set, else all cores)"""
+    eval_every: int | None = None
+    """env steps between evaluations (None: 10,000 per env, Newt's protocol; 0: only at the end)"""
+    eval_episodes: int = 2
+    """evaluation episodes per task"""
+    log_every: int = 5_000
+    """env steps between train.csv rows (metrics are read from the device only then)"""
+    save_every: int | None = None
+    """env steps between checkpoints (None: every 5 evaluations); the last one is always written"""
+    run_dir: str | None = None
+    """output directory (default runs/{exp_name}__{suite or task}__{seed}__{unix time})"""
+    checkpoint: str | None = None
+    """checkpoint to resume (same tasks and networks), or to load with --finetune / --eval-only"""
+    finetune: bool = False
+    """with --checkpoint: load the network weights only and start a fresh run on --tasks"""
+    eval_only: bool = False
+    """with --checkpoint: evaluate and exit"""
+    track: bool = False
+    """log to Weights & Biases"""
+    wandb_project: str = "mmbench"
+    """W&B project"""
+    compile: bool = False
+    """torch.compile the loss and act functions"""
+    matmul_precision: Literal["highest", "high", "medium"] = "highest"
+    """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 (AMX) on CPU"""
+
+    # --- preset values -------------------------------------------------------------------------------------
+    arch: Literal["newt", "mrq"] = "newt"
+    """layer layout, activations, norms, zs normalisation and init (see the docstring)"""
+    num_q: int = 0
+    """Q ensemble size (0: from the model size under arch newt, 2 under arch mrq)"""
+    q_bins: int = 101
+    """bins of the distributional Q (0: scalar Q with Huber loss)"""
+    reward_bins: int = 101
+    """bins of the reward two-hot"""
+    twohot_symlog: bool = True
+    """two-hot interpolation in symlog space (Newt) rather than in raw reward space (MR.Q)"""
+    twohot_range: float = 10.0
+    """two-hot support is symexp(linspace(-range, range, bins))"""
+    value_norm: Literal["newt", "mrq", "none"] = "newt"
+    """newt: RunningScale of Q in the policy loss; mrq: Q targets in units of the buffer's mean |r|"""
+    target_update: Literal["ema", "hard"] = "ema"
+    """ema: soft target update every step; hard: copy every target_update_freq updates with an encoder burst"""
+    target_update_freq: int = 250
+    """updates per target period (hard copies, encoder burst, reward-scale refresh)"""
+    tau: float = 0.01
+    """EMA rate of the targets"""
+    batch_size: int = 1024
+    """replay batch size"""
+    buffer_size: int = 1_000_000
+    """replay capacity in records over all envs (capped at what the run can fill)"""
+    discount: float | None = None
+    """discount for every task (None: each task's own, from envs.py)"""
+    enc_horizon: int = 5
+    """steps of the latent-model unroll in the encoder loss"""
+    q_horizon: int = 5
+    """steps of the multi-step TD target"""
+    lr: float = 3e-4
+    """learning rate of the value and policy (AdamW)"""
+    enc_lr_scale: float = 0.3
+    """encoder learning rate = lr x this"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (all networks)"""
+    enc_grad_clip: float = 20.0
+    """encoder gradient-norm clip (0: off)"""
+    value_grad_clip: float = 20.0
+    """value gradient-norm clip (0: off)"""
+    exploration_noise: float = 0.2
+    """std of the Gaussian action noise when acting"""
+    target_policy_noise: float = 0.2
+    """std of the target policy smoothing noise"""
+    noise_clip: float = 0.3
+    """clip of the target policy smoothing noise"""
+    dyn_weight: float = 1.0
+    """weight of the latent dynamics loss"""
+    reward_weight: float = 0.1
+    """weight of the reward cross-entropy"""
+    done_weight: float = 0.1
+    """weight of the termination loss (only once a termination was stored)"""
+    pre_activ_weight: float = 1e-5
+    """weight of the policy pre-activation penalty"""
+    za_dim: int = 256
+    """action embedding width"""
+    prioritized: bool = False
+    """LAP prioritised replay"""
+    alpha: float = 0.4
+    """LAP exponent"""
+    min_priority: float = 1.0
+    """LAP lower clip of the TD error"""
+
+
+# fmt: off
+PRESETS = {
+    "mmbench": {},  # the Args defaults are the mmbench column
+    "original": dict(arch="mrq", num_q=2, q_bins=0, reward_bins=65, twohot_symlog=False, value_norm="mrq",
+                     target_update="hard", batch_size=256, discount=0.99, q_horizon=3, enc_lr_scale=1 / 3,
+                     enc_grad_clip=0.0, utd=1.0, learning_starts=10_000, prioritized=True, total_timesteps=500_000),
+}
+MODEL_SIZES = {
+    "small": dict(enc_dim=128, mlp_dim=256, latent_dim=384, num_enc_layers=2, num_q=3),
+    "base": dict(enc_dim=256, mlp_dim=512, latent_dim=512, num_enc_layers=2, num_q=5),
+    "large": dict(enc_dim=1024, mlp_dim=1024, latent_dim=512, num_enc_layers=3, num_q=5),
+    "xlarge": dict(enc_dim=2048, mlp_dim=2048, latent_dim=704, num_enc_layers=4, num_q=7),
+}
+ARCHS = {  # what --arch switches, besides the layer layout of network_dims()
+    "newt": dict(act="mish", policy_act="mish", ln_affine=True, zs_act="simnorm", init="trunc_normal"),
+    "mrq": dict(act="elu", policy_act="relu", ln_affine=False, zs_act="elu", init="xavier"),
+}
+SIMNORM_DIM = 8
+METRICS = ("encoder_loss", "dyn_loss", "reward_loss", "done_loss", "value_loss", "policy_loss", "q_mean",
+           "reward_scale", "policy_scale")
+CHOICES = {"--preset": tuple(PRESETS), "--model-size": tuple(MODEL_SIZES), "--device": ("auto", "cpu", "cuda")}
+# fmt: on
+
+
+def network_dims(args: Args) -> dict:
+    s = MODEL_SIZES[args.model_size]
+    if args.arch == "mrq":
+        return dict(enc_hidden=[s["mlp_dim"]] * 2, value_layers=3, mlp_dim=s["mlp_dim"], zs_dim=s["latent_dim"],
+                    num_q=args.num_q or 2)  # fmt: skip
+    return dict(enc_hidden=[s["enc_dim"]] * max(s["num_enc_layers"] - 1, 1), value_layers=2, mlp_dim=s["mlp_dim"],
+                zs_dim=s["latent_dim"], num_q=args.num_q or s["num_q"])  # fmt: skip
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """tyro with the preset's values as defaults; choice errors are one line (tyro prints a box)."""
+    argv = sys.argv[1:] if argv is None else argv
+    pre = argparse.ArgumentParser(add_help=False)
+    for flag in CHOICES:
+        pre.add_argument(flag)
+    known, _ = pre.parse_known_args(argv)
+    for flag, choices in CHOICES.items():
+        value = getattr(known, flag[2:].replace("-", "_"))
+        if value is not None and value not in choices:
+            fail(f"invalid {flag} '{value}'; valid: {', '.join(choices)}")
+    preset = known.preset or "mmbench"
+    return tyro.cli(Args, args=argv, default=Args(preset=preset, **PRESETS[preset]))
+
+
+def fail(msg: str):
+    print(f"error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+# ==============================================================================================================
+# Building blocks
+# ==============================================================================================================
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    return x.sign() * x.abs().log1p()
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    return x.sign() * x.abs().expm1()
+
+
+class TwoHot:
+    """Two-hot encoding on bins symexp(linspace(-r, r, n)): interpolated in symlog space (Newt) or raw space (MR.Q)."""
+
+    def __init__(self, num_bins: int, value_range: float, symlog_space: bool, device: torch.device):
+        self.support = torch.linspace(-value_range, value_range, num_bins, device=device)
+        self.bins = symexp(self.support)
+        self.symlog_space = symlog_space
+        self.grid = self.support if symlog_space else self.bins
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        c = symlog(x) if self.symlog_space else x
+        k = (torch.searchsorted(self.grid, c.contiguous(), right=True) - 1).clamp(0, len(self.grid) - 2)
+        lo, hi = self.grid[k], self.grid[k + 1]
+        w = ((c - lo) / (hi - lo)).clamp(0, 1).unsqueeze(-1)
+        out = torch.zeros(*x.shape, len(self.grid), device=x.device)
+        return out.scatter(-1, k.unsqueeze(-1), 1 - w).scatter_add(-1, k.unsqueeze(-1) + 1, w)
+
+    def decode(self, logits: torch.Tensor) -> torch.Tensor:
+        p = logits.softmax(-1)
+        return symexp((p * self.support).sum(-1)) if self.symlog_space else (p * self.bins).sum(-1)
+
+    def cross_entropy(self, logits: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return -(self.encode(x) * logits.log_softmax(-1)).sum(-1)
+
+
+class SimNorm(nn.Module):
+    """Softmax over groups of SIMNORM_DIM latent dims (TD-MPC2)."""
+
+    def forward(self, x):
+        return x.unflatten(-1, (-1, SIMNORM_DIM)).softmax(-1).flatten(-2)
+
+
+ACTIVATIONS = {"elu": nn.ELU, "mish": nn.Mish, "relu": nn.ReLU, "simnorm": SimNorm}
+
+
+def init_weight(w: torch.Tensor, scheme: str):
+    if scheme == "xavier":
+        nn.init.xavier_uniform_(w, gain=nn.init.calculate_gain("relu"))
+    else:
+        nn.init.trunc_normal_(w, std=0.02)
+
+
+class MLP(nn.Module):
+    """Linear -> [LN -> act -> Linear]*, optionally ending in LN -> out_act; input [x, e_task] when task_dim > 0.
+
+    The first layer on [x, e] is computed as W_x x + (W_e E + b)[task]: the same function as a Linear on the
+    concatenation, but the embedding half costs one row per task instead of one per sample. x may be narrower
+    than in_dim (the zero padding of the observations cut off): the missing columns would multiply zeros.
+    """
+
+    def __init__(self, in_dim, hidden, out_dim, act, ln_affine, init, out_act=None, task_dim=0):
+        super().__init__()
+        dims = [in_dim + task_dim, *hidden, out_dim]
+        self.in_dim, self.task_dim = in_dim, task_dim
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        n_norms = len(hidden) + (out_act is not None)
+        self.norms = nn.ModuleList(
+            nn.LayerNorm(d, elementwise_affine=ln_affine) for d in dims[1 : 1 + n_norms]
+        )
+        self.act, self.out_act = ACTIVATIONS[act](), ACTIVATIONS[out_act]() if out_act else None
+        for lin in self.linears:
+            init_weight(lin.weight, init)
+            nn.init.zeros_(lin.bias)
+
+    def forward(self, x, task=None, emb=None):
+        first = self.linears[0]
+        if self.task_dim:
+            w = first.weight
+            h = F.linear(x, w[:, : x.shape[-1]]) + F.linear(emb, w[:, self.in_dim :], first.bias)[task]
+        else:
+            h = first(x)
+        for norm, lin in zip(self.norms, self.linears[1:], strict=False):
+            h = lin(self.act(norm(h)))
+        return self.out_act(self.norms[-1](h)) if self.out_act else h
+
+
+class QEnsemble(nn.Module):
+    """num_q MLPs on zsa evaluated together: stacked weights (E, in, out) and one batched matmul per layer."""
+
+    def __init__(self, num_q, in_dim, hidden, layers, out_dim, act, ln_affine, init):
+        super().__init__()
+        dims = [in_dim] + [hidden] * layers + [out_dim]
+        self.weights = nn.ParameterList(
+            nn.Parameter(torch.empty(num_q, a, b)) for a, b in zip(dims[:-1], dims[1:], strict=True)
+        )
+        self.biases = nn.ParameterList(nn.Parameter(torch.zeros(num_q, 1, b)) for b in dims[1:])
+        self.ln_w = nn.ParameterList(
+            nn.Parameter(torch.ones(num_q, 1, hidden)) for _ in range(layers * ln_affine)
+        )
+        self.ln_b = nn.ParameterList(
+            nn.Parameter(torch.zeros(num_q, 1, hidden)) for _ in range(layers * ln_affine)
+        )
+        self.act, self.num_q = ACTIVATIONS[act](), num_q
+        for w in self.weights:
+            for member in w.data:
+                init_weight(member.T, init)
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, in) -> (E, B, out); `members` evaluates only those (targets and the policy need two)."""
+        pick = (lambda p: p) if members is None else (lambda p: p[members])
+        h = x.expand(self.num_q if members is None else len(members), *x.shape)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(pick(b), h, pick(w))
+            if i < last:
+                h = F.layer_norm(h, h.shape[-1:])
+                if len(self.ln_w):
+                    h = torch.addcmul(pick(self.ln_b[i]), h, pick(self.ln_w[i]))
+                h = self.act(h)
+        return h
+
+
+# ==============================================================================================================
+# Networks
+# ==============================================================================================================
+
+
+class Encoder(nn.Module):
+    """zs = f(s, e), za = ELU(W a), zsa = g(zs, za), and the linear model head on zsa -> (done, next zs, reward)."""
+
+    def __init__(self, dims: dict, arch: dict, task_dim: int, za_dim: int, reward_bins: int):
+        super().__init__()
+        zs, mlp, common = dims["zs_dim"], dims["mlp_dim"], (arch["act"], arch["ln_affine"], arch["init"])
+        self.f = MLP(
+            envs.MAX_OBS_DIM, dims["enc_hidden"], zs, *common, out_act=arch["zs_act"], task_dim=task_dim
+        )
+        self.za = nn.Linear(envs.MAX_ACTION_DIM, za_dim)
+        self.g = MLP(zs + za_dim, [mlp, mlp], zs, *common)
+        self.head = nn.Linear(zs, 1 + zs + reward_bins)
+        for lin in (self.za, self.head):
+            init_weight(lin.weight, arch["init"])
+            nn.init.zeros_(lin.bias)
+        self.split = (1, zs, reward_bins)
+
+    def zs(self, obs, task, emb):
+        return self.f(obs, task, emb)
+
+    def zsa(self, zs, action):
+        return self.g(torch.cat([zs, F.elu(self.za(action))], -1))
+
+    def model(self, zsa):
+        done, next_zs, reward = self.head(zsa).split(self.split, -1)
+        return done.squeeze(-1), next_zs, reward
+
+
+class Policy(nn.Module):
+    """Deterministic a = mask_k * tanh(pi(zs, e)); also returns the pre-activation for its penalty."""
+
+    def __init__(self, dims: dict, arch: dict, task_dim: int):
+        super().__init__()
+        mlp = dims["mlp_dim"]
+        self.net = MLP(dims["zs_dim"], [mlp, mlp], envs.MAX_ACTION_DIM, arch["policy_act"], arch["ln_affine"],
+                       arch["init"], task_dim=task_dim)  # fmt: skip
+
+    def forward(self, zs, task, emb, mask):
+        pre = self.net(zs, task, emb)
+        return pre.tanh() * mask, pre
+
+
+# ==============================================================================================================
+# Replay buffer
+# ==============================================================================================================
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor  # (B, L+1, obs)
+    action: torch.Tensor  # (B, L, act), already masked
+    reward: torch.Tensor  # (B, L)
+    not_done: torch.Tensor  # (B, L)
+    task: torch.Tensor  # (B,)
+    start: torch.Tensor  # (B,) flat buffer index of the window start (for priorities)
+    idx: torch.Tensor  # (B, L+1) flat buffer indices of the window's records
+
+
+class ReplayBuffer:
+    """All envs in one device buffer: a ring of `capacity` records per env, flat index = env * capacity + slot.
+
+    A record holds (obs_t, a_t, r_t, not_done_t) of one step; the last observation of an episode gets a record
+    of its own, so no observation is stored twice. `valid[i]` marks window starts whose `horizon` steps and
+    following observation belong to one episode (windows that run past a termination stay valid: the losses
+    mask them). Sampling is proportional to valid x priority (LAP) or to valid alone.
+    """
+
+    def __init__(self, num_envs, capacity, horizon, env_tasks, obs_dim, prioritized, device):
+        n = num_envs * capacity
+        self.num_envs, self.capacity, self.horizon, self.prioritized, self.device = (
+            num_envs, capacity, horizon, prioritized, device)  # fmt: skip
+        self.obs = torch.zeros(n, obs_dim, device=device)  # the run's widest task: the rest is padding
+        self.action = torch.zeros(n, envs.MAX_ACTION_DIM, device=device)
+        self.reward = torch.zeros(n, device=device)
+        self.not_done = torch.ones(n, device=device)
+        self.is_step = torch.zeros(n, device=device)
+        self.valid = torch.zeros(n, device=device)
+        self.priority = torch.ones(n, device=device)
+        self.max_priority = torch.ones((), device=device)
+        self.terminates = torch.zeros((), device=device)  # 1 once any termination was stored
+        self.env_tasks = torch.as_tensor(env_tasks, device=device)
+        self.base = np.arange(num_envs) * capacity
+        self.pos = np.zeros(num_envs, dtype=np.int64)
+        self.ep_len = np.zeros(num_envs, dtype=np.int64)
+        self.count = np.zeros(num_envs, dtype=np.int64)  # records written per env, up to the capacity
+
+    def _t(self, x, dtype=torch.float32):
+        return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
+
+    def add(self, obs, action, reward, terminated, truncated, final_obs):
+        """One vector-env step: obs[j] is the observation a_j was taken in; final_obs[j] ends an episode."""
+        terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+        slot = self._t(self.base + self.pos, torch.long)
+        self.obs[slot], self.action[slot] = self._t(obs[:, : self.obs.shape[1]]), self._t(action)
+        self.reward[slot], self.not_done[slot] = self._t(reward), self._t(~terminated)
+        self.is_step[slot], self.valid[slot] = 1.0, 0.0
+        self.priority[slot] = self.max_priority
+        self.ep_len += 1
+        ready = np.flatnonzero(self.ep_len > self.horizon)
+        self.valid[
+            self._t(self.base[ready] + (self.pos[ready] - self.horizon) % self.capacity, torch.long)
+        ] = 1.0
+        last = self.pos.copy()
+        self.pos = (self.pos + 1) % self.capacity
+        done = np.flatnonzero(np.logical_or(terminated, truncated))
+        if len(done):
+            f = self._t(self.base[done] + self.pos[done], torch.long)
+            self.obs[f], self.action[f], self.reward[f] = (
+                self._t(np.asarray(final_obs)[done, : self.obs.shape[1]]),
+                0.0,
+                0.0,
+            )
+            self.not_done[f], self.is_step[f], self.valid[f] = 1.0, 0.0, 0.0
+            # the last `horizon` starts: complete if the episode terminated (later steps are masked), else
+            # only the one whose window ends exactly at the final observation
+            for k in range(self.horizon):
+                ok = (self.ep_len[done] > k) & (terminated[done] | (k == self.horizon - 1))
+                idx = self.base[done] + (last[done] - k) % self.capacity
+                self.valid[self._t(idx, torch.long)] = torch.where(self._t(ok, torch.bool), 1.0, 0.0)
+            self.pos[done] = (self.pos[done] + 1) % self.capacity
+            self.ep_len[done] = 0
+            if np.any(terminated):
+                self.terminates.fill_(1.0)
+        self.count = np.minimum(self.count + 1 + np.isin(np.arange(self.num_envs), done), self.capacity)
+
+    def close_episodes(self):
+        """After a resume the envs start new episodes; the open ones just stop (their tails stay unsampled)."""
+        self.ep_len[:] = 0
+
+    def sample_starts(self, batch_size: int, n: int = 1) -> torch.Tensor:
+        """(n, B) window starts from one cumulative sum (valid x priority does not change between them)."""
+        weight = self.valid * self.priority if self.prioritized else self.valid
+        csum = weight.cumsum(0)
+        u = torch.rand(n * batch_size, device=self.device) * csum[-1]
+        return torch.searchsorted(csum, u, right=True).clamp_max(len(csum) - 1).view(n, batch_size)
+
+    def gather(self, start: torch.Tensor, length: int) -> Batch:
+        env, slot = start // self.capacity, start % self.capacity
+        idx = (
+            env.unsqueeze(1) * self.capacity
+            + (slot.unsqueeze(1) + torch.arange(length + 1, device=self.device)) % self.capacity
+        )
+        steps = idx[:, :length]
+        return Batch(self.obs[idx], self.action[steps], self.reward[steps], self.not_done[steps], self.env_tasks[env],
+                     start, idx)  # fmt: skip
+
+    def filled_records(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(obs, task) of every written record, env-major: record (env, slot) is row env * filled + slot."""
+        rows = self.obs.view(self.num_envs, self.capacity, -1)[:, : self.filled].reshape(
+            -1, self.obs.shape[1]
+        )
+        return rows, self.env_tasks.repeat_interleave(self.filled)
+
+    def filled_row(self, idx: torch.Tensor) -> torch.Tensor:
+        return idx // self.capacity * self.filled + idx % self.capacity
+
+    def update_priority(self, start: torch.Tensor, priority: torch.Tensor):
+        self.priority[start] = priority
+        self.max_priority = torch.maximum(self.max_priority, priority.max())
+
+    def reward_scale(self) -> torch.Tensor:
+        return ((self.reward.abs() * self.is_step).sum() / self.is_step.sum().clamp_min(1)).clamp_min(1e-8)
+
+    @property
+    def filled(self) -> int:
+        return int(self.count.max())
+
+    TENSORS = ("obs", "action", "reward", "not_done", "is_step", "valid", "priority")
+
+    def state_dict(self) -> dict:
+        def rows(t):  # only the filled part of every env's ring
+            return t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : self.filled].cpu().clone()
+
+        return dict({k: rows(getattr(self, k)) for k in self.TENSORS}, capacity=self.capacity, pos=self.pos,
+                    ep_len=self.ep_len, count=self.count, max_priority=self.max_priority.cpu(),
+                    terminates=self.terminates.cpu())  # fmt: skip
+
+    def load_state_dict(self, sd: dict):
+        if sd["capacity"] != self.capacity or sd["obs"].shape[0] != self.num_envs:
+            raise ValueError(f"checkpoint buffer has {sd['obs'].shape[0]} envs x {sd['capacity']} records, this one "
+                             f"{self.num_envs} x {self.capacity}")  # fmt: skip
+        for k in self.TENSORS:
+            t = getattr(self, k)
+            t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : sd[k].shape[1]] = sd[k].to(self.device)
+        self.pos, self.ep_len, self.count = sd["pos"].copy(), sd["ep_len"].copy(), sd["count"].copy()
+        self.max_priority.copy_(sd["max_priority"])
+        self.terminates.copy_(sd["terminates"])
+
+
+# ==============================================================================================================
+# Agent
+# ==============================================================================================================
+
+
+def multi_step_return(reward, not_done, gamma):
+    """(R, bootstrap factor) of an H-step window: R = sum_t gamma^t m_t r_t, factor = m_H gamma^H."""
+    horizon = reward.shape[1]
+    alive = torch.cumprod(not_done, 1)
+    m = torch.cat([torch.ones_like(alive[:, :1]), alive[:, :-1]], 1)
+    disc = gamma.unsqueeze(1) ** torch.arange(horizon, device=reward.device)
+    return (disc * m * reward).sum(1), alive[:, -1] * gamma**horizon
+
+
+def lap_priority(td_abs: torch.Tensor, min_priority: float, alpha: float) -> torch.Tensor:
+    return td_abs.clamp_min(min_priority).pow(alpha)
+
+
+def two_members(num_q: int, device) -> torch.Tensor | None:
+    """Two distinct random ensemble members (Newt's Q reduction); None (= all) for a twin Q."""
+    return None if num_q == 2 else torch.randperm(num_q, device=device)[:2]
+
+
+def make_adamw(params, lr, wd, device):
+    return torch.optim.AdamW(params, lr=lr, weight_decay=wd, fused=device.type in ("cuda", "cpu"))
+
+
+class MRQAgent:
+    """Online networks, their targets and optimizers, and the three update phases."""
+
+    def __init__(
+        self, args: Args, emb: np.ndarray, masks: np.ndarray, discounts: np.ndarray, obs_dim: int, device
+    ):
+        self.args, self.device = args, device
+        self.dims, arch = network_dims(args), ARCHS[args.arch]
+        self.set_tasks(emb, masks, discounts, obs_dim)
+        self.nets = self._build(arch)
+        self.targets = self._build(arch)
+        for t, n in zip(self.targets, self.nets, strict=True):
+            t.load_state_dict(n.state_dict())
+            t.requires_grad_(False)
+        self.encoder, self.value, self.policy = self.nets
+        self.encoder_target, self.value_target, self.policy_target = self.targets
+        self.online_params = [p for n in self.nets for p in n.parameters()]
+        self.target_params = [p for n in self.targets for p in n.parameters()]
+        self.encoder_opt = make_adamw(
+            self.encoder.parameters(), args.lr * args.enc_lr_scale, args.weight_decay, device
+        )
+        self.value_opt = make_adamw(self.value.parameters(), args.lr, args.weight_decay, device)
+        self.policy_opt = make_adamw(self.policy.parameters(), args.lr, args.weight_decay, device)
+        self.reward_twohot = TwoHot(args.reward_bins, args.twohot_range, args.twohot_symlog, device)
+        self.q_twohot = TwoHot(max(args.q_bins, 2), args.twohot_range, args.twohot_symlog, device)
+        # MR.Q's (scale, target scale) start at (1, 0); the first period start shifts them to (mean |r|, 1)
+        self.reward_scale = torch.ones((), device=device)
+        self.target_reward_scale = torch.full((), 0.0 if args.value_norm == "mrq" else 1.0, device=device)
+        self.quantiles = torch.tensor([0.05, 0.95], device=device)
+        self.policy_scale = torch.ones((), device=device)
+        self.updates = 0
+        self.metrics = {k: torch.zeros((), device=device) for k in METRICS}
+        self.encoder_loss_fn, self.value_loss_fn, self.policy_loss_fn, self.act_fn = (
+            self._encoder_loss, self._value_loss, self._policy_loss, self._act)  # fmt: skip
+        if args.compile:
+            self.encoder_loss_fn, self.value_loss_fn, self.policy_loss_fn, self.act_fn = (
+                torch.compile(f) for f in (self._encoder_loss, self._value_loss, self._policy_loss, self._act))  # fmt: skip
+
+    def _build(self, arch: dict) -> tuple[Encoder, QEnsemble, Policy]:
+        a, d, task_dim = self.args, self.dims, self.emb.shape[1]
+        encoder = Encoder(d, arch, task_dim, a.za_dim, a.reward_bins)
+        value = QEnsemble(d["num_q"], d["zs_dim"], d["mlp_dim"], d["value_layers"], max(a.q_bins, 1), arch["act"],
+                          arch["ln_affine"], arch["init"])  # fmt: skip
+        return tuple(n.to(self.device) for n in (encoder, value, Policy(d, arch, task_dim)))
+
+    def set_tasks(self, emb, masks, discounts, obs_dim):
+        """Task tables of the run (a finetune swaps in new tasks under the same networks)."""
+        self.obs_dim = obs_dim
+        self.emb = torch.as_tensor(emb, dtype=torch.float32, device=self.device)
+        self.masks = torch.as_tensor(masks, dtype=torch.float32, device=self.device)
+        d = np.full(len(masks), self.args.discount) if self.args.discount is not None else discounts
+        self.discounts = torch.as_tensor(d, dtype=torch.float32, device=self.device)
+
+    def param_counts(self) -> dict:
+        return {
+            name: sum(p.numel() for p in n.parameters())
+            for name, n in zip(("encoder", "value", "policy"), self.nets, strict=True)
+        }
+
+    # --- acting --------------------------------------------------------------------------------------------
+    def _act(self, obs, task, explore: bool):
+        mask = self.masks[task]
+        action, _ = self.policy(self.encoder.zs(obs[:, : self.obs_dim], task, self.emb), task, self.emb, mask)
+        if explore:
+            action = (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1, 1) * mask
+        return action
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, task: torch.Tensor, explore: bool) -> torch.Tensor:
+        return self.act_fn(obs, task, explore)
+
+    # --- losses (pure functions of the batch and the current weights) --------------------------------------
+    def _encoder_loss(self, b: Batch, terminates, target_zs=None):
+        a, h = self.args, self.args.enc_horizon
+        task = b.task.unsqueeze(1).expand(-1, h)
+        if target_zs is None:
+            with torch.no_grad():
+                target_zs = self.encoder_target.zs(b.obs[:, 1 : h + 1], task, self.emb)
+        zs = self.encoder.zs(b.obs[:, 0], b.task, self.emb)
+        mask = torch.ones_like(b.reward[:, 0])
+        dyn = rew = done = 0.0
+        for t in range(h):
+            pred_done, zs, pred_r = self.encoder.model(self.encoder.zsa(zs, b.action[:, t]))
+            dyn = dyn + (((zs - target_zs[:, t]) ** 2).mean(-1) * mask).mean()
+            rew = rew + (self.reward_twohot.cross_entropy(pred_r, b.reward[:, t]) * mask).mean()
+            done = done + ((pred_done - (1 - b.not_done[:, t])) ** 2 * mask).mean()
+            mask = mask * b.not_done[:, t]
+        done = done * terminates  # MR.Q adds the done loss only once a termination was stored
+        loss = a.dyn_weight * dyn + a.reward_weight * rew + a.done_weight * done
+        return loss, (dyn, rew, done), target_zs
+
+    def _decode_q(self, q):
+        return q.squeeze(-1) if self.args.q_bins == 0 else self.q_twohot.decode(q)
+
+    def _value_loss(self, b: Batch, target_zs_h, reward_scale, target_reward_scale):
+        a, h = self.args, self.args.q_horizon
+        with torch.no_grad():
+            gamma = self.discounts[b.task]
+            mask = self.masks[b.task]
+            if target_zs_h is None:
+                target_zs_h = self.encoder_target.zs(b.obs[:, h], b.task, self.emb)
+            noise = (torch.randn_like(b.action[:, 0]) * a.target_policy_noise).clamp(
+                -a.noise_clip, a.noise_clip
+            )
+            next_a, _ = self.policy_target(target_zs_h, b.task, self.emb, mask)
+            next_a = (next_a + noise).clamp(-1, 1) * mask
+            pair = two_members(self.value.num_q, self.device)
+            next_q = (
+                self._decode_q(self.value_target(self.encoder_target.zsa(target_zs_h, next_a), pair))
+                .min(0)
+                .values
+            )
+            ret, boot = multi_step_return(b.reward[:, :h], b.not_done[:, :h], gamma)
+            y = (ret + boot * next_q * target_reward_scale) / reward_scale
+            zs = self.encoder.zs(b.obs[:, 0], b.task, self.emb)
+            zsa = self.encoder.zsa(zs, b.action[:, 0])
+        q = self.value(zsa)
+        if a.q_bins == 0:
+            loss = F.smooth_l1_loss(q.squeeze(-1), y.expand(q.shape[0], -1))
+        else:
+            loss = self.q_twohot.cross_entropy(q, y.expand(q.shape[0], -1)).mean()
+        td = (self._decode_q(q.detach()) - y).abs().max(0).values
+        return loss, zs, td, y
+
+    def _policy_loss(self, zs, task, policy_scale):
+        mask = self.masks[task]
+        action, pre = self.policy(zs, task, self.emb, mask)
+        q = self._decode_q(
+            self.value(self.encoder.zsa(zs, action), two_members(self.value.num_q, self.device))
+        )
+        q = q.mean(0)
+        if self.args.value_norm == "newt":  # RunningScale: updated with this batch first, then applied
+            lo, hi = torch.quantile(q.detach(), self.quantiles)
+            policy_scale = torch.lerp(policy_scale, (hi - lo).clamp_min(1.0), self.args.tau)
+        pre_pen = (pre**2 * mask).sum() / mask.sum()
+        return (
+            -(q / policy_scale).mean() + self.args.pre_activ_weight * pre_pen,
+            policy_scale,
+            q.detach().mean(),
+        )
+
+    # --- update phases -------------------------------------------------------------------------------------
+    @staticmethod
+    def _step(opt, loss, params, clip: float):
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+
+    def update_encoder(self, b: Batch, terminates: torch.Tensor, target_zs=None):
+        loss, (dyn, rew, done), target_zs = self.encoder_loss_fn(b, terminates, target_zs)
+        self._step(self.encoder_opt, loss, list(self.encoder.parameters()), self.args.enc_grad_clip)
+        m = self.metrics
+        m["encoder_loss"], m["dyn_loss"], m["reward_loss"], m["done_loss"] = (
+            x.detach() for x in (loss, dyn, rew, done)
+        )
+        return target_zs
+
+    def update_rl(self, b: Batch, target_zs_h=None):
+        """Value step, then policy step on the updated value (encoder and value frozen for the policy)."""
+        loss, zs, td, y = self.value_loss_fn(b, target_zs_h, self.reward_scale, self.target_reward_scale)
+        self._step(self.value_opt, loss, list(self.value.parameters()), self.args.value_grad_clip)
+        p_loss, self.policy_scale, q_mean = self.policy_loss_fn(zs, b.task, self.policy_scale)
+        params = list(self.policy.parameters())
+        grads = torch.autograd.grad(p_loss, params)  # no wasted weight gradients of g and Q
+        self.policy_opt.zero_grad(set_to_none=True)
+        for p, g in zip(params, grads, strict=True):
+            p.grad = g
+        self.policy_opt.step()
+        m = self.metrics
+        m["value_loss"], m["policy_loss"], m["q_mean"] = loss.detach(), p_loss.detach(), q_mean
+        m["reward_scale"], m["policy_scale"] = self.reward_scale, self.policy_scale.detach()
+        return td
+
+    @torch.no_grad()
+    def _target_latents(self, buffer: ReplayBuffer) -> torch.Tensor | None:
+        """The burst's target encoder is fixed and no records arrive during it: when the buffer holds fewer
+        records than the burst would encode, encode each record once instead (the same numbers, less work)."""
+        a = self.args
+        if buffer.num_envs * buffer.filled > a.target_update_freq * a.batch_size * a.enc_horizon:
+            return None
+        obs, task = buffer.filled_records()
+        return torch.cat(
+            [
+                self.encoder_target.zs(o, t, self.emb)
+                for o, t in zip(obs.split(16384), task.split(16384), strict=True)
+            ]
+        )
+
+    def train_step(self, buffer: ReplayBuffer):
+        """One RL update (plus the encoder work of its schedule); no host syncs."""
+        a = self.args
+        horizon = max(a.enc_horizon, a.q_horizon)
+        if self.updates % a.target_update_freq == 0:
+            if a.value_norm == "mrq":
+                self.target_reward_scale.copy_(self.reward_scale)
+                self.reward_scale.copy_(buffer.reward_scale())
+            if a.target_update == "hard":
+                torch._foreach_copy_(self.target_params, self.online_params)
+                cache = self._target_latents(buffer)
+                for start in buffer.sample_starts(a.batch_size, a.target_update_freq):
+                    b = buffer.gather(start, horizon)
+                    target_zs = (
+                        cache[buffer.filled_row(b.idx[:, 1 : a.enc_horizon + 1])]
+                        if cache is not None
+                        else None
+                    )
+                    self.update_encoder(b, buffer.terminates, target_zs)
+        self.updates += 1
+        b = buffer.gather(buffer.sample_starts(a.batch_size)[0], horizon)
+        target_zs_h = None
+        if a.target_update == "ema":
+            target_zs = self.update_encoder(
+                b, buffer.terminates
+            )  # same target encoder as the value step: reuse its latents
+            target_zs_h = target_zs[:, a.q_horizon - 1] if a.q_horizon <= a.enc_horizon else None
+        td = self.update_rl(b, target_zs_h)
+        if a.prioritized:
+            buffer.update_priority(b.start, lap_priority(td, a.min_priority, a.alpha))
+        if a.target_update == "ema":
+            torch._foreach_lerp_(self.target_params, self.online_params, a.tau)
+
+    # --- checkpoints ---------------------------------------------------------------------------------------
+    NETS = ("encoder", "value", "policy", "encoder_target", "value_target", "policy_target")
+
+    def state_dict(self) -> dict:
+        sd = {
+            k: getattr(self, k).state_dict() for k in self.NETS + ("encoder_opt", "value_opt", "policy_opt")
+        }
+        sd.update(reward_scale=self.reward_scale, target_reward_scale=self.target_reward_scale,
+                  policy_scale=self.policy_scale, updates=self.updates, metrics=self.metrics)  # fmt: skip
+        return sd
+
+    def load_state_dict(self, sd: dict, weights_only: bool = False):
+        for k in self.NETS if not weights_only else self.NETS[:3]:
+            getattr(self, k).load_state_dict(sd[k])
+        if weights_only:  # fresh targets, optimizers and statistics on the new tasks
+            for t, n in zip(self.targets, self.nets, strict=True):
+                t.load_state_dict(n.state_dict())
+            return
+        for k in ("encoder_opt", "value_opt", "policy_opt"):
+            getattr(self, k).load_state_dict(sd[k])
+        for k in ("reward_scale", "target_reward_scale", "policy_scale"):
+            getattr(self, k).copy_(sd[k])
+        self.updates, self.metrics = sd["updates"], {k: v.to(self.device) for k, v in sd["metrics"].items()}
+
+
+# ==============================================================================================================
+# Evaluation
+# ==============================================================================================================
+
+
+def evaluate(agent: MRQAgent, vec, episodes: int, seed: int) -> list[dict]:
+    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task."""
+    obs, _ = vec.reset(seed=seed)
+    task = torch.as_tensor(vec.task_ids, device=agent.device)
+    count = np.zeros(vec.num_envs, dtype=np.int64)
+    results = [[] for _ in vec.task_names]
+    while (count < episodes).any():
+        action = agent.act(torch.as_tensor(obs, device=agent.device), task, explore=False)
+        obs, _, _, _, infos = vec.step(action.cpu().numpy())
+        if "final_info" in infos:
+            fi = infos["final_info"]
+            for j in np.flatnonzero(fi["_score"]):
+                if count[j] < episodes:
+                    results[vec.task_ids[j]].append(
+                        (fi["episode_return"][j], fi["score"][j], fi["success"][j])
+                    )
+                    count[j] += 1
+    rows = []
+    for name, res in zip(vec.task_names, results, strict=True):
+        ret, score, success = np.mean(np.asarray(res, dtype=np.float64), axis=0)
+        rows.append(
+            dict(task=name, suite=envs.TASKS[name].suite, episode_return=ret, score=score, success=success)
+        )
+    return rows
+
+
+# ==============================================================================================================
+# Outputs
+# ==============================================================================================================
+
+
+class CSVLog:
+    """Append-only CSV (a resumed run continues the same file), flushed after every write."""
+
+    def __init__(self, path: str, fields: list[str]):
+        new = not os.path.exists(path) or os.path.getsize(path) == 0
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=fields)
+        if new:
+            self.writer.writeheader()
+
+    def write(self, rows: list[dict]):
+        self.writer.writerows(rows)
+        self.file.flush()
+
+
+def atomic_save(obj, path: str):
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def rng_states() -> dict:
+    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)  # fmt: skip
+
+
+def set_rng_states(s: dict):
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if s["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def run_config(args: Args, device, dims, tasks) -> dict:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                                cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    import gymnasium
+    import mujoco
+
+    versions = dict(python=sys.version.split()[0], torch=torch.__version__, numpy=np.__version__,
+                    gymnasium=gymnasium.__version__, mujoco=mujoco.__version__, tyro=tyro.__version__)  # fmt: skip
+    return dict(args=dataclasses.asdict(args), resolved_tasks=tasks, network=dims, device=str(device),
+                versions=versions, git_commit=commit or None)  # fmt: skip
+
+
+# Flags that fix the networks (and, for a resume, the task list): a checkpoint must agree on them.
+SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "embedding")
+
+
+def load_checkpoint(path: str) -> dict:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # any unpickling failure is a bad input, not a crash
+        raise ValueError(f"cannot read checkpoint '{path}': {type(e).__name__}") from None
+    if not isinstance(ckpt, dict) or not {"args", "tasks"} <= ckpt.keys():
+        raise ValueError(f"'{path}' is not a mrq_multitask.py checkpoint")
+    return ckpt
+
+
+def check_checkpoint(ckpt: dict, args: Args, tasks: list[str], same_tasks: bool):
+    old = ckpt["args"]
+    for k in SHAPE_FLAGS:
+        if old[k] != getattr(args, k):
+            raise ValueError(f"checkpoint was made with --{k.replace('_', '-')} {old[k]}, this run has "
+                             f"{getattr(args, k)}; pass --{k.replace('_', '-')} {old[k]}")  # fmt: skip
+    if same_tasks and ckpt["tasks"] != tasks:
+        raise ValueError(f"checkpoint was made for tasks {' '.join(ckpt['tasks'])}; resume with the same --tasks "
+                         "or use --finetune")  # fmt: skip
+    if same_tasks and old["envs_per_task"] != args.envs_per_task:
+        raise ValueError(
+            f"checkpoint was made with --envs-per-task {old['envs_per_task']}; resume with the same"
+        )
+
+
+# ==============================================================================================================
+# Main
+# ==============================================================================================================
+
+
+def validate(args: Args) -> list[str]:
+    for k in ("total_timesteps", "eval_episodes", "batch_size", "buffer_size", "envs_per_task", "log_every",
+              "target_update_freq", "enc_horizon", "q_horizon"):  # fmt: skip
+        if getattr(args, k) < (0 if k == "total_timesteps" else 1):
+            raise ValueError(
+                f"--{k.replace('_', '-')} must be {'>= 0' if k == 'total_timesteps' else '>= 1'}, got {getattr(args, k)}"
+            )
+    for k in ("utd", "learning_starts", "eval_every", "save_every"):
+        if (getattr(args, k) or 0) < 0:
+            raise ValueError(f"--{k.replace('_', '-')} must be >= 0, got {getattr(args, k)}")
+    if (args.finetune or args.eval_only) and not args.checkpoint:
+        raise ValueError("--finetune and --eval-only need --checkpoint PATH")
+    if args.checkpoint and not os.path.isfile(args.checkpoint):
+        raise ValueError(f"checkpoint '{args.checkpoint}' does not exist")
+    if args.q_bins == 1 or args.reward_bins < 2:
+        raise ValueError("--q-bins must be 0 (scalar) or >= 2 and --reward-bins >= 2")
+    args.num_q = network_dims(args)["num_q"]
+    if args.num_q < 2:
+        raise ValueError("--num-q must be >= 2 (targets take the min of two members)")
+    return envs.resolve_tasks(None if args.tasks else args.suite, args.tasks)
+
+
+def main(argv: list[str] | None = None):
+    args = parse_args(argv)
+    try:
+        tasks = validate(args)
+        ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
+        resume = ckpt is not None and not (args.finetune or args.eval_only)
+        if ckpt is not None and (resume or args.eval_only) and not args.tasks:
+            tasks = ckpt["tasks"]  # a resume / evaluation defaults to the checkpoint's own tasks
+        if ckpt is not None:
+            check_checkpoint(ckpt, args, tasks, same_tasks=resume)
+        if args.track:
+            try:
+                import wandb
+            except ImportError:
+                raise ValueError("--track needs wandb: pip install wandb") from None
+    except ValueError as e:
+        fail(str(e))
+
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)  # fmt: skip
+    if device.type == "cpu":
+        torch.set_num_threads(
+            args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1
+        )
+    torch.set_float32_matmul_precision(args.matmul_precision)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+
+    vec = envs.make_multitask_env(
+        tasks, seed=args.seed, envs_per_task=args.envs_per_task, encoder=args.embedding
+    )
+    eval_vec = envs.make_multitask_env(tasks, seed=args.seed + 10_000, encoder=args.embedding)
+    n_envs, max_len = vec.num_envs, int(vec.episode_lengths.max())
+    horizon = max(args.enc_horizon, args.q_horizon)
+    if args.learning_starts is None:
+        args.learning_starts = 5 * n_envs * max_len
+    args.learning_starts = max(args.learning_starts, n_envs * (horizon + 2))  # every ring needs a full window
+    if args.eval_every is None:
+        args.eval_every = 10_000 * n_envs
+    if args.save_every is None:
+        args.save_every = 5 * args.eval_every or args.total_timesteps
+    dims = network_dims(args)
+
+    obs_dim = max(envs.TASKS[t].obs_dim for t in tasks)
+    agent = MRQAgent(args, vec.task_embeddings, vec.action_masks, vec.discounts, obs_dim, device)
+    steps_per_env = -(-args.total_timesteps // n_envs)
+    capacity = min(
+        args.buffer_size // n_envs, steps_per_env + steps_per_env // int(vec.episode_lengths.min()) + 2
+    )
+    if resume:  # the ring keeps its size when a resumed run gets a larger budget (it wraps around)
+        capacity = ckpt["buffer"]["capacity"]
+    buffer = ReplayBuffer(
+        n_envs, max(capacity, horizon + 2), horizon, vec.task_ids, obs_dim, args.prioritized, device
+    )
+    counts = agent.param_counts()
+    print(f"parameters: encoder {counts['encoder']:,}  value ({dims['num_q']} Q) {counts['value']:,}  "
+          f"policy {counts['policy']:,}  total {sum(counts.values()):,}")  # fmt: skip
+
+    global_step, tokens, wall_offset = 0, 0.0, 0.0
+    if ckpt is not None:
+        agent.load_state_dict(ckpt["agent"], weights_only=not resume)
+        if resume:
+            buffer.load_state_dict(ckpt["buffer"])
+            buffer.close_episodes()
+            global_step, tokens, wall_offset = ckpt["global_step"], ckpt["tokens"], ckpt["wallclock"]
+            set_rng_states(ckpt["rng"])
+
+    if args.run_dir is None:
+        if resume:
+            args.run_dir = os.path.dirname(os.path.dirname(os.path.abspath(args.checkpoint)))
+        else:
+            label = tasks[0] if len(tasks) == 1 else (f"{len(tasks)}tasks" if args.tasks else args.suite)
+            args.run_dir = os.path.join("runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}")
+    os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:
+        json.dump(run_config(args, device, dims, tasks), f, indent=2)
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    if args.track:
+        wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), name=os.path.basename(args.run_dir),
+                   sync_tensorboard=True, resume="allow")  # fmt: skip
+    writer = SummaryWriter(args.run_dir)
+    eval_log = CSVLog(os.path.join(args.run_dir, "eval.csv"),
+                      ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])  # fmt: skip
+    start_time = time.time() - wall_offset
+    last_score = float("nan")
+
+    def run_eval(step: int) -> float:
+        rows = evaluate(agent, eval_vec, args.eval_episodes, args.seed + 10_000 + step)
+        wall = time.time() - start_time
+        eval_log.write([dict(r, step=step, wallclock_s=round(wall, 2), success="" if np.isnan(r["success"]) else r["success"])
+                        for r in rows])  # fmt: skip
+        for r in rows:
+            writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
+            writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
+        for suite in sorted({r["suite"] for r in rows}):
+            writer.add_scalar(
+                f"eval/suite/{suite}", np.mean([r["score"] for r in rows if r["suite"] == suite]), step
+            )
+        avg = float(np.mean([r["score"] for r in rows]))
+        writer.add_scalar("eval/avg_score", avg, step)
+        return avg
+
+    if args.eval_only:
+        last_score = run_eval(global_step)
+        print(f"final: step={global_step} avg_score={last_score:.3f}")
+        return
+
+    train_log = CSVLog(os.path.join(args.run_dir, "train.csv"),
+                       ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS])  # fmt: skip
+
+    def save(step: int):
+        state = dict(agent=agent.state_dict(), buffer=buffer.state_dict(), global_step=step, tokens=tokens,
+                     wallclock=time.time() - start_time, rng=rng_states(), tasks=tasks, args=dataclasses.asdict(args))  # fmt: skip
+        atomic_save(state, os.path.join(args.run_dir, "checkpoints", f"step_{step}.pt"))
+        atomic_save(state, os.path.join(args.run_dir, "checkpoints", "latest.pt"))
+
+    evaluated_at = -1
+    if args.eval_every > 0 and global_step == 0:
+        last_score, evaluated_at = run_eval(0), 0
+    obs, _ = vec.reset(seed=args.seed + global_step)
+    task_ids = torch.as_tensor(vec.task_ids, device=device)
+    masks = vec.action_masks[vec.task_ids]
+    train_scores: list[float] = []
+    bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True)
+    last_log_step, last_log_time = global_step, time.time()
+    while global_step < args.total_timesteps:
+        if global_step < args.learning_starts:
+            action = np.random.uniform(-1, 1, (n_envs, envs.MAX_ACTION_DIM)).astype(np.float32)
+        else:
+            action = agent.act(torch.as_tensor(obs, device=device), task_ids, explore=True).cpu().numpy()
+        next_obs, reward, term, trunc, infos = vec.step(action)
+        buffer.add(obs, action * masks, reward, term, trunc, infos.get("final_obs"))
+        if "final_info" in infos:
+            fi = infos["final_info"]
+            train_scores += list(fi["score"][fi["_score"]])
+        obs = next_obs
+        prev_step, global_step = global_step, global_step + n_envs
+        bar.update(n_envs)
+
+        if global_step >= args.learning_starts:
+            tokens += n_envs * args.utd
+            for _ in range(int(tokens)):
+                agent.train_step(buffer)
+            tokens -= int(tokens)
+
+        if args.eval_every > 0 and global_step // args.eval_every > prev_step // args.eval_every:
+            last_score, evaluated_at = run_eval(global_step), global_step
+        if global_step // args.log_every > prev_step // args.log_every or global_step >= args.total_timesteps:
+            now = time.time()
+            sps = (global_step - last_log_step) / max(now - last_log_time, 1e-9)
+            last_log_step, last_log_time = global_step, now
+            row = {k: float(v) for k, v in agent.metrics.items()}  # the only device reads of training
+            train_avg = float(np.mean(train_scores)) if train_scores else float("nan")
+            train_scores = []
+            train_log.write([dict(row, step=global_step, wallclock_s=round(now - start_time, 2), sps=round(sps, 1),
+                                  avg_score=train_avg, updates=agent.updates)])  # fmt: skip
+            writer.add_scalar("charts/sps", sps, global_step)
+            writer.add_scalar("charts/avg_score", train_avg, global_step)
+            writer.add_scalar("charts/q_mean", row["q_mean"], global_step)
+            for k in METRICS:
+                if k != "q_mean":
+                    writer.add_scalar(
+                        f"losses/{k}" if k.endswith("loss") else f"charts/{k}", row[k], global_step
+                    )
+            bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_score:.3f}")
+        if (
+            global_step // args.save_every > prev_step // args.save_every
+            and global_step < args.total_timesteps
+        ):
+            save(global_step)
+
+    bar.close()
+    if evaluated_at != global_step:
+        last_score = run_eval(global_step)
+    save(global_step)
+    writer.close()
+    vec.close()
+    eval_vec.close()
+    print(f"final: step={global_step} avg_score={last_score:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,405 @@
+"""Tests of mrq_multitask.py: building blocks, update mechanics, checkpoints, and subprocess smoke runs."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import mrq_multitask as mrq  # noqa: E402
+
+CPU = torch.device("cpu")
+
+
+def make_args(*flags: str) -> mrq.Args:
+    args = mrq.parse_args(["--model-size", "small", "--batch-size", "32", *flags])
+    args.num_q = mrq.network_dims(args)["num_q"]
+    return args
+
+
+def two_task_agent(*flags: str):
+    """An agent for a 1-action-dim task and a 4-action-dim task, and a buffer of random episodes."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    args = make_args(*flags)
+    masks = np.zeros((2, 16), np.float32)
+    masks[0, :1], masks[1, :4] = 1, 1
+    emb = rng.standard_normal((2, 24)).astype(np.float32)
+    agent = mrq.MRQAgent(args, emb, masks, np.array([0.99, 0.95], np.float32), 20, CPU)
+    horizon = max(args.enc_horizon, args.q_horizon)
+    buf = mrq.ReplayBuffer(2, 400, horizon, np.array([0, 1]), 20, args.prioritized, CPU)
+    for t in range(300):
+        obs = np.zeros((2, 128), np.float32)
+        obs[:, :20] = rng.standard_normal((2, 20))
+        act = rng.uniform(-1, 1, (2, 16)).astype(np.float32) * masks
+        trunc = np.array([t % 100 == 99, t % 50 == 49])
+        buf.add(obs, act, rng.random(2), np.zeros(2, bool), trunc, obs)
+    return agent, buf
+
+
+def snapshot(obj):
+    """A deep copy through torch.save, the way checkpoints are written."""
+    f = io.BytesIO()
+    torch.save(obj, f)
+    f.seek(0)
+    return torch.load(f, weights_only=False)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# building blocks
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("symlog_space,bins", [(True, 101), (False, 65)])
+def test_two_hot_round_trip_and_cross_entropy(symlog_space, bins):
+    th = mrq.TwoHot(bins, 10.0, symlog_space, CPU)
+    x = torch.tensor([0.0, 0.37, -1.5, 2.0, 13.0, -250.0, 1000.0])
+    enc = th.encode(x)
+    assert torch.allclose(enc.sum(-1), torch.ones(len(x)))
+    assert ((enc > 0).sum(-1) <= 2).all()
+    decoded = th.decode(enc.clamp_min(1e-30).log())
+    assert torch.allclose(decoded, x, rtol=1e-4, atol=1e-4)
+    # cross-entropy is minimised by the target's own two-hot, and equals -sum p log q
+    target = th.encode(torch.tensor([2.0]))
+    logits = torch.randn(1, bins)
+    ce = th.cross_entropy(logits, torch.tensor([2.0]))
+    assert torch.allclose(ce, -(target * logits.log_softmax(-1)).sum(-1))
+    assert (th.cross_entropy(target.clamp_min(1e-30).log(), torch.tensor([2.0])) < ce).all()
+
+
+def test_two_hot_hand_example():
+    th = mrq.TwoHot(3, 1.0, True, CPU)  # support -1, 0, 1 in symlog space
+    enc = th.encode(torch.tensor([np.expm1(0.25)], dtype=torch.float32))
+    assert torch.allclose(enc, torch.tensor([[0.0, 0.75, 0.25]]), atol=1e-6)
+
+
+def test_multi_step_return_hand_example():
+    r = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
+    nd = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]])  # the second window terminates at step 1
+    gamma = torch.tensor([0.5, 0.5])
+    ret, boot = mrq.multi_step_return(r, nd, gamma)
+    assert torch.allclose(ret, torch.tensor([1 + 0.5 * 2 + 0.25 * 3, 1 + 0.5 * 2]))
+    assert torch.allclose(boot, torch.tensor([0.125, 0.0]))
+
+
+def test_lap_priorities_and_sampling_probabilities():
+    td = torch.tensor([0.1, 1.0, 3.0, 10.0])
+    assert torch.allclose(mrq.lap_priority(td, 1.0, 0.4), torch.tensor([1.0, 1.0, 3.0**0.4, 10.0**0.4]))
+    buf = mrq.ReplayBuffer(1, 50, 2, np.zeros(1, np.int64), 128, True, CPU)
+    for t in range(20):
+        buf.add(np.zeros((1, 128), np.float32), np.zeros((1, 16), np.float32), [1.0], [False], [t == 19], None
+                if t < 19 else np.zeros((1, 128), np.float32))  # fmt: skip
+    valid = buf.valid.clone()
+    # truncated episode of 20 steps, horizon 2: starts 0..18 have complete windows, 19 does not
+    assert valid[:19].all() and valid[19:].sum() == 0
+    starts = torch.tensor([0, 1, 2, 3])
+    buf.update_priority(starts, mrq.lap_priority(torch.tensor([0.5, 4.0, 9.0, 2.0]), 1.0, 0.4))
+    assert torch.isclose(buf.max_priority, torch.tensor(9.0**0.4))
+    torch.manual_seed(0)
+    idx = buf.sample_starts(4000, 10).flatten()
+    freq = torch.bincount(idx, minlength=len(buf.valid)).float() / len(idx)
+    expected = buf.valid * buf.priority / (buf.valid * buf.priority).sum()
+    assert freq[19:].sum() == 0
+    assert torch.allclose(freq, expected, atol=0.005)
+    # a new step enters with the running maximum priority
+    buf.add(np.zeros((1, 128), np.float32), np.zeros((1, 16), np.float32), [1.0], [False], [False], None)
+    assert torch.isclose(buf.priority[21], buf.max_priority)
+
+
+def test_buffer_windows_stay_inside_episodes_and_terminations():
+    buf = mrq.ReplayBuffer(1, 40, 3, np.zeros(1, np.int64), 128, False, CPU)
+    for t in range(10):  # episode 0 terminates after 6 steps, episode 1 is open
+        obs = np.full((1, 128), float(t), np.float32)
+        buf.add(
+            obs, np.zeros((1, 16), np.float32), [t], [t == 5], [False], np.full((1, 128), 99.0, np.float32)
+        )
+    # records: 0..5 steps, 6 final obs, 7..10 steps of episode 1
+    assert buf.obs[6, 0] == 99 and buf.is_step[6] == 0
+    assert buf.valid[:6].tolist() == [1.0] * 6  # terminated: the last windows stay valid (masked by not_done)
+    assert buf.valid[6:].sum() == 1 and buf.valid[7] == 1  # episode 1: only start 7 has 3 steps + next obs
+    b = buf.gather(torch.tensor([4]), 3)
+    assert b.not_done[0].tolist() == [1.0, 0.0, 1.0] and b.obs[0, 2, 0] == 99
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# agent mechanics
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_masks_zero_padded_dims_in_acting_targets_and_losses():
+    agent, buf = two_task_agent()
+    obs, task = torch.randn(6, 128), torch.tensor([0, 1, 0, 1, 0, 1])
+    for explore in (True, False):
+        a = agent.act(obs, task, explore)
+        assert (a[task == 0, 1:] == 0).all() and (a[task == 1, 4:] == 0).all()
+        assert (a[task == 1, :4] != 0).all()
+    # target action: capture what enters the target zsa network
+    seen = []
+    orig = agent.encoder_target.zsa
+    agent.encoder_target.zsa = lambda zs, action: seen.append(action) or orig(zs, action)
+    b = buf.gather(buf.sample_starts(32)[0], 5)
+    agent._value_loss(b, None, agent.reward_scale, agent.target_reward_scale)
+    agent.encoder_target.zsa = orig
+    mask = agent.masks[b.task]
+    assert (seen[0] * (1 - mask) == 0).all() and (seen[0] * mask != 0).any()
+    # policy loss: padded output units get no gradient (neither from Q nor from the pre-activation penalty)
+    zs = agent.encoder.zs(b.obs[:, 0], b.task, agent.emb).detach()
+    loss, _, _ = agent._policy_loss(zs, b.task, agent.policy_scale)
+    last = agent.policy.net.linears[-1]
+    gw, gb = torch.autograd.grad(loss, [last.weight, last.bias])
+    assert (gw[4:] == 0).all() and (gb[4:] == 0).all() and (gw[:4] != 0).any()
+    # replay actions are stored masked by the training loop; the buffer fixture does the same
+    assert (b.action * (1 - mask.unsqueeze(1)) == 0).all()
+
+
+def test_ema_target_update():
+    agent, buf = two_task_agent("--target-update", "ema", "--tau", "0.1")
+    agent.updates = 1  # not a period start
+    before_t = [p.clone() for p in agent.target_params]
+    agent.train_step(buf)
+    for t, old, p in zip(agent.target_params, before_t, agent.online_params, strict=True):
+        assert torch.allclose(t, old + 0.1 * (p.detach() - old), atol=1e-6)
+
+
+def test_hard_target_update_with_encoder_burst():
+    agent, buf = two_task_agent("--preset", "original", "--target-update-freq", "3")
+    for p in agent.online_params:  # make online and target differ
+        p.data.add_(0.01)
+    online0 = [p.detach().clone() for p in agent.online_params]
+    enc0 = [p.detach().clone() for p in agent.encoder.parameters()]
+    agent.train_step(buf)  # period start: copy, then 3 encoder updates, then one RL update
+    for t, p in zip(agent.target_params, online0, strict=True):
+        assert torch.equal(t, p)
+    assert any(not torch.equal(a, b) for a, b in zip(agent.encoder.parameters(), enc0, strict=True))
+    targets1 = [p.clone() for p in agent.target_params]
+    agent.train_step(buf)
+    agent.train_step(buf)  # within the period: targets untouched
+    assert all(torch.equal(a, b) for a, b in zip(agent.target_params, targets1, strict=True))
+    agent.train_step(buf)  # next period start: targets = online again
+    enc_online = list(agent.encoder.parameters())
+    assert not all(
+        torch.equal(a, b) for a, b in zip(agent.encoder_target.parameters(), enc_online, strict=True)
+    )
+    assert agent.updates == 4
+
+
+@pytest.mark.parametrize("preset", ["mmbench", "original"])
+def test_one_update_reduces_each_loss_on_a_fixed_batch(preset):
+    agent, buf = two_task_agent("--preset", preset)
+    torch.manual_seed(1)
+    b = buf.gather(buf.sample_starts(32)[0], 5)
+
+    def losses():
+        torch.manual_seed(2)  # the same target-policy noise every time
+        enc, _, _ = agent._encoder_loss(b, buf.terminates)
+        val, zs, _, _ = agent._value_loss(b, None, agent.reward_scale, agent.target_reward_scale)
+        pol, _, _ = agent._policy_loss(zs, b.task, agent.policy_scale)
+        return enc.item(), val.item(), pol.item()
+
+    enc0, val0, pol0 = losses()
+    agent.update_encoder(b, buf.terminates)
+    assert losses()[0] < enc0
+    _, val1, pol1 = losses()
+    torch.manual_seed(2)
+    agent.update_rl(b)
+    _, val2, pol2 = losses()
+    assert val2 < val1 and pol2 < pol1
+
+
+def test_checkpoint_resume_reproduces_actions_and_losses():
+    agent, buf = two_task_agent("--preset", "original", "--target-update-freq", "2", "--prioritized")
+    for _ in range(3):
+        agent.train_step(buf)
+    obs, task = torch.randn(4, 128), torch.tensor([0, 1, 0, 1])
+    state = snapshot(dict(agent=agent.state_dict(), buffer=buf.state_dict(), rng=torch.get_rng_state()))
+
+    def continue_run(a, b):
+        out = []
+        for _ in range(3):
+            out.append(a.act(obs, task, explore=True))
+            a.train_step(b)
+            out += [a.metrics[k].clone() for k in ("encoder_loss", "value_loss", "policy_loss")]
+        return out
+
+    first = continue_run(agent, buf)
+    agent2, buf2 = two_task_agent("--preset", "original", "--target-update-freq", "2", "--prioritized")
+    agent2.load_state_dict(state["agent"])
+    buf2.load_state_dict(state["buffer"])
+    torch.set_rng_state(state["rng"])
+    second = continue_run(agent2, buf2)
+    for x, y in zip(first, second, strict=True):
+        assert torch.equal(x, y)
+
+
+def test_q_ensemble_is_one_batched_computation():
+    agent, _ = two_task_agent()
+    x = torch.randn(7, agent.dims["zs_dim"])
+    out = agent.value(x)
+    assert out.shape == (agent.value.num_q, 7, 101)
+    # member k equals a plain MLP with member k's weights
+    k, v, h = 1, agent.value, x
+    for i, (w, bias) in enumerate(zip(v.weights, v.biases, strict=True)):
+        h = h @ w[k] + bias[k]
+        if i < len(v.weights) - 1:
+            h = v.act(torch.nn.functional.layer_norm(h, h.shape[-1:]) * v.ln_w[i][k] + v.ln_b[i][k])
+    assert torch.allclose(out[k], h, atol=1e-5)
+
+
+def test_task_linear_equals_linear_on_concatenation():
+    mlp = mrq.MLP(10, [16], 8, "mish", True, "trunc_normal", task_dim=6)
+    x, emb, task = torch.randn(5, 10), torch.randn(3, 6), torch.tensor([0, 2, 1, 1, 0])
+    first = mlp.linears[0]
+    ref = first(torch.cat([x, emb[task]], -1))
+    got = (
+        torch.nn.functional.linear(x, first.weight[:, :10])
+        + torch.nn.functional.linear(emb, first.weight[:, 10:], first.bias)[task]
+    )
+    assert torch.allclose(ref, got, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# subprocess runs
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def run_script(*flags: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, str(ROOT / "mrq_multitask.py"), *flags], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+SMOKE_TASKS = ["cartpole-balance", "walker-walk", "mw-reach"]
+TINY = ["--model-size", "small", "--batch-size", "32", "--eval-episodes", "1", "--log-every", "600"]
+
+
+def test_smoke_multitask_run_and_resume(tmp_path):
+    run = tmp_path / "run"
+    flags = ["--tasks", *SMOKE_TASKS, *TINY, "--learning-starts", "1200", "--utd", "0.05", "--run-dir", str(run),
+             "--seed", "3"]  # fmt: skip
+    p = run_script(*flags, "--total-timesteps", "2400", "--eval-every", "1200")
+    assert p.returncode == 0, p.stderr[-3000:]
+    last = p.stdout.strip().splitlines()[-1]
+    assert last.startswith("final: step=2400 avg_score=")
+    rows = read_csv(run / "eval.csv")
+    assert [r["step"] for r in rows] == ["0"] * 3 + ["1200"] * 3 + ["2400"] * 3
+    assert [r["task"] for r in rows[:3]] == SMOKE_TASKS
+    assert rows[0]["success"] == "" and rows[2]["success"] in ("0.0", "1.0")
+    assert abs(np.mean([float(r["score"]) for r in rows[-3:]]) - float(last.split("avg_score=")[1])) < 1e-3
+    train = read_csv(run / "train.csv")
+    assert float(train[-1]["updates"]) > 0 and np.isfinite(float(train[-1]["value_loss"]))
+    assert (run / "checkpoints" / "latest.pt").exists() and (run / "checkpoints" / "step_2400.pt").exists()
+    config = json.loads((run / "config.json").read_text())
+    assert config["args"]["preset"] == "mmbench" and config["args"]["target_update"] == "ema"
+    assert config["args"]["num_q"] == 3 and config["resolved_tasks"] == SMOKE_TASKS
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
+    # resume: continues the counter, appends to the same CSVs in the checkpoint's run dir
+    p = run_script("--checkpoint", str(run / "checkpoints" / "latest.pt"), *flags[len(SMOKE_TASKS) + 1 :],
+                   "--total-timesteps", "3000", "--eval-every", "0")  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.strip().splitlines()[-1].startswith("final: step=3000")
+    assert [r["step"] for r in read_csv(run / "eval.csv")][-4:] == ["2400"] + ["3000"] * 3
+    ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
+    assert ckpt["global_step"] == 3000 and 88 <= ckpt["agent"]["updates"] <= 91  # 0.05 x (3000 - 1200)
+    # eval-only and finetune on another task from the same checkpoint
+    p = run_script("--checkpoint", str(run / "checkpoints" / "latest.pt"), "--eval-only", *TINY,
+                   "--run-dir", str(tmp_path / "ev"))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert len(read_csv(tmp_path / "ev" / "eval.csv")) == 3
+    p = run_script("--checkpoint", str(run / "checkpoints" / "latest.pt"), "--finetune", "--tasks", "pendulum-swingup",
+                   *TINY, "--total-timesteps", "600", "--learning-starts", "300", "--utd", "0.05", "--eval-every", "0",
+                   "--run-dir", str(tmp_path / "ft"))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert [r["task"] for r in read_csv(tmp_path / "ft" / "eval.csv")] == ["pendulum-swingup"]
+
+
+def test_original_preset_values_in_config(tmp_path):
+    p = run_script("--tasks", "cartpole-balance", "--preset", "original", *TINY, "--batch-size", "16",
+                   "--total-timesteps", "400", "--learning-starts", "300", "--target-update-freq", "10",
+                   "--eval-every", "0", "--run-dir", str(tmp_path))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "parameters: encoder" in p.stdout
+    a = json.loads((tmp_path / "config.json").read_text())["args"]
+    expected = dict(mrq.PRESETS["original"], batch_size=16, learning_starts=300, target_update_freq=10,
+                    total_timesteps=400)  # fmt: skip
+    for k, v in expected.items():
+        assert a[k] == v, k
+    assert a["num_q"] == 2 and a["arch"] == "mrq" and a["prioritized"] is True
+
+
+@pytest.mark.parametrize(
+    "flags,needle",
+    [
+        (["--tasks", "walker-wlak"], "walker-wlak"),
+        (["--model-size", "huge"], "small, base, large, xlarge"),
+        (["--preset", "fast"], "mmbench, original"),
+        (["--suite", "nosuchsuite"], "nosuchsuite"),
+        (["--tasks", "cartpole-balance", "--total-timesteps", "-5"], "total-timesteps"),
+        (["--eval-only"], "--checkpoint"),
+    ],
+)
+def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
+    with pytest.raises(SystemExit) as e:
+        mrq.main(flags)
+    assert e.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], lines
+
+
+def test_bad_input_in_a_real_process_has_no_traceback():
+    p = run_script("--tasks", "cartpole-balance", "nosuchtask")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "nosuchtask" in p.stderr
+
+
+def test_mismatched_checkpoint_exits_2(tmp_path, capsys):
+    ckpt = tmp_path / "fake.pt"
+    args = make_args("--tasks", "cartpole-balance")
+    for saved, needle in [(dict(args=vars(args) | {"model_size": "large"}, tasks=["cartpole-balance"]), "model-size"),
+                          (dict(args=vars(args), tasks=["walker-walk"]), "walker-walk")]:  # fmt: skip
+        torch.save(saved, ckpt)
+        with pytest.raises(SystemExit) as e:
+            mrq.main(["--tasks", "cartpole-balance", "--model-size", "small", "--checkpoint", str(ckpt)])
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(lines) == 1 and needle in lines[0], lines
+
+
+@pytest.mark.slow
+def test_learning_cartpole_balance_original(tmp_path):
+    env = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="2")
+    p = subprocess.run([sys.executable, str(ROOT / "mrq_multitask.py"), "--tasks", "cartpole-balance", "--preset",
+                        "original", "--total-timesteps", "20000", "--eval-every", "5000", "--eval-episodes", "5",
+                        "--run-dir", str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=4 * 3600)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    scores = [float(r["score"]) for r in read_csv(tmp_path / "eval.csv")]
+    assert max(scores) >= 0.8, scores  # reached within the budget (evaluations every 5k steps)
+
+
+def test_burst_target_latent_cache_matches_direct_encoding():
+    agent, buf = two_task_agent("--preset", "original")
+    cache = agent._target_latents(buf)
+    assert cache is not None
+    b = buf.gather(buf.sample_starts(16)[0], 5)
+    direct = agent.encoder_target.zs(b.obs[:, 1:6], b.task.unsqueeze(1).expand(-1, 5), agent.emb)
+    assert torch.allclose(cache[buf.filled_row(b.idx[:, 1:6])], direct, atol=1e-5)
+
+
+def test_q_ensemble_members_subset():
+    agent, _ = two_task_agent()
+    x = torch.randn(7, agent.dims["zs_dim"])
+    pair = torch.tensor([2, 0])
+    assert torch.allclose(agent.value(x, pair), agent.value(x)[pair], atol=1e-6)
