@@ -17,7 +17,7 @@ observations with zeros to 128 dims and take 16-dim actions in [-1, 1] whose pad
 real env; `action_masks` marks the real dims of each task.
 
 Command line:
-    python envs.py list [--suite S]     tasks with dims, episode length, discount, score rule
+    python envs.py list [--suite S]     tasks with dims, episode length, discount, score rule (--names: names only)
     python envs.py check --suite S      build, reset and run one random episode of every task
     python envs.py embed                write the shipped MiniLM task-embedding file
     python envs.py bench --suite S      vector-env steps/s in sync and async mode
@@ -718,8 +718,11 @@ def make_multitask_env(
 # --------------------------------------------------------------------------------------------------------------
 
 
-def _cmd_list(suite: str | None) -> int:
+def _cmd_list(suite: str | None, names_only: bool) -> int:
     names = resolve_tasks(suite) if suite else list(TASKS)
+    if names_only:  # for shells: --tasks $(python envs.py list --suite dmcontrol --names)
+        print(" ".join(names))
+        return 0
     print(f"{'task':32s} {'suite':14s} {'obs':>4s} {'act':>4s} {'T':>5s} {'AR':>3s} {'gamma':>6s}  score")
     for name in names:
         s = TASKS[name]
@@ -792,6 +795,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("list", help="list tasks")
     p.add_argument("--suite", default=None)
+    p.add_argument("--names", action="store_true", help="print only the task names, space-separated")
     p = sub.add_parser("check", help="run one random episode of every task of a suite")
     p.add_argument("--suite", required=True)
     p.add_argument("--seed", type=int, default=0)
@@ -803,7 +807,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "list":
-            return _cmd_list(args.suite)
+            return _cmd_list(args.suite, args.names)
         if args.command == "check":
             resolve_tasks(args.suite)
             return _cmd_check(args.suite, args.seed)

@@ -1,0 +1,25 @@
+"""benchmarks/bench.py runs a script at a tiny scale and writes a valid JSON report."""
+
+import json
+import os
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def test_bench_tiny_run_writes_json(tmp_path):
+    out = tmp_path / "bench.json"
+    cmd = [sys.executable, "benchmarks/bench.py", "--algos", "td3", "--sizes", "small", "--tasks", "cartpole-balance",
+           "--learning-starts", "300", "--total-timesteps", "420", "--utd", "0.25", "--out", str(out)]  # fmt: skip
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["meta"]["device"] == "cpu" and report["meta"]["tasks"] == ["cartpole-balance"]
+    (row,) = report["results"]
+    assert row["algo"] == "td3" and row["size"] == "small"
+    assert row["params"] > 100_000 and row["update_calls"] >= 20 and row["act_calls"] >= 100
+    assert 0 < row["update_ms"] < 60_000 and 0 < row["act_ms"] < 10_000
+    assert row["env_steps_per_s"] > 0 and row["peak_rss_mb"] > 50
+    assert "| td3_multitask.py | small |" in result.stdout
