@@ -1,0 +1,1149 @@
+"""Newt: a massively multitask TD-MPC2 world model with MPPI planning, on language-conditioned MMBench mixtures.
+
+Newt (Hansen et al., 2025, "Learning Massively Multitask World Models for Continuous Control") trains one
+TD-MPC2 agent (Hansen et al., 2024, "TD-MPC2: Scalable, Robust World Models for Continuous Control") on many
+tasks at once. Every network is conditioned on a frozen task embedding e (here the embedding of the task's
+instruction from `envs.py`). An encoder maps the padded state to a latent z on a product of simplices
+(SimNorm); a latent dynamics model, a reward head and an ensemble of Q-functions are trained jointly over a
+`horizon`-step latent rollout; a tanh-Gaussian policy prior is trained on the (detached) rollout latents. Actions
+come from MPPI planning in latent space (sequences scored by model rewards plus a terminal Q), warm-started from
+the previous step and, on Newt's schedule, constrained towards the policy prior.
+
+Losses (rho_t = 0.5^t normalised over t = 0..H, B = batch, all terms masked to the task's real action dims):
+
+    z_0 = h(s_0, e),  z_{t+1} = d(z_t, a_t, e),  n_t = h(s_{t+1}, e)                      (n_t without gradient)
+    y_t = r_t + gamma_task * min(Q^-_i, Q^-_j)(n_t, a'_t),  a'_t ~ pi(n_t),  {i, j} random target members
+    L_model = 20 * sum_t rho_t ||z_{t+1} - n_t||^2  +  0.1 * sum_t rho_t CE(R(z_t, a_t), r_t)
+              + 0.1 * (1/num_q) sum_q sum_t rho_t CE(Q_q(z_t, a_t), y_t)                  (two-hot, symlog bins)
+    L_pi    = mean_B sum_{t<=H} rho_t (-alpha * H_scaled(pi(z_t)) - Q_avg(z_t, a~_t) / S)
+              + prior_coef * mean_B sum_{t<H} rho_t ||a~_t - a_t||^2_mask                   (behaviour prior)
+    S <- S + 0.01 * (max(P95 - P5 of Q(z_0), 1) - S);   Q^- <- lerp(Q^-, Q, tau)
+
+Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/__init__.py`; see
+`../shared/reference/newt_tdmpc2.md`):
+
+| group    | setting                                                       | value                      |
+|----------|---------------------------------------------------------------|----------------------------|
+| model    | size (S/B/L/XL table below); ScaleMRL runs end up at B        | base                       |
+| model    | num_bins, vmin, vmax (symlog space); simnorm group            | 101, -10, 10; 8            |
+| model    | Q dropout (TD-MPC2: 0.01, Newt: none)                         | 0.0                        |
+| update   | batch, horizon, rho                                           | 1024, 3, 0.5               |
+| update   | lr (Adam), encoder lr scale, pi lr (Adam eps 1e-5)            | 3e-4, 0.3, 3e-4            |
+| update   | consistency / reward / value coefficients                     | 20, 0.1, 0.1               |
+| update   | entropy coef, behaviour-prior coef (online), grad clip, tau   | 1e-4, 1.0, 20, 0.01        |
+| schedule | utd (updates per env step over all envs)                      | 0.075                      |
+| schedule | learning starts (random actions)                              | 5 x num_envs x max_T       |
+| schedule | eval every / episodes; checkpoint every                       | 20 x 500 x num_envs / 2; 5 evals |
+| MPPI     | iterations, samples (incl. policy), elites, policy trajs      | 6, 512, 64, 24             |
+| MPPI     | min/max std, temperature                                      | 0.05, 2.0, 0.5             |
+| MPPI     | constrained planning start / final (env steps)                | 2M, 10M                    |
+
+Model sizes (`--model-size`): enc_dim / mlp_dim / latent_dim / encoder layers / num_q =
+small 128/256/384/2/3, base 256/512/512/2/5, large 1024/1024/512/3/5, xlarge 2048/2048/704/4/7.
+
+Deviations from Newt, all deliberate: task embeddings come from `envs.py` (`--task-encoder`, MiniLM by
+default, CLIP available) instead of MMBench's stored CLIP vectors; actions are stored masked (seeding actions
+included) so padded dims never enter a network; the replay keeps whole episodes per env in a ring on the
+training device, with capacity `min(buffer_size, total_timesteps)` records.
+
+Compute: MPPI plans every env at once as one (num_envs, num_samples, horizon, 16) batch, with no host syncs in
+the planner or the update; the Q ensemble is one batched matmul per layer. `--compile` compiles acting and the
+two loss forwards (backward passes and optimizer steps stay eager). Planning dominates on a CPU (one acting step
+at the defaults: ~0.8 s for one env with the small model, ~80 s for the 21 dmcontrol envs with the base model on a
+loaded 2-core machine); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = "newt_multitask"
+    """name of the experiment (prefix of the default run dir)"""
+    suite: str = "dmcontrol"
+    """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld, ...)"""
+    tasks: list[str] | None = None
+    """explicit task list; overrides --suite; one task = a single-task run"""
+    task_encoder: Literal["minilm", "clip", "onehot"] = "minilm"
+    """text encoder of the task instructions whose embedding conditions every network"""
+    envs_per_task: int = 1
+    """parallel environments per task (Newt: 1)"""
+    model_size: Literal["small", "base", "large", "xlarge"] = "base"
+    """network widths/depths (table in the module docstring)"""
+    utd: float = 0.075
+    """gradient updates per environment step, counted over all parallel envs; fractions accumulate"""
+    total_timesteps: int = 10_000_000
+    """environment steps over all envs"""
+    learning_starts: int | None = None
+    """env steps (over all envs) of uniform random actions before the first update; default 5 x num_envs x max_T"""
+    seed: int = 1
+    """seed of python, numpy, torch and the envs"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """training device; auto = CUDA when available"""
+    eval_every: int | None = None
+    """env steps between evaluations (0 = only at the end); default 20 x 500 x num_envs (Newt)"""
+    eval_episodes: int = 2
+    """evaluation episodes per task"""
+    run_dir: str | None = None
+    """output directory; default runs/{exp_name}__{suite or task}__{seed}__{unix time}"""
+    checkpoint: str | None = None
+    """checkpoint to resume (same tasks), to finetune from (--finetune) or to evaluate (--eval-only)"""
+    finetune: bool = False
+    """with --checkpoint: load the network weights only and start a fresh run on --tasks"""
+    eval_only: bool = False
+    """with --checkpoint: evaluate and exit"""
+    save_every: int | None = None
+    """env steps between checkpoints (the last one is always written); default 5 x eval_every"""
+    log_every: int = 5000
+    """env steps between train.csv / TensorBoard training rows"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project: str = "scalable-mtrl"
+    """Weights & Biases project"""
+    compile: bool = False
+    """torch.compile the update and act functions"""
+
+    mpc: bool = True
+    """act by MPPI planning; --no-mpc acts from the policy prior alone"""
+    iterations: int = 6
+    """MPPI iterations per acting step"""
+    num_samples: int = 512
+    """action sequences per env and iteration, policy sequences included"""
+    num_elites: int = 64
+    """sequences kept to refit the sampling distribution"""
+    num_pi_trajs: int = 24
+    """sequences drawn from the policy prior (fixed across iterations)"""
+    horizon: int = 3
+    """planning horizon and length of the training rollout"""
+    min_std: float = 0.05
+    """lower clamp of the MPPI standard deviation"""
+    max_std: float = 2.0
+    """upper clamp and initial value of the MPPI standard deviation"""
+    temperature: float = 0.5
+    """MPPI weights are softmax(temperature * elite values)"""
+    constrained_planning: bool = True
+    """blend the initial MPPI distribution with the policy prior's (Newt)"""
+    constrained_start: int = 2_000_000
+    """env step until which the planner starts fully at the policy prior's distribution"""
+    constrained_final: int = 10_000_000
+    """blend weight decays as max(0, 1 - (step - start) / final) after the start"""
+
+    batch_size: int = 1024
+    """windows of horizon+1 records per update"""
+    buffer_size: int = 10_000_000
+    """replay capacity in records (capped at total_timesteps)"""
+    lr: float = 3e-4
+    """Adam learning rate of the world model and of the policy prior"""
+    enc_lr_scale: float = 0.3
+    """encoder learning rate = lr x enc_lr_scale"""
+    grad_clip_norm: float = 20.0
+    """global gradient-norm clip of each optimizer"""
+    tau: float = 0.01
+    """Polyak rate of the target Q ensemble"""
+    rho: float = 0.5
+    """temporal weight decay over the rollout"""
+    consistency_coef: float = 20.0
+    """weight of the latent consistency loss"""
+    reward_coef: float = 0.1
+    """weight of the reward cross-entropy"""
+    value_coef: float = 0.1
+    """weight of the value cross-entropy"""
+    entropy_coef: float = 1e-4
+    """weight of the policy's scaled entropy bonus"""
+    prior_coef: float = 1.0
+    """weight of the behaviour prior (policy regressed onto replayed actions) in the policy loss"""
+    num_bins: int = 101
+    """bins of the two-hot reward/value regression"""
+    vmin: float = -10.0
+    """lowest bin (symlog space)"""
+    vmax: float = 10.0
+    """highest bin (symlog space)"""
+    simnorm_dim: int = 8
+    """group size of the SimNorm latent"""
+    q_dropout: float = 0.0
+    """dropout in the first Q layer (TD-MPC2: 0.01; Newt: off)"""
+
+
+MODEL_SIZES = {
+    "small": dict(enc_dim=128, mlp_dim=256, latent_dim=384, num_enc_layers=2, num_q=3),
+    "base": dict(enc_dim=256, mlp_dim=512, latent_dim=512, num_enc_layers=2, num_q=5),
+    "large": dict(enc_dim=1024, mlp_dim=1024, latent_dim=512, num_enc_layers=3, num_q=5),
+    "xlarge": dict(enc_dim=2048, mlp_dim=2048, latent_dim=704, num_enc_layers=4, num_q=7),
+}
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+EVAL_SEED_OFFSET = 10_000
+# Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them).
+CHECKPOINT_KEYS = ("model_size", "task_encoder", "horizon", "num_bins", "simnorm_dim")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Building blocks
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class SimNorm(nn.Module):
+    """Softmax over consecutive groups of `dim` features: the latent lives on a product of simplices."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, x):
+        return F.softmax(x.unflatten(-1, (-1, self.dim)), dim=-1).flatten(-2)
+
+
+class NormedLinear(nn.Sequential):
+    """Linear -> LayerNorm -> activation (Mish unless given)."""
+
+    def __init__(self, in_dim: int, out_dim: int, act: nn.Module | None = None):
+        super().__init__(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), act or nn.Mish())
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None) -> nn.Sequential:
+    """NormedLinear hidden layers; the output is NormedLinear with `out_act` if given, else a plain Linear."""
+    dims = [in_dim, *hidden]
+    layers = [NormedLinear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)]
+    layers.append(
+        NormedLinear(dims[-1], out_dim, out_act) if out_act is not None else nn.Linear(dims[-1], out_dim)
+    )
+    return nn.Sequential(*layers)
+
+
+class QEnsemble(nn.Module):
+    """`num_q` Q-networks [z, e, a] -> 2 NormedLinear(mlp_dim) -> num_bins logits, as one batched computation.
+
+    Weights are stacked over members and applied with batched matmuls; `members` picks a subset (the two random
+    members of a min/avg reduction) and `detach` evaluates with frozen weights (gradient only through inputs).
+    """
+
+    def __init__(self, num_q: int, in_dim: int, mlp_dim: int, out_dim: int, dropout: float):
+        super().__init__()
+        dims = [in_dim, mlp_dim, mlp_dim, out_dim]
+        self.weights = nn.ParameterList(
+            [nn.Parameter(torch.empty(num_q, i, o)) for i, o in zip(dims[:-1], dims[1:], strict=True)]
+        )
+        self.biases = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, o)) for o in dims[1:]])
+        self.ln_weights = nn.ParameterList([nn.Parameter(torch.ones(num_q, 1, mlp_dim)) for _ in range(2)])
+        self.ln_biases = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, mlp_dim)) for _ in range(2)])
+        self.num_q, self.dropout = num_q, dropout
+        for w in self.weights[:-1]:
+            nn.init.trunc_normal_(w, std=0.02)
+        nn.init.zeros_(self.weights[-1])  # zero-initialised output, as TD-MPC2
+
+    def forward(self, x, members: torch.Tensor | None = None, detach: bool = False):
+        def pick(p):
+            p = p if members is None else p.index_select(0, members)
+            return p.detach() if detach else p
+
+        n = self.num_q if members is None else members.shape[0]
+        lead = x.shape[:-1]
+        h = x.reshape(1, -1, x.shape[-1]).expand(n, -1, -1)
+        for k in range(3):
+            h = torch.baddbmm(pick(self.biases[k]), h, pick(self.weights[k]))
+            if k < 2:
+                if k == 0 and self.dropout > 0:
+                    h = F.dropout(h, self.dropout, self.training)
+                h = F.layer_norm(h, h.shape[-1:]) * pick(self.ln_weights[k]) + pick(self.ln_biases[k])
+                h = F.mish(h)
+        return h.reshape(n, *lead, h.shape[-1])
+
+
+class TwoHot(nn.Module):
+    """Discrete regression: scalars as two-hot vectors over symlog-spaced bins, decoded by expectation."""
+
+    def __init__(self, num_bins: int, vmin: float, vmax: float):
+        super().__init__()
+        self.num_bins, self.vmin, self.bin_size = num_bins, vmin, (vmax - vmin) / (num_bins - 1)
+        self.vmax = vmax
+        self.register_buffer("bins", torch.linspace(vmin, vmax, num_bins), persistent=False)
+
+    @staticmethod
+    def symlog(x):
+        return torch.sign(x) * torch.log1p(x.abs())
+
+    @staticmethod
+    def symexp(x):
+        return torch.sign(x) * torch.expm1(x.abs())
+
+    def encode(self, x):
+        """(..., 1) scalars -> (..., num_bins) two-hot targets."""
+        y = ((self.symlog(x.squeeze(-1)) - self.vmin) / self.bin_size).clamp(0, self.num_bins - 1)
+        low = y.floor().long()
+        frac = (y - low).unsqueeze(-1)
+        return (
+            F.one_hot(low, self.num_bins) * (1 - frac)
+            + F.one_hot((low + 1) % self.num_bins, self.num_bins) * frac
+        )
+
+    def decode(self, logits):
+        """(..., num_bins) logits -> (..., 1) scalars."""
+        return self.symexp((F.softmax(logits, dim=-1) * self.bins).sum(-1, keepdim=True))
+
+    def loss(self, logits, target):
+        """Soft cross-entropy of logits (..., num_bins) against scalar targets (..., 1) -> (...)."""
+        return -(self.encode(target) * F.log_softmax(logits, dim=-1)).sum(-1)
+
+
+def init_linear(m: nn.Module):
+    if isinstance(m, nn.Linear):
+        nn.init.trunc_normal_(m.weight, std=0.02)
+        nn.init.zeros_(m.bias)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# World model
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class WorldModel(nn.Module):
+    """Encoder, latent dynamics, reward, policy prior and Q ensemble (+ EMA target), all task-conditioned.
+
+    `task` indexes rows of the task tables (embedding, action mask, discount) and its shape is a prefix of the input's
+    leading shape (the embedding is broadcast over the remaining dims).
+    """
+
+    def __init__(self, args: Args, task_emb: np.ndarray, action_masks: np.ndarray, discounts: np.ndarray):
+        super().__init__()
+        size = MODEL_SIZES[args.model_size]
+        obs_dim, act_dim, emb_dim = envs.MAX_OBS_DIM, envs.MAX_ACTION_DIM, task_emb.shape[1]
+        latent, hidden = size["latent_dim"], size["mlp_dim"]
+        # Task tables are non-persistent buffers (not in the state dict), so a checkpoint finetunes on other tasks.
+        self.register_buffer("task_emb", torch.as_tensor(task_emb), persistent=False)
+        self.register_buffer("action_mask", torch.as_tensor(action_masks), persistent=False)
+        self.register_buffer("discount", torch.as_tensor(discounts), persistent=False)
+        simnorm = SimNorm(args.simnorm_dim)
+        enc_hidden = [size["enc_dim"]] * max(size["num_enc_layers"] - 1, 1)
+        self.encoder = mlp(obs_dim + emb_dim, enc_hidden, latent, simnorm)
+        self.dynamics = mlp(latent + emb_dim + act_dim, [hidden, hidden], latent, simnorm)
+        self.reward_net = mlp(latent + emb_dim + act_dim, [hidden, hidden], args.num_bins)
+        self.pi_net = mlp(latent + emb_dim, [hidden, hidden], 2 * act_dim)
+        self.apply(init_linear)
+        nn.init.zeros_(self.reward_net[-1].weight)
+        self.qs = QEnsemble(size["num_q"], latent + emb_dim + act_dim, hidden, args.num_bins, args.q_dropout)
+        self.target_qs = QEnsemble(
+            size["num_q"], latent + emb_dim + act_dim, hidden, args.num_bins, args.q_dropout
+        )
+        self.target_qs.load_state_dict(self.qs.state_dict())
+        self.target_qs.requires_grad_(False)
+        self.twohot = TwoHot(args.num_bins, args.vmin, args.vmax)
+        self.num_q = size["num_q"]
+
+    def _cat(self, x, task, *more):
+        e = self.task_emb[task]
+        e = e.view(*task.shape, *([1] * (x.dim() - 1 - task.dim())), -1).expand(*x.shape[:-1], -1)
+        return torch.cat([x, e, *more], dim=-1)
+
+    def mask(self, task, like):
+        m = self.action_mask[task]
+        return m.view(*task.shape, *([1] * (like.dim() - 1 - task.dim())), -1)
+
+    def encode(self, obs, task):
+        return self.encoder(self._cat(obs, task))
+
+    def next(self, z, a, task):
+        return self.dynamics(self._cat(z, task, a))
+
+    def reward_logits(self, z, a, task):
+        return self.reward_net(self._cat(z, task, a))
+
+    def reward(self, z, a, task):
+        return self.twohot.decode(self.reward_logits(z, a, task))
+
+    def pi(self, z, task):
+        """Returns (sampled action, deterministic action tanh(mean), scaled entropy (..., 1))."""
+        mask = self.mask(task, z)
+        mean, raw = self.pi_net(self._cat(z, task)).chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
+        mean, log_std = mean * mask, log_std * mask
+        eps = torch.randn_like(mean) * mask
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        action = torch.tanh(mean + eps * log_std.exp())
+        # The tanh Jacobian cancels in Newt's scaled entropy: it equals -(pre-squash log-prob x valid dims).
+        scaled_entropy = -log_prob * mask.sum(-1, keepdim=True)
+        return action, torch.tanh(mean), scaled_entropy
+
+    def q_logits(self, z, a, task):
+        return self.qs(self._cat(z, task, a))
+
+    def q(self, z, a, task, reduce: Literal["min", "avg"], target: bool = False, detach: bool = False):
+        """Decoded Q of two distinct random ensemble members, reduced by min or mean -> (..., 1)."""
+        members = torch.randperm(self.num_q, device=z.device)[:2]
+        net = self.target_qs if target else self.qs
+        values = self.twohot.decode(net(self._cat(z, task, a), members=members, detach=detach))
+        return values.min(0).values if reduce == "min" else values.mean(0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Replay buffer
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class EpisodeReplay:
+    """Whole episodes per env in a ring on the training device, sampled as uniform (horizon+1)-record windows.
+
+    Env i's stream holds records of T_i + 1 per episode (as Newt): record 0 is the reset observation, record k
+    holds (obs_k, a_{k-1}, r_{k-1}); the final record of an episode holds the true last observation. Only finished
+    episodes are sampled (Newt adds episodes to its buffer when they end); the slot being written is excluded.
+    Every MMBench episode has exactly T_i steps, so all indexing is arithmetic on host counters.
+    """
+
+    def __init__(
+        self, capacity: int, task_ids: np.ndarray, episode_lengths: np.ndarray, horizon: int, device
+    ):
+        n = len(task_ids)
+        self.T = episode_lengths[task_ids].astype(np.int64)
+        self.slots = np.maximum(-(-capacity // (n * (self.T + 1))), 1) + 1  # + the slot being written
+        rows = int((self.slots * (self.T + 1)).max())
+        self.obs = torch.zeros(n, rows, envs.MAX_OBS_DIM, device=device)
+        self.action = torch.zeros(n, rows, envs.MAX_ACTION_DIM, device=device)
+        self.reward = torch.zeros(n, rows, device=device)
+        self.pos = np.zeros(n, dtype=np.int64)  # record index inside the current episode
+        self.episodes = np.zeros(n, dtype=np.int64)  # finished episodes per env
+        self.horizon, self.device, self.env_ids = horizon, device, np.arange(n)
+        self._T = torch.as_tensor(self.T, device=device)
+        self._slots = torch.as_tensor(self.slots, device=device)
+        self.task = torch.as_tensor(task_ids, device=device)
+        self._sync_counts()
+
+    def _sync_counts(self):
+        self._episodes = torch.as_tensor(self.episodes, device=self.device)
+        self._available = torch.as_tensor(np.minimum(self.episodes, self.slots - 1), device=self.device)
+        self._weights = (self._available * (self._T - self.horizon + 1)).float()
+        self.ready = bool((np.minimum(self.episodes, self.slots - 1) > 0).any())
+
+    def _rows(self, env):
+        return (self.episodes[env] % self.slots[env]) * (self.T[env] + 1) + self.pos[env]
+
+    def start(self, obs: np.ndarray):
+        """Begin a new episode in every env (run start or resume) with its reset observation."""
+        self.pos[:] = 0
+        self._write(
+            self.env_ids, obs, np.zeros((len(obs), envs.MAX_ACTION_DIM), np.float32), np.zeros(len(obs))
+        )
+
+    def _write(self, env, obs, action, reward):
+        e, r = torch.as_tensor(env, device=self.device), torch.as_tensor(self._rows(env), device=self.device)
+        self.obs[e, r] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        self.action[e, r] = torch.as_tensor(action, dtype=torch.float32, device=self.device)
+        self.reward[e, r] = torch.as_tensor(reward, dtype=torch.float32, device=self.device)
+
+    def add(self, last_obs, action, reward, done, reset_obs):
+        """One vector step: `last_obs` is the true next obs (final obs where done), `reset_obs` the env's obs."""
+        self.pos += 1
+        self._write(self.env_ids, last_obs, action, reward)
+        if done.any():
+            ended = np.flatnonzero(done)
+            self.episodes[ended] += 1
+            self.pos[ended] = 0
+            self._write(
+                ended,
+                reset_obs[ended],
+                np.zeros((len(ended), envs.MAX_ACTION_DIM), np.float32),
+                np.zeros(len(ended)),
+            )
+            self._sync_counts()
+
+    def sample(self, batch_size: int):
+        """(obs (B, H+1, 128), action (B, H, 16), reward (B, H), task (B,)) without host syncs."""
+        env = torch.multinomial(self._weights, batch_size, replacement=True)
+        back = (torch.rand(batch_size, device=self.device) * self._available[env]).long()
+        slot = (self._episodes[env] - 1 - back) % self._slots[env]
+        offset = (torch.rand(batch_size, device=self.device) * (self._T[env] - self.horizon + 1)).long()
+        rows = (slot * (self._T[env] + 1) + offset).unsqueeze(1) + torch.arange(
+            self.horizon + 1, device=self.device
+        )
+        env = env.unsqueeze(1)
+        return (
+            self.obs[env, rows],
+            self.action[env, rows[:, 1:]],
+            self.reward[env, rows[:, 1:]],
+            self.task[env[:, 0]],
+        )
+
+    def state_dict(self):
+        """Only the rows written so far (finished episodes and the one in progress), on the CPU."""
+        used = int((np.minimum(self.episodes + 1, self.slots) * (self.T + 1)).max())
+        return {
+            "rows": self.obs.shape[1],
+            "obs": self.obs[:, :used].cpu(),
+            "action": self.action[:, :used].cpu(),
+            "reward": self.reward[:, :used].cpu(),
+            "episodes": self.episodes.copy(),
+        }
+
+    def load_state_dict(self, state):
+        if state["rows"] != self.obs.shape[1] or len(state["episodes"]) != self.obs.shape[0]:
+            raise ValueError(
+                "checkpoint replay layout differs from this run's (tasks or buffer size changed)"
+            )
+        used = state["obs"].shape[1]
+        self.obs[:, :used] = state["obs"].to(self.device)
+        self.action[:, :used] = state["action"].to(self.device)
+        self.reward[:, :used] = state["reward"].to(self.device)
+        self.episodes[:] = state["episodes"]
+        self._sync_counts()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# MPPI planning
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    horizon: int
+    iterations: int
+    num_samples: int
+    num_elites: int
+    num_pi_trajs: int
+    min_std: float
+    max_std: float
+    temperature: float
+    constrained: bool
+
+
+def estimate_value(wm, z, actions, task):
+    """sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H)) for z (..., L), actions (..., H, A) -> (...)."""
+    gamma = wm.discount[task].view(*task.shape, *([1] * (z.dim() - task.dim())))
+    value, discount = 0.0, 1.0
+    for t in range(actions.shape[-2]):
+        a = actions[..., t, :]
+        value = value + discount * wm.reward(z, a, task)
+        z = wm.next(z, a, task)
+        discount = discount * gamma
+    return (value + discount * wm.q(z, wm.pi(z, task)[0], task, "avg")).squeeze(-1)
+
+
+@torch.no_grad()
+def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg: PlanConfig):
+    """MPPI over all envs at once. obs (N, 128), task (N,), prev_mean (N, H, A), is_first (N,) bool,
+    pi_weight: 0-dim tensor (constrained-planning blend). Returns (action (N, A), mean (N, H, A)).
+
+    `wm` needs encode/next/reward/pi/q and action_mask/discount tables (the WorldModel, or a hand-made model).
+    """
+    n, h, a_dim = prev_mean.shape
+    s, p, k = cfg.num_samples, cfg.num_pi_trajs, cfg.num_elites
+    mask = wm.action_mask[task].view(n, 1, 1, a_dim)
+    z = wm.encode(obs, task)
+    z_s = z.unsqueeze(1).expand(n, s, z.shape[-1])
+    task_s = task.unsqueeze(1).expand(n, s)
+    pi_actions = torch.empty(n, 0, h, a_dim, device=obs.device)
+    if p > 0:
+        zp, steps = z_s[:, :p], []
+        for t in range(h):
+            steps.append(wm.pi(zp, task_s[:, :p])[0])
+            if t < h - 1:
+                zp = wm.next(zp, steps[-1], task_s[:, :p])
+        pi_actions = torch.stack(steps, dim=2)
+    # Warm start: last step's mean shifted one step earlier; envs at an episode start begin from zero.
+    mean = torch.cat([prev_mean[:, 1:], torch.zeros_like(prev_mean[:, :1])], dim=1)
+    mean = torch.where(is_first.view(n, 1, 1), torch.zeros_like(mean), mean)
+    std = torch.full_like(mean, cfg.max_std)
+    if cfg.constrained and p > 1:
+        pi_std = pi_actions.std(1, correction=0).clamp(cfg.min_std, cfg.max_std)
+        mean = torch.lerp(mean, pi_actions.mean(1), pi_weight)
+        std = torch.lerp(std, pi_std, pi_weight)
+    for _ in range(cfg.iterations):
+        noise = torch.randn(n, s - p, h, a_dim, device=obs.device)
+        sampled = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
+        actions = torch.cat([pi_actions, sampled], dim=1) * mask
+        value = estimate_value(wm, z_s, actions, task_s).nan_to_num(0.0)
+        elite_value, elite_idx = value.topk(k, dim=1)
+        elites = actions.gather(1, elite_idx.view(n, k, 1, 1).expand(n, k, h, a_dim))
+        weight = F.softmax(cfg.temperature * elite_value, dim=1).view(n, k, 1, 1)
+        mean = (weight * elites).sum(1)
+        std = (weight * (elites - mean.unsqueeze(1)).pow(2)).sum(1).sqrt().clamp(cfg.min_std, cfg.max_std)
+        mean, std = mean * mask[:, 0], std * mask[:, 0]
+    # Execute one elite drawn from the MPPI weights (Gumbel-max, no host sync).
+    gumbel = -torch.log(-torch.log(torch.rand(n, k, device=obs.device).clamp(1e-20, 1.0)))
+    choice = (weight.view(n, k).log() + gumbel).argmax(1)
+    action = elites[torch.arange(n, device=obs.device), choice, 0].clamp(-1, 1)
+    if explore:
+        action = (action + std[:, 0] * torch.randn_like(action)).clamp(-1, 1)
+    return action, mean
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Agent
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def percentile(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Linearly interpolated percentile of a 1-D tensor (torch.quantile's rule) with host-side indices only."""
+    pos = p / 100 * (x.shape[0] - 1)
+    low = int(pos)
+    ordered = x.sort().values
+    return torch.lerp(ordered[low], ordered[min(low + 1, x.shape[0] - 1)], pos - low)
+
+
+class Agent:
+    """World model + optimizers + running Q scale; `act` and `update` are free of host syncs."""
+
+    def __init__(self, args: Args, vec, device):
+        self.args, self.device = args, device
+        self.model = WorldModel(args, vec.task_embeddings, vec.action_masks, vec.discounts).to(device)
+        m = self.model
+        self.model_optim = torch.optim.Adam(
+            [
+                {"params": m.encoder.parameters(), "lr": args.lr * args.enc_lr_scale},
+                {"params": [*m.dynamics.parameters(), *m.reward_net.parameters(), *m.qs.parameters()]},
+            ],
+            lr=args.lr,
+        )
+        self.pi_optim = torch.optim.Adam(m.pi_net.parameters(), lr=args.lr, eps=1e-5)
+        self.model_params = [p for g in self.model_optim.param_groups for p in g["params"]]
+        self.scale = torch.ones((), device=device)
+        rho = args.rho ** torch.arange(args.horizon + 1, dtype=torch.float32, device=device)
+        self.rho = rho / rho.sum()
+        self.plan_cfg = PlanConfig(
+            args.horizon,
+            args.iterations,
+            args.num_samples,
+            args.num_elites,
+            args.num_pi_trajs,
+            args.min_std,
+            args.max_std,
+            args.temperature,
+            args.constrained_planning,
+        )
+        self.target_params, self.online_q_params = list(m.target_qs.parameters()), list(m.qs.parameters())
+        # Compiled: the loss forwards and acting; backward and optimizer steps stay eager.
+        compile_fn = torch.compile if args.compile else (lambda fn: fn)
+        self.model_loss, self.pi_loss = compile_fn(self._model_loss), compile_fn(self._pi_loss)
+        self._act = compile_fn(self._act_impl)
+
+    def _act_impl(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
+        if use_plan:
+            return plan(self.model, obs, task, prev_mean, is_first, pi_weight, explore, self.plan_cfg)
+        with torch.no_grad():
+            sample, deterministic, _ = self.model.pi(self.model.encode(obs, task), task)
+        return (sample if explore else deterministic), prev_mean
+
+    def act(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
+        return self._act(obs, task, prev_mean, is_first, pi_weight, explore, use_plan)
+
+    def pi_weight(self, step: int) -> float:
+        """Newt's constrained-planning blend towards the policy prior (1 until `start`, then linear decay)."""
+        a = self.args
+        if not a.constrained_planning:
+            return 0.0
+        return (
+            1.0
+            if step < a.constrained_start
+            else max(0.0, 1.0 - (step - a.constrained_start) / a.constrained_final)
+        )
+
+    def _model_loss(self, obs, action, reward, task):
+        """Joint world-model loss over the latent rollout; returns (total, rollout latents, loss terms)."""
+        a, m, rho, horizon = self.args, self.model, self.rho, action.shape[1]
+        reward = reward.unsqueeze(-1)
+        gamma = m.discount[task].view(-1, 1, 1)
+        with torch.no_grad():
+            next_z = m.encode(obs[:, 1:], task)
+            td_target = reward + gamma * m.q(next_z, m.pi(next_z, task)[0], task, "min", target=True)
+        z, zs, consistency = m.encode(obs[:, 0], task), [], 0.0
+        zs.append(z)
+        for t in range(horizon):
+            z = m.next(z, action[:, t], task)
+            consistency = consistency + rho[t] * F.mse_loss(z, next_z[:, t])
+            zs.append(z)
+        zs = torch.stack(zs, dim=1)
+        reward_ce = m.twohot.loss(m.reward_logits(zs[:, :-1], action, task), reward)  # (B, H)
+        value_ce = m.twohot.loss(
+            m.q_logits(zs[:, :-1], action, task), td_target.unsqueeze(0)
+        )  # (num_q, B, H)
+        reward_loss = (reward_ce.mean(0) * rho[:-1]).sum()
+        value_loss = (value_ce.mean(1) * rho[:-1]).sum(-1).mean()
+        total = a.consistency_coef * consistency + a.reward_coef * reward_loss + a.value_coef * value_loss
+        return total, zs, (consistency, reward_loss, value_loss)
+
+    def _pi_loss(self, zs, action, task):
+        """Max-Q + entropy + behaviour prior on detached latents; Q weights frozen (gradient only via actions)."""
+        a, m, rho = self.args, self.model, self.rho
+        pi_action, _, entropy = m.pi(zs, task)
+        q = m.q(zs, pi_action, task, "avg", detach=True)
+        max_q = (-a.entropy_coef * entropy - q / self.scale).squeeze(-1)
+        mask = m.mask(task, action)
+        prior = ((pi_action[:, :-1] - action).pow(2) * mask).sum(-1) / mask.sum(-1)
+        loss = ((max_q * rho).sum(1) + a.prior_coef * (prior * rho[:-1]).sum(1)).mean()
+        return loss, q[:, 0, 0].detach(), entropy.detach().mean()
+
+    def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
+        a, m = self.args, self.model
+        total, zs, (consistency, reward_loss, value_loss) = self.model_loss(obs, action, reward, task)
+        self.model_optim.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = nn.utils.clip_grad_norm_(self.model_params, a.grad_clip_norm)
+        self.model_optim.step()
+        torch._foreach_lerp_(self.target_params, self.online_q_params, a.tau)
+
+        pi_loss, q0, entropy = self.pi_loss(zs.detach(), action, task)
+        self.pi_optim.zero_grad(set_to_none=True)
+        pi_loss.backward()
+        pi_grad_norm = nn.utils.clip_grad_norm_(m.pi_net.parameters(), a.grad_clip_norm)
+        self.pi_optim.step()
+        self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), 0.01)
+        return {
+            "total_loss": total.detach(),
+            "consistency_loss": consistency.detach(),
+            "reward_loss": reward_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "policy_loss": pi_loss.detach(),
+            "q_mean": q0.mean(),
+            "pi_entropy": entropy,
+            "pi_scale": self.scale.clone(),
+            "grad_norm": grad_norm,
+            "pi_grad_norm": pi_grad_norm,
+        }
+
+    def state_dict(self):
+        return {
+            "model": self.model.state_dict(),
+            "model_optim": self.model_optim.state_dict(),
+            "pi_optim": self.pi_optim.state_dict(),
+            "scale": self.scale.clone(),
+        }
+
+    def load_state_dict(self, state, weights_only: bool = False):
+        self.model.load_state_dict(state["model"])
+        if not weights_only:
+            self.model_optim.load_state_dict(state["model_optim"])
+            self.pi_optim.load_state_dict(state["pi_optim"])
+            self.scale.copy_(state["scale"])
+
+
+TRAIN_METRICS = (
+    "total_loss",
+    "consistency_loss",
+    "reward_loss",
+    "value_loss",
+    "policy_loss",
+    "q_mean",
+    "pi_entropy",
+    "pi_scale",
+    "grad_norm",
+    "pi_grad_norm",
+)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Evaluation
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def evaluate(agent: Agent, vec, episodes: int, seed: int, step: int, use_plan: bool) -> list[dict]:
+    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task (means)."""
+    device, n, h = agent.device, vec.num_envs, agent.args.horizon
+    obs, _ = vec.reset(seed=seed)
+    task = torch.as_tensor(vec.task_ids, device=device)
+    prev_mean = torch.zeros(n, h, envs.MAX_ACTION_DIM, device=device)
+    is_first = torch.ones(n, dtype=torch.bool, device=device)
+    pi_weight = torch.tensor(agent.pi_weight(step), device=device)
+    done_count = np.zeros(n, dtype=np.int64)
+    results = {k: [[] for _ in range(n)] for k in ("episode_return", "score", "success")}
+    while (done_count < episodes).any():
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        action, prev_mean = agent.act(obs_t, task, prev_mean, is_first, pi_weight, False, use_plan)
+        obs, _, term, trunc, infos = vec.step(action.cpu().numpy())
+        done = term | trunc
+        for i in np.flatnonzero(done):
+            if done_count[i] < episodes:
+                for key in results:
+                    results[key][i].append(float(infos["final_info"][key][i]))
+            done_count[i] += 1
+        is_first = torch.as_tensor(done, device=device)
+    rows = []
+    for k, name in enumerate(vec.task_names):
+        envs_k = np.flatnonzero(vec.task_ids == k)
+        mean = {key: float(np.mean([v for i in envs_k for v in results[key][i]])) for key in results}
+        rows.append({"task": name, "suite": envs.TASKS[name].suite, **mean})
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Run bookkeeping
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class CsvLog:
+    """Appends rows to a CSV (header written once), flushed after every write so killed runs keep them."""
+
+    def __init__(self, path: Path, header: list[str]):
+        new = not path.exists() or path.stat().st_size == 0
+        self.file = open(path, "a", newline="")
+        self.writer = csv.writer(self.file)
+        if new:
+            self.writer.writerow(header)
+            self.file.flush()
+
+    def write(self, row: list):
+        self.writer.writerow(row)
+        self.file.flush()
+
+
+def fmt(x: float) -> str:
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.6g}"
+
+
+def run_metadata(args: Args, device, tasks: list[str]) -> dict:
+    import dm_control
+    import gymnasium
+    import mujoco
+
+    try:
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                cwd=Path(__file__).parent,
+                timeout=10,
+            ).stdout.strip()
+            or None
+        )
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    versions = {
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "gymnasium": gymnasium.__version__,
+        "mujoco": mujoco.__version__,
+        "dm_control": getattr(dm_control, "__version__", "unknown"),
+    }
+    return {
+        **asdict(args),
+        "resolved_tasks": tasks,
+        "device": str(device),
+        "versions": versions,
+        "git_commit": commit,
+        "model": MODEL_SIZES[args.model_size],
+    }
+
+
+def save_checkpoint(path: Path, state: dict):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict:
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
+
+
+def set_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def validate(args: Args):
+    checks = [
+        (args.total_timesteps >= 0, f"--total-timesteps must be >= 0, got {args.total_timesteps}"),
+        (args.utd >= 0, f"--utd must be >= 0, got {args.utd}"),
+        (args.learning_starts is None or args.learning_starts >= 0, "--learning-starts must be >= 0"),
+        (args.eval_every is None or args.eval_every >= 0, "--eval-every must be >= 0"),
+        (args.save_every is None or args.save_every > 0, "--save-every must be > 0"),
+        (args.eval_episodes >= 1, "--eval-episodes must be >= 1"),
+        (args.envs_per_task >= 1, "--envs-per-task must be >= 1"),
+        (
+            args.batch_size >= 1 and args.buffer_size >= 1 and args.log_every >= 1,
+            "--batch-size, --buffer-size and --log-every must be >= 1",
+        ),
+        (args.horizon >= 1 and args.iterations >= 1, "--horizon and --iterations must be >= 1"),
+        (0 <= args.num_pi_trajs < args.num_samples, "--num-pi-trajs must be in [0, --num-samples)"),
+        (1 <= args.num_elites <= args.num_samples, "--num-elites must be in [1, --num-samples]"),
+        (0 < args.min_std <= args.max_std, "need 0 < --min-std <= --max-std"),
+        (args.num_bins >= 2, "--num-bins must be >= 2"),
+        (
+            MODEL_SIZES[args.model_size]["latent_dim"] % args.simnorm_dim == 0,
+            "--simnorm-dim must divide the latent dim",
+        ),
+        (
+            not (args.finetune or args.eval_only) or args.checkpoint,
+            "--finetune and --eval-only need --checkpoint",
+        ),
+        (not (args.finetune and args.eval_only), "--finetune and --eval-only are exclusive"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Main
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def main(args: Args):
+    validate(args)
+    tasks = envs.resolve_tasks(args.suite, args.tasks)
+    auto = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(auto if args.device == "auto" else args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but CUDA is not available; valid: auto, cpu")
+    ckpt = None
+    if args.checkpoint:
+        if not Path(args.checkpoint).is_file():
+            raise ValueError(f"checkpoint '{args.checkpoint}' does not exist")
+        try:
+            ckpt = torch.load(args.checkpoint, map_location=device, weights_only=False)
+            valid = isinstance(ckpt, dict) and {"config", "agent", "global_step"} <= set(ckpt)
+        except Exception:  # unreadable or not a torch file
+            valid = False
+        if not valid:
+            raise ValueError(f"'{args.checkpoint}' is not a newt_multitask checkpoint")
+        for key in CHECKPOINT_KEYS:
+            if ckpt["config"][key] != getattr(args, key):
+                raise ValueError(
+                    f"checkpoint has {key}={ckpt['config'][key]!r}, this run {getattr(args, key)!r}; "
+                    f"pass --{key.replace('_', '-')} {ckpt['config'][key]}"
+                )
+        if not args.finetune and ckpt["config"]["tasks"] != tasks:
+            raise ValueError(
+                f"checkpoint was trained on tasks {ckpt['config']['tasks']}; resume/eval needs the same "
+                "tasks (use --finetune for new tasks)"
+            )
+    resume = ckpt is not None and not args.finetune
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, encoder=args.task_encoder)
+    eval_vec = envs.make_multitask_env(
+        tasks, args.seed + EVAL_SEED_OFFSET, args.envs_per_task, encoder=args.task_encoder
+    )
+    n = vec.num_envs
+    max_len = int(vec.episode_lengths.max())
+    learning_starts = 5 * n * max_len if args.learning_starts is None else args.learning_starts
+    eval_every = 20 * 500 * n if args.eval_every is None else args.eval_every
+    save_every = args.save_every or (5 * eval_every if eval_every else args.total_timesteps or 1)
+
+    if args.run_dir:
+        run_dir = Path(args.run_dir)
+    elif resume or args.eval_only:
+        run_dir = Path(args.checkpoint).resolve().parent.parent
+    else:
+        label = (
+            args.suite if args.tasks is None else "-".join(tasks) if len(tasks) <= 2 else f"{len(tasks)}tasks"
+        )
+        run_dir = Path("runs") / f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    agent = Agent(args, vec, device)
+    if ckpt is not None:
+        try:
+            agent.load_state_dict(ckpt["agent"], weights_only=args.finetune)
+        except RuntimeError as exc:
+            raise ValueError(
+                f"checkpoint networks do not fit this configuration ({str(exc).splitlines()[0]})"
+            ) from None
+    num_params = sum(p.numel() for p in agent.model.parameters() if p.requires_grad)
+    print(
+        f"newt: {len(tasks)} tasks, {n} envs, model {args.model_size} ({num_params / 1e6:.2f}M params), "
+        f"device {device}, run dir {run_dir}"
+    )
+    meta = run_metadata(args, device, tasks)
+    meta.update(
+        learning_starts=learning_starts, eval_every=eval_every, save_every=save_every, num_params=num_params
+    )
+    if not args.eval_only:
+        (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise ValueError("--track needs Weights & Biases: pip install wandb") from None
+        wandb.init(project=args.wandb_project, config=meta, name=run_dir.name, sync_tensorboard=True)
+    writer = SummaryWriter(str(run_dir))
+    eval_log = CsvLog(
+        run_dir / "eval.csv", ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
+    )
+    start_time = time.time()
+    global_step, num_updates, utd_tokens, wallclock_offset = 0, 0, 0.0, 0.0
+    if resume:
+        global_step, num_updates = ckpt["global_step"], ckpt["num_updates"]
+        utd_tokens, wallclock_offset = ckpt["utd_tokens"], ckpt["wallclock_s"]
+
+    def run_eval(step: int) -> float:
+        seed = args.seed + EVAL_SEED_OFFSET + step
+        rows = evaluate(agent, eval_vec, args.eval_episodes, seed, step, args.mpc and step > 0)
+        wall = wallclock_offset + time.time() - start_time
+        for r in rows:
+            eval_log.write(
+                [
+                    step,
+                    f"{wall:.1f}",
+                    r["task"],
+                    r["suite"],
+                    fmt(r["episode_return"]),
+                    fmt(r["score"]),
+                    fmt(r["success"]),
+                ]
+            )
+            writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
+            writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
+        for suite in sorted({r["suite"] for r in rows}):
+            writer.add_scalar(
+                f"eval/suite_score/{suite}", np.mean([r["score"] for r in rows if r["suite"] == suite]), step
+            )
+        avg = float(np.mean([r["score"] for r in rows]))
+        writer.add_scalar("eval/avg_score", avg, step)
+        return avg
+
+    if args.eval_only:
+        avg = run_eval(ckpt["global_step"])
+        print(f"final: step={ckpt['global_step']} avg_score={avg:.3f}")
+        return
+
+    # A resumed run keeps its replay layout even when it extends the budget (the ring then wraps).
+    capacity = ckpt["buffer_capacity"] if resume else min(args.buffer_size, max(args.total_timesteps, 1))
+    buffer = EpisodeReplay(capacity, vec.task_ids, vec.episode_lengths, args.horizon, device)
+    train_scores = deque(maxlen=max(n, 10))
+    if resume:
+        try:
+            buffer.load_state_dict(ckpt["buffer"])
+        except (ValueError, RuntimeError) as exc:
+            raise ValueError(str(exc).splitlines()[0]) from None
+        train_scores.extend(ckpt["train_scores"])
+        set_rng_state(ckpt["rng"])
+    train_log = CsvLog(run_dir / "train.csv", ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS])
+
+    def checkpoint(step: int):
+        state = {
+            "config": {**asdict(args), "tasks": tasks},
+            "agent": agent.state_dict(),
+            "global_step": step,
+            "num_updates": num_updates,
+            "utd_tokens": utd_tokens,
+            "rng": rng_state(),
+            "wallclock_s": wallclock_offset + time.time() - start_time,
+            "buffer": buffer.state_dict(),
+            "buffer_capacity": capacity,
+            "train_scores": list(train_scores),
+        }
+        save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", state)
+        save_checkpoint(run_dir / "checkpoints" / "latest.pt", state)
+
+    last_avg, last_eval_step = (float("nan"), -1) if resume else (run_eval(global_step), global_step)
+    obs, _ = vec.reset(seed=args.seed + global_step)
+    buffer.start(obs)
+    task = torch.as_tensor(vec.task_ids, device=device)
+    masks = vec.action_masks[vec.task_ids]
+    prev_mean = torch.zeros(n, args.horizon, envs.MAX_ACTION_DIM, device=device)
+    is_first = torch.ones(n, dtype=torch.bool, device=device)
+    pi_weight = torch.zeros((), device=device)
+    metrics, next_log = None, (global_step // args.log_every + 1) * args.log_every
+    next_eval = (global_step // eval_every + 1) * eval_every if eval_every else None
+    next_save = (global_step // save_every + 1) * save_every
+    sps_step, sps_time = global_step, time.time()
+    bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True)
+    while global_step < args.total_timesteps:
+        if global_step < learning_starts and not args.finetune:
+            actions = np.random.uniform(-1, 1, (n, envs.MAX_ACTION_DIM)).astype(np.float32)
+        else:
+            pi_weight.fill_(agent.pi_weight(global_step))
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+            use_plan = args.mpc and global_step >= learning_starts
+            action, prev_mean = agent.act(obs_t, task, prev_mean, is_first, pi_weight, True, use_plan)
+            actions = action.cpu().numpy()
+        next_obs, rewards, term, trunc, infos = vec.step(actions)
+        done = term | trunc
+        last_obs = np.where(done[:, None], infos["final_obs"], next_obs) if done.any() else next_obs
+        buffer.add(last_obs, actions * masks, rewards, done, next_obs)
+        for i in np.flatnonzero(done):
+            train_scores.append(float(infos["final_info"]["score"][i]))
+        is_first = torch.as_tensor(done, device=device)
+        obs = next_obs
+        global_step += n
+        bar.update(n)
+
+        if global_step >= learning_starts and buffer.ready:
+            utd_tokens += n * args.utd
+            for _ in range(int(utd_tokens)):
+                metrics = agent.update(*buffer.sample(args.batch_size))
+                num_updates += 1
+            utd_tokens -= int(utd_tokens)
+
+        if global_step >= next_log:
+            next_log += args.log_every
+            sps = (global_step - sps_step) / max(time.time() - sps_time, 1e-9)
+            sps_step, sps_time = global_step, time.time()
+            avg_score = float(np.mean(train_scores)) if train_scores else float("nan")
+            writer.add_scalar("charts/sps", sps, global_step)
+            writer.add_scalar("charts/avg_score", avg_score, global_step)
+            writer.add_scalar("charts/num_updates", num_updates, global_step)
+            values = {k: float(v) for k, v in metrics.items()} if metrics is not None else {}
+            for k, v in values.items():
+                writer.add_scalar(
+                    f"charts/{k}" if k in ("q_mean", "pi_scale", "pi_entropy") else f"losses/{k}",
+                    v,
+                    global_step,
+                )
+            train_log.write(
+                [
+                    global_step,
+                    f"{wallclock_offset + time.time() - start_time:.1f}",
+                    f"{sps:.1f}",
+                    fmt(avg_score),
+                    *[fmt(values.get(k)) for k in TRAIN_METRICS],
+                ]
+            )
+            bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_avg:.3f}")
+        if next_eval is not None and global_step >= next_eval:
+            next_eval += eval_every
+            last_avg, last_eval_step = run_eval(global_step), global_step
+            bar.set_postfix(score=f"{last_avg:.3f}")
+        if global_step >= next_save and global_step < args.total_timesteps:
+            next_save += save_every
+            checkpoint(global_step)
+    bar.close()
+    if last_eval_step != global_step:
+        last_avg = run_eval(global_step)
+    checkpoint(global_step)
+    writer.close()
+    vec.close()
+    eval_vec.close()
+    print(f"final: step={global_step} avg_score={last_avg:.3f}")
+
+
+if __name__ == "__main__":
+    cli_args = tyro.cli(Args)
+    try:
+        main(cli_args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,417 @@
+"""Tests of newt_multitask.py: building blocks, MPPI on a hand-made model, update, checkpoints, CLI smoke runs."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import newt_multitask as nm  # noqa: E402
+
+A = 16
+
+
+def fake_vec(num_tasks=2, action_dims=(1, 3), emb_dim=8):
+    masks = np.zeros((num_tasks, A), np.float32)
+    for i, d in enumerate(action_dims):
+        masks[i, :d] = 1
+    rng = np.random.default_rng(0)
+    return SimpleNamespace(
+        task_embeddings=rng.normal(size=(num_tasks, emb_dim)).astype(np.float32),
+        action_masks=masks,
+        discounts=np.full(num_tasks, 0.99, np.float32),
+        num_envs=num_tasks,
+    )
+
+
+def small_args(**kw):
+    return nm.Args(
+        model_size="small", batch_size=32, num_samples=64, num_elites=8, num_pi_trajs=8, iterations=3, **kw
+    )
+
+
+class QuadraticModel:
+    """Hand-made world model: the latent never changes, reward = -||a - target||^2 on the task's real dims."""
+
+    def __init__(self, target: torch.Tensor, masks: torch.Tensor):
+        self.target, self.action_mask = target, masks
+        self.discount = torch.ones(len(masks))
+        self.max_padded = 0.0
+
+    def encode(self, obs, task):
+        return obs[..., :4]
+
+    def next(self, z, a, task):
+        return z
+
+    def _expand(self, table, task, like):
+        return table[task].view(*task.shape, *([1] * (like.dim() - 1 - task.dim())), -1)
+
+    def reward(self, z, a, task):
+        mask = self._expand(self.action_mask, task, a)
+        self.max_padded = max(self.max_padded, float((a * (1 - mask)).abs().max()))
+        return -((a - self._expand(self.target, task, a)) ** 2 * mask).sum(-1, keepdim=True)
+
+    def pi(self, z, task):
+        mask = self._expand(self.action_mask, task, z)
+        a = (torch.rand(*z.shape[:-1], A) * 2 - 1) * mask
+        return a, torch.zeros_like(a), torch.zeros(*z.shape[:-1], 1)
+
+    def q(self, z, a, task, reduce):
+        return torch.zeros(*z.shape[:-1], 1)
+
+
+def plan_cfg(**kw):
+    base = dict(
+        horizon=3,
+        iterations=6,
+        num_samples=512,
+        num_elites=64,
+        num_pi_trajs=24,
+        min_std=0.05,
+        max_std=2.0,
+        temperature=0.5,
+        constrained=False,
+    )
+    return nm.PlanConfig(**{**base, **kw})
+
+
+def test_simnorm_groups_sum_to_one():
+    x = torch.randn(5, 7, 64) * 3
+    y = nm.SimNorm(8)(x).view(5, 7, 8, 8)
+    assert torch.allclose(y.sum(-1), torch.ones(5, 7, 8), atol=1e-6)
+    assert (y >= 0).all()
+
+
+def test_two_hot_symlog_round_trip():
+    th = nm.TwoHot(101, -10.0, 10.0)
+    x = torch.tensor([-500.0, -3.7, -0.01, 0.0, 0.42, 1.0, 12.5, 900.0]).unsqueeze(-1)
+    target = th.encode(x)
+    assert torch.allclose(target.sum(-1), torch.ones(len(x)))
+    assert ((target > 0).sum(-1) <= 2).all()
+    decoded = th.decode(torch.log(target.clamp_min(1e-12)))
+    assert torch.allclose(decoded, x, rtol=1e-4, atol=1e-4)
+    assert torch.allclose(th.symexp(th.symlog(x)), x, rtol=1e-5)
+    # The cross-entropy is minimal at the target itself.
+    logits = torch.log(target.clamp_min(1e-12))
+    assert (th.loss(logits, x) < th.loss(logits, -x - 3.0)).all()
+
+
+def test_rho_weights():
+    agent = nm.Agent(small_args(horizon=3), fake_vec(), torch.device("cpu"))
+    expected = torch.tensor([8, 4, 2, 1], dtype=torch.float32) / 15
+    assert torch.allclose(agent.rho, expected)
+    assert torch.allclose(agent.rho, torch.tensor([0.5333, 0.2667, 0.1333, 0.0667]), atol=1e-4)
+
+
+def test_mppi_finds_quadratic_optimum_and_masks_every_sequence():
+    torch.manual_seed(0)
+    masks = torch.zeros(3, A)
+    for i, d in enumerate((1, 3, 6)):
+        masks[i, :d] = 1
+    target = (torch.rand(3, A) * 1.2 - 0.6) * masks
+    model = QuadraticModel(target, masks)
+    n, h = 3, 3
+    obs, task = torch.randn(n, 128), torch.arange(n)
+    prev = torch.zeros(n, h, A)
+    first = torch.ones(n, dtype=torch.bool)
+    action, mean = nm.plan(model, obs, task, prev, first, torch.tensor(0.0), False, plan_cfg())
+    assert model.max_padded == 0.0  # every evaluated sequence had its padded dims zeroed
+    assert (action * (1 - masks)).abs().max() == 0 and (mean * (1 - masks[:, None])).abs().max() == 0
+    assert (mean[:, 0] - target).abs().max() < 0.1  # the refitted mean converged to the optimum
+    assert (action - target).abs().max() < 0.35  # the executed action is an elite drawn near it
+    planned = model.reward(None, action, task).squeeze(-1)
+    random_seq = torch.rand(n, 1000, A) * 2 - 1
+    random_mean = model.reward(None, random_seq * masks[:, None], task).squeeze(-1).mean(1)
+    assert (planned > random_mean).all()
+    assert (planned > -0.05 * masks.sum(-1)).all()
+
+
+def test_mppi_masks_with_world_model_and_exploration():
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
+    n = 2
+    masks = torch.as_tensor(fake_vec().action_masks)
+    prev = torch.randn(n, 3, A)
+    for explore in (False, True):
+        action, mean = agent.act(
+            torch.randn(n, 128),
+            torch.arange(n),
+            prev,
+            torch.zeros(n, dtype=torch.bool),
+            torch.tensor(1.0),
+            explore,
+            True,
+        )
+        assert action.shape == (n, A) and mean.shape == (n, 3, A)
+        assert (action * (1 - masks)).abs().max() == 0
+        assert (mean * (1 - masks[:, None])).abs().max() == 0
+        assert action.abs().max() <= 1
+
+
+def test_warm_start_shifts_previous_mean():
+    model = QuadraticModel(torch.zeros(2, A), torch.ones(2, A))
+    model.reward = lambda z, a, task: torch.zeros(*a.shape[:-1], 1)  # flat landscape: the mean stays put
+    cfg = plan_cfg(iterations=1, num_samples=32, num_elites=32, num_pi_trajs=0, min_std=1e-6, max_std=1e-6)
+    prev = torch.rand(2, 3, A) * 0.8
+    first = torch.tensor([False, True])
+    _, mean = nm.plan(model, torch.randn(2, 128), torch.arange(2), prev, first, torch.tensor(0.0), False, cfg)
+    assert torch.allclose(mean[0, :2], prev[0, 1:], atol=1e-4)  # shifted one step earlier
+    assert torch.allclose(mean[0, 2], torch.zeros(A), atol=1e-4)  # zeros appended
+    assert torch.allclose(mean[1], torch.zeros(3, A), atol=1e-4)  # episode start: reset to zero
+
+
+def test_percentile_matches_torch_quantile():
+    x = torch.randn(257)
+    for p in (5, 50, 95):
+        assert torch.allclose(nm.percentile(x, p), torch.quantile(x, p / 100), atol=1e-6)
+
+
+def test_constrained_planning_schedule():
+    agent = nm.Agent(
+        small_args(constrained_start=100, constrained_final=1000), fake_vec(), torch.device("cpu")
+    )
+    assert agent.pi_weight(0) == 1.0 and agent.pi_weight(99) == 1.0
+    assert agent.pi_weight(600) == pytest.approx(0.5) and agent.pi_weight(5000) == 0.0
+
+
+def fixed_batch(batch=32, h=3, num_tasks=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, h + 1, 128, generator=g)
+    obs[..., 20:] = 0
+    action = (torch.rand(batch, h, A, generator=g) * 2 - 1) * torch.as_tensor(fake_vec().action_masks)[
+        torch.arange(batch) % num_tasks
+    ].unsqueeze(1)
+    reward = torch.rand(batch, h, generator=g) * 2
+    return obs, action, reward, torch.arange(batch) % num_tasks
+
+
+def test_update_lowers_total_loss_and_moves_targets():
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
+    batch = fixed_batch()
+    target_before = [p.clone() for p in agent.model.target_qs.parameters()]
+    first = agent.update(*batch)
+    second = agent.update(*batch)
+    assert set(nm.TRAIN_METRICS) <= set(first)
+    assert all(torch.isfinite(v).all() for v in first.values())
+    assert second["total_loss"] < first["total_loss"]
+    moved = any(
+        not torch.equal(a, b) for a, b in zip(target_before, agent.model.target_qs.parameters(), strict=True)
+    )
+    assert moved
+
+
+def test_q_ensemble_matches_per_member_computation():
+    torch.manual_seed(0)
+    q = nm.QEnsemble(3, 10, 16, 5, 0.0)
+    for w in q.weights:
+        torch.nn.init.normal_(w)
+    x = torch.randn(4, 7, 10)
+    out = q(x)
+    for k in range(3):
+        h = x
+        for i in range(3):
+            h = h @ q.weights[i][k] + q.biases[i][k]
+            if i < 2:
+                h = torch.nn.functional.mish(
+                    torch.nn.functional.layer_norm(h, (16,)) * q.ln_weights[i][k] + q.ln_biases[i][k]
+                )
+        assert torch.allclose(out[k], h, atol=1e-5)
+    assert torch.allclose(q(x, members=torch.tensor([2, 0])), out[[2, 0]])
+
+
+def test_replay_windows_stay_inside_episodes():
+    task_ids = np.array([0, 1])
+    lengths = np.array([5, 8])
+    buf = nm.EpisodeReplay(40, task_ids, lengths, horizon=3, device=torch.device("cpu"))
+    obs = np.zeros((2, 128), np.float32)
+    buf.start(obs)
+    assert not buf.ready
+    t = np.zeros(2, dtype=np.int64)
+    episode = np.zeros(2, dtype=np.int64)
+    for _ in range(40):
+        t += 1
+        last = np.zeros((2, 128), np.float32)
+        last[:, 0], last[:, 1] = t, episode  # obs encodes (step in episode, episode id)
+        done = t == lengths
+        episode_next = episode + done
+        reset = np.zeros((2, 128), np.float32)
+        reset[:, 1] = episode_next
+        buf.add(last, np.tile(t[:, None], (1, A)).astype(np.float32), t.astype(np.float32), done, reset)
+        t[done], episode = 0, episode_next
+    obs_b, act_b, rew_b, task_b = buf.sample(512)
+    assert obs_b.shape == (512, 4, 128) and act_b.shape == (512, 3, A) and rew_b.shape == (512, 3)
+    assert (obs_b[:, :, 1] == obs_b[:, :1, 1]).all()  # one episode per window
+    assert (obs_b[:, 1:, 0] - obs_b[:, :-1, 0] == 1).all()  # consecutive records
+    assert (act_b[:, :, 0] == obs_b[:, 1:, 0]).all() and (
+        rew_b == obs_b[:, 1:, 0]
+    ).all()  # a_t leads to obs_{t+1}
+    length = torch.as_tensor(lengths)[task_b]
+    assert (obs_b[:, -1, 0] <= length).all() and (obs_b[:, -1, 0] == length).any()  # final records are used
+    assert set(task_b.tolist()) == {0, 1}
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    vec = fake_vec()
+    agent = nm.Agent(small_args(), vec, torch.device("cpu"))
+    agent.update(*fixed_batch())
+    path = tmp_path / "ckpt.pt"
+    nm.save_checkpoint(path, {"agent": agent.state_dict(), "rng": nm.rng_state()})
+    restored = nm.Agent(small_args(), vec, torch.device("cpu"))
+    state = torch.load(path, weights_only=False)
+    restored.load_state_dict(state["agent"])
+    nm.set_rng_state(state["rng"])
+    for a, b in zip(agent.model.state_dict().values(), restored.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(agent.scale, restored.scale)
+    torch.manual_seed(1)
+    m1 = agent.update(*fixed_batch(seed=1))
+    torch.manual_seed(1)
+    m2 = restored.update(*fixed_batch(seed=1))  # same optimizer state -> identical update
+    assert torch.allclose(m1["total_loss"], m2["total_loss"]) and torch.allclose(
+        m1["policy_loss"], m2["policy_loss"]
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Command-line runs
+# ---------------------------------------------------------------------------------------------------------------
+
+TINY = [
+    "--model-size", "small", "--num-samples", "16", "--num-elites", "2", "--num-pi-trajs", "2", "--iterations", "1",
+    "--batch-size", "32", "--eval-episodes", "1", "--log-every", "500", "--task-encoder", "onehot",
+]  # fmt: skip
+
+
+def run_script(*argv, timeout=600):
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "newt_multitask.py", *argv],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("newt") / "run"
+    tasks = ["cartpole-balance", "pendulum-swingup"]
+    res = run_script(
+        "--tasks", *tasks, "--total-timesteps", "2000", "--learning-starts", "1000", "--utd", "0.05",
+        "--eval-every", "1000", "--run-dir", str(run_dir), *TINY,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    return run_dir, tasks, res
+
+
+def test_smoke_two_tasks_with_planning(smoke_run):
+    run_dir, tasks, res = smoke_run
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=2000 avg_score=")
+    rows = read_csv(run_dir / "eval.csv")
+    assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in (0, 1000, 2000) for t in tasks]
+    assert all(r["suite"] == "dmcontrol" and r["success"] == "" and 0 <= float(r["score"]) <= 1 for r in rows)
+    train = read_csv(run_dir / "train.csv")
+    assert train and {"value_loss", "policy_loss", "q_mean"} <= set(train[0])
+    assert any(r["value_loss"] for r in train)
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["mpc"] and config["num_samples"] == 16 and config["horizon"] == 3 and "versions" in config
+    assert (run_dir / "checkpoints" / "latest.pt").exists() and (
+        run_dir / "checkpoints" / "step_2000.pt"
+    ).exists()
+    assert list(run_dir.glob("events.out.tfevents*"))
+
+
+def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
+    run_dir, tasks, _ = smoke_run
+    ckpt = str(run_dir / "checkpoints" / "latest.pt")
+    res = run_script(
+        "--tasks", *tasks, "--checkpoint", ckpt, "--total-timesteps", "2500", "--utd", "0.05", *TINY
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=2500")
+    steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
+    assert steps[-2:] == [2500, 2500] and steps.count(0) == 2  # appended to the same CSV
+    assert (run_dir / "checkpoints" / "step_2500.pt").exists()
+
+    res = run_script("--tasks", *tasks, "--checkpoint", ckpt, "--eval-only", "--no-mpc", *TINY)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=2500")
+
+    ft_dir = tmp_path / "ft"
+    res = run_script(
+        "--tasks", "cartpole-swingup", "--checkpoint", ckpt, "--finetune", "--total-timesteps", "500",
+        "--learning-starts", "500", "--no-mpc", "--run-dir", str(ft_dir), *TINY,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert [int(r["step"]) for r in read_csv(ft_dir / "eval.csv")] == [0, 500]
+
+    junk = tmp_path / "junk.pt"
+    junk.write_text("not a checkpoint")
+    bad_resumes = [
+        (["--tasks", "walker-walk", "--checkpoint", ckpt, *TINY], "tasks"),  # other tasks
+        (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--model-size", "base"], "model_size"),
+        (["--tasks", *tasks, "--checkpoint", str(junk), *TINY], "not a newt_multitask checkpoint"),
+    ]
+    for argv, needle in bad_resumes:
+        res = run_script(*argv)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and needle in res.stderr, (
+            res.stderr
+        )
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--tasks", "walker-wlak"], "walker-walk"),
+        (["--suite", "nosuchsuite"], "dmcontrol"),
+        (["--total-timesteps", "-5"], "total-timesteps"),
+        (["--model-size", "huge"], "small"),
+        (["--checkpoint", "/nonexistent.pt"], "nonexistent"),
+    ],
+)
+def test_bad_inputs_exit_2(argv, needle):
+    res = run_script(*argv, timeout=120)
+    assert res.returncode == 2
+    if argv[0] != "--model-size":  # tyro prints its own multi-line usage box for invalid choices
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert needle in res.stderr
+
+
+@pytest.mark.slow
+def test_learns_cartpole_balance(tmp_path):
+    """Learning check (CPU, ~1 h): cartpole-balance, small model, 20k env steps.
+
+    Lighter planning than Newt's (128 samples x 3 iterations) and utd 0.5 to fit 20k steps on a CPU; constrained
+    planning off, since single-task learning from scratch needs the planner's own exploration (Newt starts it at
+    the policy prior; with it on this run scored 0.49 after 10k steps, the policy's log-std having fallen to ~-5).
+    """
+    res = run_script(
+        "--tasks", "cartpole-balance", "--model-size", "small", "--total-timesteps", "20000", "--utd", "0.5",
+        "--batch-size", "128", "--num-samples", "128", "--num-elites", "16", "--num-pi-trajs", "8",
+        "--iterations", "3", "--no-constrained-planning", "--task-encoder", "onehot", "--eval-every", "5000",
+        "--run-dir", str(tmp_path / "run"),
+        timeout=3 * 3600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    score = float(res.stdout.strip().splitlines()[-1].split("avg_score=")[1])
+    print(f"cartpole-balance score after 20k steps: {score:.3f}")
+    assert score >= 0.7
