@@ -150,6 +150,10 @@ class Args:
     """torch.compile the loss and act functions"""
     matmul_precision: Literal["highest", "high", "medium"] = "highest"
     """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 (AMX) on CPU"""
+    probe_size: int = 256
+    """probe states per task for the representation metrics (drawn once from the replay buffer, then kept)"""
+    save_features: bool = False
+    """write <run_dir>/features.npz (probe zs, task ids and names) at the end of the run"""
 
     # --- preset values -------------------------------------------------------------------------------------
     arch: Literal["newt", "mrq"] = "newt"
@@ -863,6 +867,104 @@ class MRQAgent:
 
 
 # ==============================================================================================================
+# Representation and training-dynamics metrics (read at each evaluation on a fixed probe set of replay states)
+# ==============================================================================================================
+
+NET_NAMES = ("actor", "critic", "encoder")
+DORMANT_TAUS = (0.0, 0.025)
+REPR_METRICS = ("srank_zs", "pca95_zs") + tuple(
+    f"dormant_tau{t:g}_{n}" for n in NET_NAMES for t in DORMANT_TAUS
+)
+
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank (Kumar et al., 2021): the fewest singular values whose sum reaches 1 - delta of the total."""
+    s = torch.linalg.svdvals(features.double())
+    cum = torch.cumsum(s, 0) / s.sum().clamp_min(1e-12)
+    return min(int((cum < 1 - delta - 1e-12).sum()) + 1, len(s))
+
+
+def pca_dim(features: torch.Tensor, share: float = 0.95) -> int:
+    """Fewest principal components of the centred features that explain `share` of the variance."""
+    s = torch.linalg.svdvals((features - features.mean(0)).double())
+    var = s**2
+    cum = torch.cumsum(var, 0) / var.sum().clamp_min(1e-12)
+    return min(int((cum < share - 1e-12).sum()) + 1, len(s))
+
+
+def dormant_fractions(acts, forward, taus=DORMANT_TAUS) -> dict[float, float]:
+    """Fraction of hidden units with normalised score s_i = mean_x |h_i| / mean_j mean_x |h_j| <= tau (Sokar et al.).
+
+    `acts` are the activation modules of a network's hidden layers (or a module: all its ReLU/ELU/Mish); a module
+    used by several layers reports each call as one layer. `forward()` runs the network. A batched-ensemble
+    activation (E, B, H) counts each (member, unit) as a unit, normalised within its member's layer.
+    """
+    if isinstance(acts, nn.Module):
+        acts = [m for m in acts.modules() if isinstance(m, (nn.ReLU, nn.ELU, nn.Mish))]
+    scores: list[torch.Tensor] = []
+
+    def hook(_m, _i, out):
+        a = out.detach().abs()
+        a = a.mean(-2) if a.dim() == 3 else a.flatten(0, -2).mean(0, keepdim=True)  # (members, units)
+        scores.append(a / a.mean(-1, keepdim=True).clamp_min(1e-12))
+
+    hooks = [m.register_forward_hook(hook) for m in acts]
+    try:
+        with torch.no_grad():
+            forward()
+    finally:
+        for h in hooks:
+            h.remove()
+    total = sum(s.numel() for s in scores)
+    return {tau: sum(int((s <= tau).sum()) for s in scores) / max(total, 1) for tau in taus}
+
+
+def draw_probe(buffer: ReplayBuffer, num_tasks: int, size: int, seed: int) -> dict | None:
+    """Up to `size` stored states per task, uniformly over the task's written records (None until every task has some).
+
+    Drawn with a generator of its own, so the training's random streams are the same with or without a probe.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    count = torch.as_tensor(buffer.count)
+    slot = torch.arange(buffer.capacity)
+    written = (slot < count.unsqueeze(1)).flatten()  # (envs * capacity,), flat index = env * capacity + slot
+    env_task = torch.as_tensor(buffer.env_tasks.cpu()).repeat_interleave(buffer.capacity)
+    picks = []
+    for k in range(num_tasks):
+        idx = torch.nonzero(written & (env_task == k)).squeeze(1)
+        if len(idx) == 0:
+            return None
+        picks.append(idx[torch.randperm(len(idx), generator=gen)[:size]])
+    idx = torch.cat(picks).to(buffer.device)
+    return dict(obs=buffer.obs[idx].clone(), task=buffer.env_tasks[idx // buffer.capacity].clone())
+
+
+@torch.no_grad()
+def probe_metrics(agent: MRQAgent, probe: dict) -> tuple[dict, torch.Tensor]:
+    """srank / 95%-d of zs and the dormant fractions of actor, critic and encoder on the probe; also returns zs."""
+    obs, task = probe["obs"][:, : agent.obs_dim], probe["task"]
+    enc, pol, val = agent.encoder, agent.policy, agent.value
+    modes = [n.training for n in agent.nets]
+    for n in agent.nets:
+        n.eval()
+    zs = enc.zs(obs, task, agent.emb)
+    action, _ = pol(zs, task, agent.emb, agent.masks[task])
+    zsa = enc.zsa(zs, action)
+    out = {"srank_zs": float(srank(zs)), "pca95_zs": float(pca_dim(zs))}
+    runs = {
+        "actor": ([pol.net.act], lambda: pol(zs, task, agent.emb, agent.masks[task])),
+        "critic": ([val.act], lambda: val(zsa)),  # every member, on zsa of the policy's action
+        "encoder": ([enc.f.act, enc.g.act], lambda: enc.zsa(enc.zs(obs, task, agent.emb), action)),
+    }
+    for name, (acts, fwd) in runs.items():
+        for tau, frac in dormant_fractions(acts, fwd).items():
+            out[f"dormant_tau{tau:g}_{name}"] = frac
+    for n, m in zip(agent.nets, modes, strict=True):
+        n.train(m)
+    return out, zs
+
+
+# ==============================================================================================================
 # Evaluation
 # ==============================================================================================================
 
@@ -983,7 +1085,7 @@ def check_checkpoint(ckpt: dict, args: Args, tasks: list[str], same_tasks: bool)
 
 def validate(args: Args) -> list[str]:
     for k in ("total_timesteps", "eval_episodes", "batch_size", "buffer_size", "envs_per_task", "log_every",
-              "target_update_freq", "enc_horizon", "q_horizon"):  # fmt: skip
+              "target_update_freq", "enc_horizon", "q_horizon", "probe_size"):  # fmt: skip
         if getattr(args, k) < (0 if k == "total_timesteps" else 1):
             raise ValueError(
                 f"--{k.replace('_', '-')} must be {'>= 0' if k == 'total_timesteps' else '>= 1'}, got {getattr(args, k)}"
@@ -1063,6 +1165,9 @@ def main(argv: list[str] | None = None):
           f"policy {counts['policy']:,}  total {sum(counts.values()):,}")  # fmt: skip
 
     global_step, tokens, wall_offset = 0, 0.0, 0.0
+    probe: dict | None = (
+        None  # fixed probe states of the representation metrics (drawn after the seeding phase)
+    )
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"], weights_only=not resume)
         if resume:
@@ -1070,6 +1175,8 @@ def main(argv: list[str] | None = None):
             buffer.close_episodes()
             global_step, tokens, wall_offset = ckpt["global_step"], ckpt["tokens"], ckpt["wallclock"]
             set_rng_states(ckpt["rng"])
+            if ckpt.get("probe") is not None:
+                probe = {k: v.to(device) for k, v in ckpt["probe"].items()}
 
     if args.run_dir is None:
         if resume:
@@ -1093,6 +1200,7 @@ def main(argv: list[str] | None = None):
     last_score = float("nan")
 
     def run_eval(step: int) -> float:
+        nonlocal probe
         rows = evaluate(agent, eval_vec, args.eval_episodes, args.seed + 10_000 + step)
         wall = time.time() - start_time
         eval_log.write([dict(r, step=step, wallclock_s=round(wall, 2), success="" if np.isnan(r["success"]) else r["success"])
@@ -1106,6 +1214,13 @@ def main(argv: list[str] | None = None):
             )
         avg = float(np.mean([r["score"] for r in rows]))
         writer.add_scalar("eval/avg_score", avg, step)
+        if probe is None and not args.eval_only and step >= args.learning_starts:
+            probe = draw_probe(buffer, len(tasks), args.probe_size, args.seed + 20_000)
+        if probe is not None and not args.eval_only:
+            metrics, _ = probe_metrics(agent, probe)
+            train_log.write([dict(metrics, step=step, wallclock_s=round(wall, 2))])
+            for k, v in metrics.items():
+                writer.add_scalar(f"repr/{k}", v, step)
         return avg
 
     if args.eval_only:
@@ -1114,11 +1229,12 @@ def main(argv: list[str] | None = None):
         return
 
     train_log = CSVLog(os.path.join(args.run_dir, "train.csv"),
-                       ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS])  # fmt: skip
+                       ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS])  # fmt: skip
 
     def save(step: int):
         state = dict(agent=agent.state_dict(), buffer=buffer.state_dict(), global_step=step, tokens=tokens,
-                     wallclock=time.time() - start_time, rng=rng_states(), tasks=tasks, args=dataclasses.asdict(args))  # fmt: skip
+                     wallclock=time.time() - start_time, rng=rng_states(), tasks=tasks, args=dataclasses.asdict(args),
+                     probe=None if probe is None else {k: v.cpu() for k, v in probe.items()})  # fmt: skip
         atomic_save(state, os.path.join(args.run_dir, "checkpoints", f"step_{step}.pt"))
         atomic_save(state, os.path.join(args.run_dir, "checkpoints", "latest.pt"))
 
@@ -1181,6 +1297,13 @@ def main(argv: list[str] | None = None):
     if evaluated_at != global_step:
         last_score = run_eval(global_step)
     save(global_step)
+    if args.save_features:
+        if probe is None:
+            print("--save-features: no probe set (the run ended before the seeding phase)", file=sys.stderr)
+        else:
+            zs = probe_metrics(agent, probe)[1]
+            np.savez(os.path.join(args.run_dir, "features.npz"), zs=zs.cpu().numpy().astype(np.float32),
+                     task_ids=probe["task"].cpu().numpy().astype(np.int64), task_names=np.array(tasks, dtype=str))  # fmt: skip
     writer.close()
     vec.close()
     eval_vec.close()

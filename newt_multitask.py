@@ -183,6 +183,10 @@ class Args:
     """group size of the SimNorm latent"""
     q_dropout: float = 0.0
     """dropout in the first Q layer (TD-MPC2: 0.01; Newt: off)"""
+    probe_size: int = 256
+    """probe states per task (drawn once from replay) for the representation / dormant-neuron metrics"""
+    save_features: bool = False
+    """write the probe latents z with their task ids to <run_dir>/features.npz at the end of the run"""
 
 
 MODEL_SIZES = {
@@ -247,6 +251,9 @@ class QEnsemble(nn.Module):
         self.ln_weights = nn.ParameterList([nn.Parameter(torch.ones(num_q, 1, mlp_dim)) for _ in range(2)])
         self.ln_biases = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, mlp_dim)) for _ in range(2)])
         self.num_q, self.dropout = num_q, dropout
+        self.act = (
+            nn.Mish()
+        )  # a module (no parameters) so the dormant-neuron metric can hook the hidden layers
         for w in self.weights[:-1]:
             nn.init.trunc_normal_(w, std=0.02)
         nn.init.zeros_(self.weights[-1])  # zero-initialised output, as TD-MPC2
@@ -265,7 +272,7 @@ class QEnsemble(nn.Module):
                 if k == 0 and self.dropout > 0:
                     h = F.dropout(h, self.dropout, self.training)
                 h = F.layer_norm(h, h.shape[-1:]) * pick(self.ln_weights[k]) + pick(self.ln_biases[k])
-                h = F.mish(h)
+                h = self.act(h)
         return h.reshape(n, *lead, h.shape[-1])
 
 
@@ -748,6 +755,119 @@ TRAIN_METRICS = (
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# Representation and training-dynamics metrics (at each evaluation, on a fixed probe set of replay states)
+# ---------------------------------------------------------------------------------------------------------------
+
+DORMANT_TAUS = (0.0, 0.025)
+REPR_NETS = ("actor", "critic", "model")
+REPR_METRICS = (
+    "srank_z",
+    "pca95_z",
+    *[f"dormant_tau{tau:g}_{net}" for net in REPR_NETS for tau in DORMANT_TAUS],
+)
+
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank (Kumar et al., 2021): the fewest singular values whose sum reaches 1 - delta of the total."""
+    s = torch.linalg.svdvals(features.double())
+    cum = torch.cumsum(s, 0) / s.sum().clamp_min(1e-12)
+    return min(int((cum < 1 - delta).sum()) + 1, s.numel())
+
+
+def pca_dim(features: torch.Tensor, share: float = 0.95) -> int:
+    """Fewest principal components of the centred features that explain `share` of the variance."""
+    var = torch.linalg.svdvals((features - features.mean(0)).double()) ** 2
+    cum = torch.cumsum(var, 0) / var.sum().clamp_min(1e-12)
+    return min(int((cum < share).sum()) + 1, var.numel())
+
+
+def dormant_fractions(nets: list[nn.Module], forward, taus=DORMANT_TAUS) -> dict[float, float]:
+    """Fraction of hidden units with normalised score s_i = mean_x |h_i| / mean_j mean_x |h_j| <= tau (Sokar 2023).
+
+    Hidden units are the outputs of the Mish modules inside `nets` (each call of one is a layer), recorded while
+    `forward()` runs; scores are normalised within each layer. In a QEnsemble (activations (num_q, B, units)) each
+    (member, unit) is a unit, normalised within its member's layer. Aggregated over all layers of `nets`.
+    """
+    scores: list[torch.Tensor] = []
+
+    def hook(batched: bool):
+        def record(_module, _inputs, out):
+            a = out.detach().abs()
+            a = a.flatten(1, -2).mean(1) if batched else a.flatten(0, -2).mean(0, keepdim=True)
+            scores.append(a / a.mean(-1, keepdim=True).clamp_min(1e-12))
+
+        return record
+
+    hooks = [
+        m.register_forward_hook(hook(isinstance(net, QEnsemble)))
+        for net in nets
+        for m in net.modules()
+        if isinstance(m, (nn.Mish, nn.ReLU, nn.ELU))
+    ]
+    try:
+        with torch.no_grad():
+            forward()
+    finally:
+        for h in hooks:
+            h.remove()
+    total = max(sum(s.numel() for s in scores), 1)
+    return {tau: sum(int((s <= tau).sum()) for s in scores) / total for tau in taus}
+
+
+def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, num_tasks: int, size: int, seed: int):
+    """Up to `size` stored states per task, uniform over its finished episodes' records; None until every task has
+    one. Uses its own generator, so drawing the probe leaves the training RNG streams untouched."""
+    rng, picked = np.random.default_rng(seed), []
+    available = np.minimum(buffer.episodes, buffer.slots - 1)
+    for t in range(num_tasks):
+        cand = [
+            np.stack(np.broadcast_arrays(e, (slot * (buffer.T[e] + 1))[:, None] + np.arange(buffer.T[e] + 1)))
+            .reshape(2, -1)
+            for e in np.flatnonzero(env_tasks == t)
+            for slot in [(buffer.episodes[e] - 1 - np.arange(available[e])) % buffer.slots[e]]
+            if available[e] > 0
+        ]  # fmt: skip
+        if not cand:
+            return None
+        cand = np.concatenate(cand, axis=1)
+        picked.append(cand[:, rng.choice(cand.shape[1], min(size, cand.shape[1]), replace=False)])
+    env, row = (torch.as_tensor(x, device=buffer.device) for x in np.concatenate(picked, axis=1))
+    return buffer.obs[env, row].clone(), buffer.task[env].clone()
+
+
+def probe_metrics(
+    model: WorldModel, obs: torch.Tensor, task: torch.Tensor
+) -> tuple[dict[str, float], torch.Tensor]:
+    """SRank / 95%-d of the latent z and dormant fractions of actor, critic and model on the probe, in eval mode.
+
+    The policy's action is its deterministic tanh(mean) (no sampling, so the global RNG is not consumed)."""
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        z = model.encode(obs, task)
+        mean = model.pi_net(model._cat(z, task)).chunk(2, dim=-1)[0]
+        action = torch.tanh(mean * model.mask(task, mean))
+        out = {"srank_z": float(srank(z)), "pca95_z": float(pca_dim(z))}
+        nets = {
+            "actor": ([model.pi_net], lambda: model.pi_net(model._cat(z, task))),
+            "critic": ([model.qs], lambda: model.qs(model._cat(z, task, action))),
+            "model": (
+                [model.encoder, model.dynamics, model.reward_net],
+                lambda: (
+                    model.encode(obs, task),
+                    model.next(z, action, task),
+                    model.reward_logits(z, action, task),
+                ),
+            ),
+        }
+        for name, (modules, forward) in nets.items():
+            for tau, frac in dormant_fractions(modules, forward).items():
+                out[f"dormant_tau{tau:g}_{name}"] = frac
+    model.train(was_training)
+    return out, z
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # Evaluation
 # ---------------------------------------------------------------------------------------------------------------
 
@@ -1040,7 +1160,28 @@ def main(args: Args):
             raise ValueError(str(exc).splitlines()[0]) from None
         train_scores.extend(ckpt["train_scores"])
         set_rng_state(ckpt["rng"])
-    train_log = CsvLog(run_dir / "train.csv", ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS])
+    train_log = CsvLog(
+        run_dir / "train.csv", ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
+    )
+    probe = ckpt.get("probe") if resume else None
+    probe = None if probe is None else tuple(x.to(device) for x in probe)
+
+    def run_repr(step: int):
+        """Draw the probe once (first evaluation past seeding with data for every task), then log its metrics."""
+        nonlocal probe
+        if probe is None and step >= learning_starts:
+            probe = draw_probe(
+                buffer, vec.task_ids, len(tasks), args.probe_size, args.seed + EVAL_SEED_OFFSET
+            )
+        if probe is None:
+            return
+        values, _ = probe_metrics(agent.model, *probe)
+        for k, v in values.items():
+            writer.add_scalar(f"repr/{k}", v, step)
+        wall = wallclock_offset + time.time() - start_time
+        train_log.write(
+            [step, f"{wall:.1f}", "", "", *[""] * len(TRAIN_METRICS), *[fmt(values[k]) for k in REPR_METRICS]]
+        )
 
     def checkpoint(step: int):
         state = {
@@ -1054,6 +1195,7 @@ def main(args: Args):
             "buffer": buffer.state_dict(),
             "buffer_capacity": capacity,
             "train_scores": list(train_scores),
+            "probe": None if probe is None else tuple(x.cpu() for x in probe),
         }
         save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", state)
         save_checkpoint(run_dir / "checkpoints" / "latest.pt", state)
@@ -1120,12 +1262,14 @@ def main(args: Args):
                     f"{sps:.1f}",
                     fmt(avg_score),
                     *[fmt(values.get(k)) for k in TRAIN_METRICS],
+                    *[""] * len(REPR_METRICS),
                 ]
             )
             bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_avg:.3f}")
         if next_eval is not None and global_step >= next_eval:
             next_eval += eval_every
             last_avg, last_eval_step = run_eval(global_step), global_step
+            run_repr(global_step)
             bar.set_postfix(score=f"{last_avg:.3f}")
         if global_step >= next_save and global_step < args.total_timesteps:
             next_save += save_every
@@ -1133,6 +1277,15 @@ def main(args: Args):
     bar.close()
     if last_eval_step != global_step:
         last_avg = run_eval(global_step)
+        run_repr(global_step)
+    if args.save_features and probe is not None:
+        z = probe_metrics(agent.model, *probe)[1]
+        np.savez(
+            run_dir / "features.npz",
+            z=z.float().cpu().numpy(),
+            task_ids=probe[1].cpu().numpy().astype(np.int64),
+            task_names=np.array(tasks, dtype=str),
+        )
     checkpoint(global_step)
     writer.close()
     vec.close()

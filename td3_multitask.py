@@ -62,6 +62,12 @@ episodes at the last stored step. `--finetune` loads the four networks only (tas
 new tasks need no new weights) and starts a fresh run with fresh optimizers, buffer and seeding phase.
 `--eval-only` evaluates the checkpoint's policy on the given tasks (any tasks) in a new run dir.
 
+Representation metrics. At the first evaluation after seeding, `--probe-size` stored states per task are drawn
+from the buffer once and kept (checkpoints hold them). Each evaluation then adds one train.csv row (and
+TensorBoard `repr/*`) with srank / pca95 of `input` = [s, e] and `critic_hidden` (member 0's last hidden layer on
+[s, e, pi(s, e)]), and the dormant fractions (tau 0 and 0.025) of the actor's and the critic's hidden units.
+`--save-features` writes those features with their task ids to features.npz at the end.
+
 UTD is counted over all envs, so a single-task run gets only 0.075 updates per env step (1,312 updates in
 20k steps; cartpole-balance scored 0.38 there). The learning check (tests/test_td3.py, marker slow) therefore
 uses `--utd 0.5 --batch-size 128`, which draws about as many samples per env step as the preset (64 vs 77).
@@ -172,6 +178,10 @@ class Args:
     """Weights & Biases project"""
     compile: bool = False
     """torch.compile the loss and act functions"""
+    probe_size: int = 256
+    """probe states per task (drawn once from the replay buffer) for the representation metrics"""
+    save_features: bool = False
+    """write the probe features with their task ids to <run_dir>/features.npz at the end of the run"""
 
 
 # Encoder-free widths matched to MR.Q's parameter count (module docstring); num_q is MR.Q's ensemble size.
@@ -315,6 +325,53 @@ class CriticEnsemble(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Representation and training-dynamics metrics (only at evaluation, on a fixed probe set of replay states)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank (Kumar et al., 2021): the fewest singular values whose sum reaches 1 - delta of the total."""
+    s = torch.linalg.svdvals(features.double())
+    cum = torch.cumsum(s, 0) / s.sum().clamp_min(1e-12)
+    return min(int((cum < 1 - delta).sum()) + 1, s.numel())
+
+
+def pca_dim(features: torch.Tensor, share: float = 0.95) -> int:
+    """The fewest principal components of the centred features that explain `share` of the variance."""
+    var = torch.linalg.svdvals((features - features.mean(0)).double()) ** 2
+    cum = torch.cumsum(var, 0) / var.sum().clamp_min(1e-12)
+    return min(int((cum < share).sum()) + 1, var.numel())
+
+
+@torch.no_grad()
+def dormant_fractions(net: nn.Module, forward, taus=(0.0, 0.025)) -> dict[float, float]:
+    """Fraction of `net`'s hidden units whose normalised score is <= tau (Sokar et al., 2023).
+
+    Hidden units are the outputs of the activation modules (Mish here) inside `net`; `forward()` runs the
+    network. A unit's score is its mean |activation| over the batch divided by the mean of that over its
+    layer; for a batched ensemble (E, B, H) every (member, unit) is a unit normalised within its member's layer.
+    """
+    acts: list[torch.Tensor] = []
+    hooks = [m.register_forward_hook(lambda _m, _i, out: acts.append(out.abs().mean(-2)))
+             for m in net.modules() if isinstance(m, (nn.ReLU, nn.ELU, nn.Mish))]  # fmt: skip
+    try:
+        forward()
+    finally:
+        for h in hooks:
+            h.remove()
+    scores = torch.cat([(a / a.mean(-1, keepdim=True).clamp_min(1e-12)).flatten() for a in acts])
+    return {tau: (scores <= tau).float().mean().item() for tau in taus}
+
+
+FEATURES = ("input", "critic_hidden")
+NETWORKS = ("actor", "critic")
+TAUS = (0.0, 0.025)
+METRIC_COLUMNS = [f"{m}_{f}" for f in FEATURES for m in ("srank", "pca95")] + [
+    f"dormant_tau{t:g}_{n}" for n in NETWORKS for t in TAUS
+]
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Replay buffer
 # ----------------------------------------------------------------------------------------------------------
 
@@ -373,6 +430,19 @@ class ReplayBuffer:
             "next_obs": d["next_obs"][rows[:, -1], env],
             "task": self.task_ids[env],
         }
+
+    def probe(self, per_task: int, seed: int) -> dict[str, torch.Tensor]:
+        """Up to `per_task` stored states of each task, uniformly without replacement (own RNG)."""
+        gen = torch.Generator().manual_seed(seed)
+        obs, task = [], []
+        env_tasks = self.task_ids.cpu()
+        for k in env_tasks.unique().tolist():
+            states = self.data["obs"][: self.size, (env_tasks == k).nonzero()[:, 0].to(self.device)]
+            states = states.reshape(-1, states.shape[-1])
+            pick = torch.randperm(len(states), generator=gen)[:per_task].to(self.device)
+            obs.append(states[pick])
+            task.append(torch.full((len(pick),), k, dtype=torch.long, device=self.device))
+        return {"obs": torch.cat(obs), "task": torch.cat(task)}
 
     def state_dict(self) -> dict:
         data = {k: v[: self.size].cpu() for k, v in self.data.items()}
@@ -532,6 +602,25 @@ class TD3Agent(nn.Module):
         self.num_updates += 1
         return metrics
 
+    @torch.no_grad()
+    def probe_metrics(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[dict, dict]:
+        """Representation metrics (METRIC_COLUMNS) and the features on the probe states (eval mode)."""
+        was_training = self.training
+        self.eval()
+        inp = torch.cat([obs, self.task_emb[task]], -1)
+        critic_in = torch.cat([inp, torch.tanh(self.actor(inp)) * self.action_mask[task]], -1)
+        hidden = self.critic.net[:-1](critic_in.expand(self.critic.num_q, *critic_in.shape))[0]
+        feats = {"input": inp, "critic_hidden": hidden}
+        metrics = {}
+        for name, f in feats.items():
+            metrics[f"srank_{name}"], metrics[f"pca95_{name}"] = srank(f), pca_dim(f)
+        for name, net, fwd in (("actor", self.actor, lambda: self.actor(inp)),
+                               ("critic", self.critic, lambda: self.critic(critic_in))):  # fmt: skip
+            for tau, frac in dormant_fractions(net, fwd, TAUS).items():
+                metrics[f"dormant_tau{tau:g}_{name}"] = frac
+        self.train(was_training)
+        return metrics, feats
+
     def networks_state(self) -> dict:
         return {
             k: getattr(self, k).state_dict() for k in ("actor", "critic", "actor_target", "critic_target")
@@ -588,8 +677,9 @@ class CSVLog:
 
 
 # the first eight as in mrq_multitask.py's train.csv
-TRAIN_COLUMNS = ["step", "wallclock_s", "sps", "avg_score", "updates", "value_loss", "policy_loss", "q_mean",
-                 "policy_scale", "target_mean", "critic_grad_norm"]  # fmt: skip
+LOG_COLUMNS = ["step", "wallclock_s", "sps", "avg_score", "updates", "value_loss", "policy_loss", "q_mean",
+               "policy_scale", "target_mean", "critic_grad_norm"]  # fmt: skip
+TRAIN_COLUMNS = LOG_COLUMNS + METRIC_COLUMNS  # metric columns are filled on the one row per evaluation
 EVAL_COLUMNS = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
 CONFIG_KEYS = ("model_size", "distributional", "embedding")  # must match to load networks
 RESUME_KEYS = ("tasks", "q_horizon", "buffer_size")  # must also match to resume
@@ -610,7 +700,9 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def checkpoint_state(config: dict, agent: TD3Agent, buffer: ReplayBuffer, counters: dict) -> dict:
+def checkpoint_state(
+    config: dict, agent: TD3Agent, buffer: ReplayBuffer, counters: dict, probe: dict | None = None
+) -> dict:
     """Everything a resume needs to continue the same run (the envs restart their episodes)."""
     return {
         "config": config,
@@ -621,6 +713,7 @@ def checkpoint_state(config: dict, agent: TD3Agent, buffer: ReplayBuffer, counte
         "counters": dict(counters),
         "rng": rng_state(),
         "buffer": buffer.state_dict(),
+        "probe": None if probe is None else {k: v.cpu() for k, v in probe.items()},
     }
 
 
@@ -703,7 +796,15 @@ def validate(args: Args) -> list[str]:
     for name in ("total_timesteps", "learning_starts", "utd", "eval_every", "save_every", "seed"):
         if (getattr(args, name) or 0) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ("batch_size", "buffer_size", "q_horizon", "eval_episodes", "log_every", "policy_delay"):
+    for name in (
+        "batch_size",
+        "buffer_size",
+        "q_horizon",
+        "eval_episodes",
+        "log_every",
+        "policy_delay",
+        "probe_size",
+    ):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.buffer_size > 2**24:  # torch.multinomial's limit on categories
@@ -779,8 +880,11 @@ def main() -> None:
     )
     counters = dict(global_step=0, update_tokens=0.0, next_eval=0, next_save=next_multiple(0, save_every),
                     next_log=args.log_every, elapsed=0.0)  # fmt: skip
+    probe = None  # fixed probe states {"obs", "task"} for the representation metrics, drawn after seeding
     if resume:
         counters = restore_checkpoint(ckpt, agent, buffer)
+        if ckpt.get("probe") is not None:
+            probe = {k: v.to(device) for k, v in ckpt["probe"].items()}
     elif ckpt is not None:
         agent.load_networks(ckpt["networks"])
         counters["global_step"] = ckpt["counters"]["global_step"] if args.eval_only else 0
@@ -816,6 +920,8 @@ def main() -> None:
     eval_log = CSVLog(run_dir / "eval.csv", EVAL_COLUMNS)
     start_time, elapsed0 = time.time(), counters["elapsed"]
     avg_score = float("nan")
+    features = None  # probe features of the latest evaluation (for --save-features)
+    train_log = None if args.eval_only else CSVLog(run_dir / "train.csv", TRAIN_COLUMNS)
 
     def run_evaluation(step: int) -> float:
         rows = evaluate(agent, eval_env, args.eval_episodes, args.seed + EVAL_SEED_OFFSET)
@@ -830,6 +936,14 @@ def main() -> None:
             )
         score = float(np.mean([r["score"] for r in rows]))
         writer.add_scalar("eval/avg_score", score, step)
+        nonlocal probe, features
+        if probe is None and buffer is not None and step >= learning_starts and buffer.size > 0:
+            probe = buffer.probe(args.probe_size, args.seed)
+        if probe is not None and not args.eval_only:
+            metrics, features = agent.probe_metrics(probe["obs"], probe["task"])
+            train_log.write(dict(step=step, wallclock_s=wall, **metrics))
+            for k, v in metrics.items():
+                writer.add_scalar(f"repr/{k}", v, step)
         return score
 
     if args.eval_only:
@@ -838,7 +952,6 @@ def main() -> None:
         print(f"final: step={counters['global_step']} avg_score={avg_score:.3f}")
         return
 
-    train_log = CSVLog(run_dir / "train.csv", TRAIN_COLUMNS)
     task_t = torch.as_tensor(train_env.task_ids, device=device)
     global_step = counters["global_step"]
     if global_step == 0:  # a resumed run has evaluated this step already
@@ -890,9 +1003,9 @@ def main() -> None:
             train_score = float(np.mean(train_scores)) if train_scores else float("nan")
             row = dict(step=global_step, wallclock_s=round(elapsed0 + time.time() - start_time, 2), sps=round(sps, 1),
                        avg_score=train_score, updates=agent.num_updates, policy_scale=agent.q_scale.item())  # fmt: skip
-            row.update({k: values.get(k, float("nan")) for k in TRAIN_COLUMNS if k not in row})
+            row.update({k: values.get(k, float("nan")) for k in LOG_COLUMNS if k not in row})
             train_log.write(row)
-            for k in TRAIN_COLUMNS[2:]:
+            for k in LOG_COLUMNS[2:]:
                 if not math.isnan(row[k]):
                     group = "losses" if k.endswith(("loss", "norm")) else "charts"
                     writer.add_scalar(f"{group}/{k}", row[k], global_step)
@@ -906,13 +1019,19 @@ def main() -> None:
         if global_step >= counters["next_save"] and global_step < args.total_timesteps:
             counters["next_save"] = next_multiple(global_step, save_every)
             counters.update(global_step=global_step, elapsed=elapsed0 + time.time() - start_time)
-            save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, buffer, counters))
+            save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, buffer, counters, probe))
     bar.close()
 
     if last_eval_step != global_step:
         avg_score = run_evaluation(global_step)
     counters.update(global_step=global_step, elapsed=elapsed0 + time.time() - start_time)
-    save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, buffer, counters))
+    save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, buffer, counters, probe))
+    if args.save_features:
+        if features is None:
+            print("--save-features: no probe set yet (the run ended in the seeding phase); nothing written")
+        else:
+            np.savez(run_dir / "features.npz", **{k: v.float().cpu().numpy() for k, v in features.items()},
+                     task_ids=probe["task"].cpu().numpy().astype(np.int64), task_names=np.array(tasks, dtype=str))  # fmt: skip
     writer.close()
     train_env.close()
     eval_env.close()

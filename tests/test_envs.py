@@ -196,7 +196,9 @@ def test_cli_list_check_and_errors():
     run = [sys.executable, "envs.py"]
     out = subprocess.run(run + ["list", "--suite", "mujoco"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0 and "mujoco-halfcheetah" in out.stdout and "6 tasks" in out.stdout
-    out = subprocess.run(run + ["list", "--suite", "mujoco", "--names"], cwd=ROOT, capture_output=True, text=True)
+    out = subprocess.run(
+        run + ["list", "--suite", "mujoco", "--names"], cwd=ROOT, capture_output=True, text=True
+    )
     assert out.stdout.split() == list(envs.SUITES["mujoco"])
     out = subprocess.run(run + ["check", "--suite", "mujoco"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0 and "mujoco: 6 ok, 0 failed" in out.stdout

@@ -255,6 +255,85 @@ def test_q_ensemble_is_one_batched_computation():
     assert torch.allclose(out[k], h, atol=1e-5)
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# representation metrics
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def orthonormal(n: int, k: int, seed: int) -> torch.Tensor:
+    return torch.linalg.qr(
+        torch.randn(n, k, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    )[0]
+
+
+def test_srank_known_rank_and_spectrum():
+    g = torch.Generator().manual_seed(0)
+    assert mrq.srank(torch.randn(200, 5, generator=g) @ torch.randn(5, 64, generator=g)) == 5
+    x = (
+        orthonormal(100, 4, 1)
+        @ torch.diag(torch.tensor([8.0, 1.0, 0.5, 0.5], dtype=torch.float64))
+        @ orthonormal(32, 4, 2).T
+    )
+    # cumulative shares of the sum 10: 0.8, 0.9, 0.95, 1.0
+    assert mrq.srank(x) == 4  # delta 0.01: 0.99 is reached only by all four
+    assert mrq.srank(x, delta=0.15) == 2 and mrq.srank(x, delta=0.25) == 1
+
+
+def test_pca_dim_known_variances():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(20_000, 4, generator=g) * torch.tensor([10.0, 3.0, 1.0, 0.1]) + 5.0
+    # variances 100, 9, 1, 0.01 of 110.01: cumulative 0.909, 0.991, 0.9999, 1
+    assert mrq.pca_dim(x) == 2 and mrq.pca_dim(x, share=0.9) == 1 and mrq.pca_dim(x, share=0.995) == 3
+
+
+def plant_dead(weight: torch.Tensor, bias: torch.Tensor, units):
+    """Zero scale and a large negative shift just before the activation: the units' output is ~0."""
+    with torch.no_grad():
+        weight[..., units], bias[..., units] = 0.0, -50.0
+
+
+# ELU is left out: a unit pushed far negative outputs -1 (saturated), which |h| does not count as dormant
+@pytest.mark.parametrize("act", ["mish", "relu"])
+def test_dormant_fraction_of_planted_dead_units(act):
+    torch.manual_seed(0)
+    mlp = mrq.MLP(8, [32, 32], 4, act, True, "trunc_normal")
+    x = torch.randn(512, 8)
+    fresh = mrq.dormant_fractions(mlp, lambda: mlp(x))
+    assert fresh[0.0] == 0 and fresh[0.025] < 0.02
+    plant_dead(mlp.norms[0].weight, mlp.norms[0].bias, [0, 5, 7])
+    plant_dead(mlp.norms[1].weight, mlp.norms[1].bias, [3, 31])
+    got = mrq.dormant_fractions([mlp.act], lambda: mlp(x))
+    if act == "mish":
+        assert got[0.025] == pytest.approx(5 / 64) and got[0.0] == 0  # mish(-50) ~ -1e-20, not exactly 0
+    else:  # exactly zero output; this seed's ReLU net also has one live unit with a score below 0.025
+        assert got[0.0] == pytest.approx(5 / 64) and got[0.025] >= 5 / 64
+
+
+def test_dormant_fraction_of_ensemble_counts_member_units():
+    torch.manual_seed(0)
+    q = mrq.QEnsemble(3, 16, 32, 2, 1, "mish", True, "trunc_normal")
+    x = torch.randn(256, 16)
+    assert mrq.dormant_fractions([q.act], lambda: q(x))[0.025] < 0.02
+    plant_dead(q.ln_w[0][1, 0], q.ln_b[0][1, 0], [2, 4])  # member 1 only
+    assert mrq.dormant_fractions([q.act], lambda: q(x))[0.025] == pytest.approx(2 / (3 * 2 * 32))
+
+
+def test_probe_draw_and_metrics():
+    agent, buf = two_task_agent()
+    probe = mrq.draw_probe(buf, 2, 50, seed=0)
+    assert probe["obs"].shape == (100, 20) and probe["task"].tolist() == [0] * 50 + [1] * 50
+    again = mrq.draw_probe(buf, 2, 50, seed=0)
+    assert torch.equal(probe["obs"], again["obs"])
+    assert mrq.draw_probe(buf, 2, 10_000, seed=0)["obs"].shape[0] == int(buf.count.sum())  # takes what it has
+    rng = torch.get_rng_state()
+    metrics, zs = mrq.probe_metrics(agent, probe)
+    assert torch.equal(rng, torch.get_rng_state())
+    assert set(metrics) == set(mrq.REPR_METRICS) and zs.shape == (100, agent.dims["zs_dim"])
+    assert 1 <= metrics["srank_zs"] <= 100 and all(0 <= metrics[k] <= 1 for k in metrics if "dormant" in k)
+    empty = mrq.ReplayBuffer(2, 50, 5, np.array([0, 1]), 20, False, CPU)
+    assert mrq.draw_probe(empty, 2, 50, seed=0) is None
+
+
 def test_task_linear_equals_linear_on_concatenation():
     mlp = mrq.MLP(10, [16], 8, "mish", True, "trunc_normal", task_dim=6)
     x, emb, task = torch.randn(5, 10), torch.randn(3, 6), torch.tensor([0, 2, 1, 1, 0])
@@ -291,7 +370,9 @@ def test_smoke_multitask_run_and_resume(tmp_path):
     run = tmp_path / "run"
     flags = ["--tasks", *SMOKE_TASKS, *TINY, "--learning-starts", "1200", "--utd", "0.05", "--run-dir", str(run),
              "--seed", "3"]  # fmt: skip
-    p = run_script(*flags, "--total-timesteps", "2400", "--eval-every", "1200")
+    p = run_script(
+        *flags, "--total-timesteps", "2400", "--eval-every", "1200", "--probe-size", "64", "--save-features"
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     last = p.stdout.strip().splitlines()[-1]
     assert last.startswith("final: step=2400 avg_score=")
@@ -301,7 +382,21 @@ def test_smoke_multitask_run_and_resume(tmp_path):
     assert rows[0]["success"] == "" and rows[2]["success"] in ("0.0", "1.0")
     assert abs(np.mean([float(r["score"]) for r in rows[-3:]]) - float(last.split("avg_score=")[1])) < 1e-3
     train = read_csv(run / "train.csv")
-    assert float(train[-1]["updates"]) > 0 and np.isfinite(float(train[-1]["value_loss"]))
+    log_rows = [r for r in train if r["updates"] != ""]
+    assert float(log_rows[-1]["updates"]) > 0 and np.isfinite(float(log_rows[-1]["value_loss"]))
+    # representation metrics: one extra row per evaluation once the probe exists (not at step 0, before seeding)
+    repr_rows = [r for r in train if r["srank_zs"] != ""]
+    assert [r["step"] for r in repr_rows] == ["1200", "2400"]
+    assert all(r["updates"] == "" and r["value_loss"] == "" for r in repr_rows)
+    assert all(r[k] == "" for r in log_rows for k in mrq.REPR_METRICS)
+    for r in repr_rows:
+        vals = {k: float(r[k]) for k in mrq.REPR_METRICS}
+        assert all(np.isfinite(v) for v in vals.values()) and vals["srank_zs"] >= 1 and vals["pca95_zs"] >= 1
+        assert all(0 <= v <= 1 for k, v in vals.items() if k.startswith("dormant"))
+    feats = np.load(run / "features.npz")
+    assert feats["zs"].dtype == np.float32 and feats["zs"].shape == (3 * 64, 384)
+    assert feats["task_ids"].dtype == np.int64 and np.bincount(feats["task_ids"]).tolist() == [64] * 3
+    assert feats["task_names"].tolist() == SMOKE_TASKS
     assert (run / "checkpoints" / "latest.pt").exists() and (run / "checkpoints" / "step_2400.pt").exists()
     config = json.loads((run / "config.json").read_text())
     assert config["args"]["preset"] == "mmbench" and config["args"]["target_update"] == "ema"
@@ -315,6 +410,9 @@ def test_smoke_multitask_run_and_resume(tmp_path):
     assert [r["step"] for r in read_csv(run / "eval.csv")][-4:] == ["2400"] + ["3000"] * 3
     ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
     assert ckpt["global_step"] == 3000 and 88 <= ckpt["agent"]["updates"] <= 91  # 0.05 x (3000 - 1200)
+    first_probe = torch.load(run / "checkpoints" / "step_2400.pt", weights_only=False)["probe"]
+    assert torch.equal(ckpt["probe"]["obs"], first_probe["obs"])  # the resumed run kept its probe set
+    assert [r["step"] for r in read_csv(run / "train.csv") if r["srank_zs"] != ""] == ["1200", "2400", "3000"]
     # eval-only and finetune on another task from the same checkpoint
     p = run_script("--checkpoint", str(run / "checkpoints" / "latest.pt"), "--eval-only", *TINY,
                    "--run-dir", str(tmp_path / "ev"))  # fmt: skip

@@ -230,6 +230,68 @@ def test_q_ensemble_matches_per_member_computation():
     assert torch.allclose(q(x, members=torch.tensor([2, 0])), out[[2, 0]])
 
 
+def test_srank_of_known_rank_and_spectrum():
+    g = torch.Generator().manual_seed(0)
+    low_rank = torch.randn(200, 5, generator=g) @ torch.randn(5, 64, generator=g)
+    assert nm.srank(low_rank) == 5
+    u = torch.linalg.qr(torch.randn(50, 4, generator=g))[0]
+    v = torch.linalg.qr(torch.randn(30, 4, generator=g))[0]
+    x = u @ torch.diag(torch.tensor([8.0, 1.0, 0.5, 0.5])) @ v.T
+    # cumulative shares 0.8, 0.9, 0.95, 1.0: 0.99 needs all four; 0.94 (delta 0.06) needs three
+    assert nm.srank(x, delta=0.01) == 4
+    assert nm.srank(x, delta=0.06) == 3
+
+
+def test_pca_dim_of_known_variances():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(20000, 4, generator=g) * torch.tensor([10.0, 3.0, 1.0, 0.1]) + 5.0
+    # variances 100, 9, 1, 0.01 of 110.01: cumulative shares 0.909, 0.991, 0.9999, 1
+    assert nm.pca_dim(x) == 2
+    assert nm.pca_dim(x, share=0.995) == 3
+
+
+def test_dormant_fraction_counts_planted_dead_units():
+    torch.manual_seed(0)
+    net = nm.mlp(6, [32, 32], 4)
+    net.apply(nm.init_linear)
+    x = torch.randn(512, 6)
+    assert nm.dormant_fractions([net], lambda: net(x))[0.025] < 0.05
+    dead = {0: [1, 5, 9], 1: [0, 31]}
+    with torch.no_grad():
+        for layer, units in dead.items():
+            lin, ln = net[layer][0], net[layer][1]
+            lin.weight[units] = 0
+            lin.bias[units] = -50.0
+            ln.weight[units], ln.bias[units] = 0.0, -50.0  # the LayerNorm is the last affine map before Mish
+    fracs = nm.dormant_fractions([net], lambda: net(x))
+    assert fracs[0.025] == pytest.approx(5 / 64)
+    # the batched Q ensemble: (member, unit) pairs are the units, normalised within each member's layer
+    q = nm.QEnsemble(3, 10, 16, 5, 0.0)
+    xq = torch.randn(256, 10)
+    assert nm.dormant_fractions([q], lambda: q(xq))[0.025] < 0.05
+    with torch.no_grad():
+        q.ln_weights[0][1, 0, 3], q.ln_biases[0][1, 0, 3] = 0.0, -50.0
+        q.ln_weights[1][2, 0, :2], q.ln_biases[1][2, 0, :2] = 0.0, -50.0
+    assert nm.dormant_fractions([q], lambda: q(xq))[0.025] == pytest.approx(3 / (3 * 2 * 16))
+
+
+def test_probe_metrics_on_replay():
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
+    task_ids, lengths = np.array([0, 1]), np.array([10, 10])
+    buffer = nm.EpisodeReplay(100, task_ids, lengths, 3, torch.device("cpu"))
+    buffer.start(np.random.randn(2, nm.envs.MAX_OBS_DIM).astype(np.float32))
+    assert nm.draw_probe(buffer, task_ids, 2, 8, 0) is None
+    for t in range(10):
+        obs = np.random.randn(2, nm.envs.MAX_OBS_DIM).astype(np.float32)
+        buffer.add(obs, np.zeros((2, A), np.float32), np.zeros(2), np.full(2, t == 9), obs)
+    obs, task = nm.draw_probe(buffer, task_ids, 2, 8, 0)
+    assert obs.shape == (16, nm.envs.MAX_OBS_DIM) and task.tolist() == [0] * 8 + [1] * 8
+    values, z = nm.probe_metrics(agent.model, obs, task)
+    assert set(values) == set(nm.REPR_METRICS) and z.shape[0] == 16
+    assert all(np.isfinite(v) for v in values.values()) and agent.model.training
+
+
 def test_replay_windows_stay_inside_episodes():
     task_ids = np.array([0, 1])
     lengths = np.array([5, 8])
@@ -317,7 +379,7 @@ def smoke_run(tmp_path_factory):
     tasks = ["cartpole-balance", "pendulum-swingup"]
     res = run_script(
         "--tasks", *tasks, "--total-timesteps", "2000", "--learning-starts", "1000", "--utd", "0.05",
-        "--eval-every", "1000", "--run-dir", str(run_dir), *TINY,
+        "--eval-every", "1000", "--run-dir", str(run_dir), "--save-features", "--probe-size", "64", *TINY,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     return run_dir, tasks, res
@@ -332,6 +394,22 @@ def test_smoke_two_tasks_with_planning(smoke_run):
     train = read_csv(run_dir / "train.csv")
     assert train and {"value_loss", "policy_loss", "q_mean"} <= set(train[0])
     assert any(r["value_loss"] for r in train)
+    # representation metrics: one extra row per evaluation from the end of seeding (step 1000: 500-step episodes)
+    assert set(nm.REPR_METRICS) <= set(train[0])
+    repr_rows = [r for r in train if r["srank_z"]]
+    assert [int(r["step"]) for r in repr_rows] == [1000, 2000]
+    assert not any(r["value_loss"] for r in repr_rows) and not any(
+        r["srank_z"] for r in train if r["value_loss"]
+    )
+    assert all(np.isfinite(float(r[k])) for r in repr_rows for k in nm.REPR_METRICS)
+    assert all(
+        1 <= float(r["srank_z"]) <= 128 and 0 <= float(r["dormant_tau0_critic"]) <= 1 for r in repr_rows
+    )
+    features = np.load(run_dir / "features.npz")
+    assert features["z"].shape[0] == len(features["task_ids"]) == 2 * 64 and features["z"].dtype == np.float32
+    assert features["task_ids"].dtype == np.int64 and set(features["task_ids"]) == {0, 1}
+    assert list(features["task_names"]) == tasks
+    assert torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)["probe"][0].shape[0] == 128
     config = json.loads((run_dir / "config.json").read_text())
     assert config["mpc"] and config["num_samples"] == 16 and config["horizon"] == 3 and "versions" in config
     assert (run_dir / "checkpoints" / "latest.pt").exists() and (
@@ -351,6 +429,12 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
     steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
     assert steps[-2:] == [2500, 2500] and steps.count(0) == 2  # appended to the same CSV
     assert (run_dir / "checkpoints" / "step_2500.pt").exists()
+    probes = [
+        torch.load(run_dir / "checkpoints" / f"step_{s}.pt", weights_only=False)["probe"]
+        for s in (2000, 2500)
+    ]
+    assert all(torch.equal(a, b) for a, b in zip(*probes, strict=True))  # the resumed run keeps its probe
+    assert [int(r["step"]) for r in read_csv(run_dir / "train.csv") if r["srank_z"]][-1] == 2500
 
     res = run_script("--tasks", *tasks, "--checkpoint", ckpt, "--eval-only", "--no-mpc", *TINY)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -243,6 +243,55 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------------------
+# Representation metrics
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_srank_on_known_rank_and_spectrum():
+    g = torch.Generator().manual_seed(0)
+    low_rank = torch.randn(200, 5, generator=g) @ torch.randn(5, 64, generator=g)
+    assert td3.srank(low_rank) == 5
+    u = torch.linalg.qr(torch.randn(50, 4, generator=g))[0]
+    v = torch.linalg.qr(torch.randn(30, 4, generator=g))[0]
+    x = u @ torch.diag(torch.tensor([8.0, 1.0, 0.5, 0.5])) @ v.T
+    # cumulative shares 0.80, 0.90, 0.95, 1.00: 0.99 needs all four, 0.94 the first three
+    assert td3.srank(x, delta=0.01) == 4
+    assert td3.srank(x, delta=0.06) == 3
+
+
+def test_pca_dim_on_known_variances():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(20_000, 4, generator=g) * torch.tensor([10.0, 3.0, 1.0, 0.1]) + 5.0
+    # variance shares 100/110.01 = 0.909, 109/110.01 = 0.991, 0.9999: 95% needs two, 99.5% three
+    assert td3.pca_dim(x) == 2
+    assert td3.pca_dim(x, share=0.995) == 3
+
+
+@pytest.mark.parametrize("members", [None, 3])
+def test_dormant_fraction_counts_planted_dead_units(members):
+    torch.manual_seed(0)
+    net = td3.mlp(10, 32, 2, 4, members=members)
+    net.apply(td3.init_weights)
+    x = torch.randn(256, 10) if members is None else torch.randn(members, 256, 10)
+    fracs = td3.dormant_fractions(net, lambda: net(x))
+    assert fracs[0.025] < 1e-3
+    dead = {0: [1, 5, 7], 3: [0, 31]}  # layer index in the Sequential -> planted units
+    with torch.no_grad():
+        for i, units in dead.items():
+            linear, norm = net[i], net[i + 1]  # Linear -> LayerNorm -> Mish: the norm is what Mish sees
+            if members is None:
+                linear.weight[units], linear.bias[units] = 0.0, 0.0
+                norm.weight[units], norm.bias[units] = 0.0, -30.0
+            else:  # plant them in member 0 only: the other members' units stay alive
+                linear.weight[0][:, units], linear.bias[0][..., units] = 0.0, 0.0
+                norm.weight[0][..., units], norm.bias[0][..., units] = 0.0, -30.0
+    total = 2 * 32 * (members or 1)
+    fracs = td3.dormant_fractions(net, lambda: net(x))
+    assert fracs[0.025] == pytest.approx(5 / total)
+    assert fracs[0.0] <= fracs[0.025]
+
+
+# ------------------------------------------------------------------------------------------------------------
 # Smoke tests (the script as a subprocess)
 # ------------------------------------------------------------------------------------------------------------
 
@@ -273,7 +322,7 @@ def read_csv(path: Path) -> list[dict]:
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("td3") / "run"
     proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--total-timesteps", "3000", "--save-every", "1500",
-                      "--run-dir", str(run_dir))  # fmt: skip
+                      "--run-dir", str(run_dir), "--save-features", "--probe-size", "50")  # fmt: skip
     return run_dir, proc
 
 
@@ -294,8 +343,31 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     }
     assert all(r["success"] == "" for r in rows if r["suite"] == "dmcontrol")
     assert np.mean([float(r["score"]) for r in rows if r["step"] == "3000"]) == pytest.approx(score, abs=1e-3)
-    train = read_csv(run_dir / "train.csv")
+    all_rows = read_csv(run_dir / "train.csv")
+    assert list(all_rows[0]) == td3.TRAIN_COLUMNS
+    train = [
+        r for r in all_rows if r["sps"]
+    ]  # training-log rows; the others are the per-evaluation metric rows
     assert [int(r["step"]) for r in train] == list(range(300, 3001, 300))
+    assert all(r[k] == "" for r in train for k in td3.METRIC_COLUMNS)
+    probe_rows = [r for r in all_rows if not r["sps"]]
+    assert [int(r["step"]) for r in probe_rows] == [
+        1500,
+        3000,
+    ]  # the step-0 evaluation is in the seeding phase
+    for r in probe_rows:
+        assert r["wallclock_s"] and all(r[k] == "" for k in td3.LOG_COLUMNS[2:])
+        assert all(math.isfinite(float(r[k])) for k in td3.METRIC_COLUMNS)
+        assert 1 <= int(r["srank_input"]) <= 128 + 384 and int(r["srank_critic_hidden"]) >= 1
+        assert all(0.0 <= float(r[k]) <= 1.0 for k in td3.METRIC_COLUMNS if k.startswith("dormant"))
+    feats = np.load(run_dir / "features.npz")
+    n = len(SMOKE_TASKS) * 50
+    assert feats["input"].shape == (n, 128 + 384) and feats["critic_hidden"].shape == (n, 384)
+    assert feats["input"].dtype == np.float32 and feats["task_ids"].dtype == np.int64
+    assert sorted(np.bincount(feats["task_ids"])) == [50, 50, 50]
+    assert list(feats["task_names"]) == SMOKE_TASKS
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
+    assert torch.equal(ckpt["probe"]["task"], torch.as_tensor(feats["task_ids"]))
     trained = [r for r in train if r["value_loss"]]
     assert trained and all(math.isfinite(float(r["value_loss"])) and r["policy_loss"] for r in trained)
     assert int(train[-1]["updates"]) == int((3000 - 900) * 0.075)
@@ -320,8 +392,13 @@ def test_smoke_resume_continues_the_run(smoke_run, tmp_path):
     assert final_line(proc)[0] == 4500
     steps = [int(r["step"]) for r in read_csv(resumed / "eval.csv")]
     assert sorted(set(steps)) == [0, 1500, 3000, 4500] and steps.count(3000) == 3
-    train = read_csv(resumed / "train.csv")
+    all_rows = read_csv(resumed / "train.csv")
+    train = [r for r in all_rows if r["sps"]]
     assert [int(r["step"]) for r in train] == list(range(300, 4501, 300))
+    assert [int(r["step"]) for r in all_rows if not r["sps"]] == [1500, 3000, 4500]  # probe kept on resume
+    ckpt = torch.load(resumed / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
+    first = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
+    assert torch.equal(ckpt["probe"]["obs"], first["probe"]["obs"])
     assert int(train[-1]["updates"]) == int((4500 - 900) * 0.075)
     assert (resumed / "checkpoints" / "step_4500.pt").is_file()
 
