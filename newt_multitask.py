@@ -55,6 +55,7 @@ loaded 2-core machine); use a GPU for suite runs, or `--no-mpc` to act from the 
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -63,6 +64,7 @@ import random
 import subprocess
 import sys
 import time
+import typing
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -187,6 +189,25 @@ class Args:
     """probe states per task (drawn once from replay) for the representation / dormant-neuron metrics"""
     save_features: bool = False
     """write the probe latents z with their task ids to <run_dir>/features.npz at the end of the run"""
+
+
+def parse_args() -> Args:
+    """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    choices = {
+        f"--{name.replace('_', '-')}": [str(c) for c in typing.get_args(hint)]
+        for name, hint in typing.get_type_hints(Args).items()
+        if typing.get_origin(hint) is Literal
+    }
+    for flag in choices:
+        pre.add_argument(flag)
+    known, _ = pre.parse_known_args()
+    for flag, valid in choices.items():
+        value = getattr(known, flag[2:].replace("-", "_"))
+        if value is not None and value not in valid:
+            print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
+            sys.exit(2)
+    return tyro.cli(Args)
 
 
 MODEL_SIZES = {
@@ -1294,7 +1315,7 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
-    cli_args = tyro.cli(Args)
+    cli_args = parse_args()
     try:
         main(cli_args)
     except ValueError as err:

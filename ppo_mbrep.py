@@ -87,6 +87,7 @@ Usage: python ppo_mbrep.py --env-id Humanoid-v4 --model-size large --mb-rep
 
 from __future__ import annotations
 
+import argparse
 import copy
 import csv
 import importlib.metadata
@@ -97,6 +98,7 @@ import random
 import subprocess
 import sys
 import time
+import typing
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -192,6 +194,25 @@ class Args:
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "ppo_mbrep"
     """Weights & Biases project"""
+
+
+def parse_args() -> Args:
+    """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    choices = {
+        f"--{name.replace('_', '-')}": [str(c) for c in typing.get_args(hint)]
+        for name, hint in typing.get_type_hints(Args).items()
+        if typing.get_origin(hint) is Literal
+    }
+    for flag in choices:
+        pre.add_argument(flag)
+    known, _ = pre.parse_known_args()
+    for flag, valid in choices.items():
+        value = getattr(known, flag[2:].replace("-", "_"))
+        if value is not None and value not in valid:
+            print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
+            sys.exit(2)
+    return tyro.cli(Args)
 
 
 MODEL_SIZES = {
@@ -874,7 +895,7 @@ def run(args: Args) -> None:
 
 
 def main() -> None:
-    args = tyro.cli(Args)
+    args = parse_args()
     try:
         run(args)
     except UsageError as e:

@@ -82,6 +82,7 @@ Usage:
 
 from __future__ import annotations
 
+import argparse
 import copy
 import csv
 import json
@@ -92,6 +93,7 @@ import random
 import subprocess
 import sys
 import time
+import typing
 from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
@@ -182,6 +184,25 @@ class Args:
     """probe states per task (drawn once from the replay buffer) for the representation metrics"""
     save_features: bool = False
     """write the probe features with their task ids to <run_dir>/features.npz at the end of the run"""
+
+
+def parse_args() -> Args:
+    """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    choices = {
+        f"--{name.replace('_', '-')}": [str(c) for c in typing.get_args(hint)]
+        for name, hint in typing.get_type_hints(Args).items()
+        if typing.get_origin(hint) is Literal
+    }
+    for flag in choices:
+        pre.add_argument(flag)
+    known, _ = pre.parse_known_args()
+    for flag, valid in choices.items():
+        value = getattr(known, flag[2:].replace("-", "_"))
+        if value is not None and value not in valid:
+            print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
+            sys.exit(2)
+    return tyro.cli(Args)
 
 
 # Encoder-free widths matched to MR.Q's parameter count (module docstring); num_q is MR.Q's ensemble size.
@@ -826,7 +847,7 @@ def next_multiple(step: int, every: int) -> float:
 
 
 def main() -> None:
-    args = tyro.cli(Args)
+    args = parse_args()
     try:
         tasks = validate(args)
         config = {"tasks": tasks, "model_size": args.model_size, "distributional": args.distributional,

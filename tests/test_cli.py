@@ -1,0 +1,32 @@
+"""Every script answers a bad choice or an unknown task with one line on stderr and exit status 2."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+SCRIPTS = ["mrq_multitask.py", "td3_multitask.py", "newt_multitask.py", "ppo_mbrep.py"]
+
+
+def _run(*argv):
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300
+    )
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_bad_model_size_is_one_line(script):
+    out = _run(script, "--model-size", "huge")
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "huge" in out.stderr and "small" in out.stderr
+
+
+@pytest.mark.parametrize("script", SCRIPTS[:3])
+def test_unknown_task_is_one_line(script):
+    out = _run(script, "--tasks", "walker-wlak", "--total-timesteps", "10")
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "walker-walk" in out.stderr
