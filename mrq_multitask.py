@@ -831,9 +831,8 @@ class MRQAgent:
         b = buffer.gather(buffer.sample_starts(a.batch_size)[0], horizon)
         target_zs_h = None
         if a.target_update == "ema":
-            target_zs = self.update_encoder(
-                b, buffer.terminates
-            )  # same target encoder as the value step: reuse its latents
+            # the value step bootstraps from the same target encoder: reuse its latents
+            target_zs = self.update_encoder(b, buffer.terminates)
             target_zs_h = target_zs[:, a.q_horizon - 1] if a.q_horizon <= a.enc_horizon else None
         td = self.update_rl(b, target_zs_h)
         if a.prioritized:
