@@ -354,7 +354,11 @@ class MLP(nn.Module):
         first = self.linears[0]
         if self.task_dim:
             w = first.weight
-            h = F.linear(x, w[:, : x.shape[-1]]) + F.linear(emb, w[:, self.in_dim :], first.bias)[task]
+            # an embedding lookup, not table[task]: the backward of advanced indexing is a serial
+            # index_put (about 1.4 ms for 256 rows on 2 cores), the embedding backward ~0.06 ms
+            h = F.linear(x, w[:, : x.shape[-1]]) + F.embedding(
+                task, F.linear(emb, w[:, self.in_dim :], first.bias)
+            )
         else:
             h = first(x)
         for norm, lin in zip(self.norms, self.linears[1:], strict=False):
@@ -545,8 +549,12 @@ class ReplayBuffer:
             + (slot.unsqueeze(1) + torch.arange(length + 1, device=self.device)) % self.capacity
         )
         steps = idx[:, :length]
-        return Batch(self.obs[idx], self.action[steps], self.reward[steps], self.not_done[steps], self.env_tasks[env],
-                     start, idx)  # fmt: skip
+
+        def take(t, i):  # index_select is several times faster than t[i] for these gathers on CPU
+            return t.index_select(0, i.flatten()).view(*i.shape, *t.shape[1:])
+
+        return Batch(take(self.obs, idx), take(self.action, steps), take(self.reward, steps),
+                     take(self.not_done, steps), self.env_tasks[env], start, idx)  # fmt: skip
 
     def filled_records(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(obs, task) of every written record, env-major: record (env, slot) is row env * filled + slot."""
@@ -821,8 +829,10 @@ class MRQAgent:
                 cache = self._target_latents(buffer)
                 for start in buffer.sample_starts(a.batch_size, a.target_update_freq):
                     b = buffer.gather(start, horizon)
+                    rows = buffer.filled_row(b.idx[:, 1 : a.enc_horizon + 1])
+                    # index_select, not cache[rows]: about 1.5x faster on CPU
                     target_zs = (
-                        cache[buffer.filled_row(b.idx[:, 1 : a.enc_horizon + 1])]
+                        cache.index_select(0, rows.flatten()).view(*rows.shape, -1)
                         if cache is not None
                         else None
                     )

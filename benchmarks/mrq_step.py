@@ -4,8 +4,10 @@ Builds the agent of `mrq_multitask.py` for one task's shapes (default cartpole-b
 padded to 128/16), fills the replay buffer with random 500-step episodes and times whole target periods:
 under `--preset original` a period is 250 encoder updates (the burst) + 250 RL updates, so ms per step =
 period time / 250, the quantity MR.Q's wall-clock claims are about. Prints the medians of wall time and of
-process CPU time (on a shared machine the latter, divided by the threads, is the better estimate of an idle
-machine's wall time) and the load average.
+process CPU time, the load average, the arithmetic of one step (GFLOP, counted once by FlopCounterMode) and,
+next to every period, the throughput of a plain 256x512x512 fp32 matmul measured just before it: on a
+shared VM that throughput drifts by +-30%, and step time / (GFLOP / matmul rate) says how close the step is
+to its matmul floor.
 
     OMP_NUM_THREADS=2 python benchmarks/mrq_step.py --preset original --batch-size 256
 """
@@ -24,6 +26,18 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import envs  # noqa: E402
 import mrq_multitask as mrq  # noqa: E402
+
+
+def matmul_rate(device, reps: int = 50) -> float:
+    """GFLOP/s of a 256x512 @ 512x512 fp32 matmul, the shape most of MR.Q's work has."""
+    x, w = torch.randn(256, 512, device=device), torch.randn(512, 512, device=device)
+    for _ in range(5):
+        x @ w
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        y = x @ w
+    float(y[0, 0])
+    return 2 * 256 * 512 * 512 * reps / (time.perf_counter() - t0) / 1e9
 
 
 def main():
@@ -63,10 +77,19 @@ def main():
     period = margs.target_update_freq
     print(f"preset={margs.preset} batch={margs.batch_size} model={margs.model_size} threads={torch.get_num_threads()} "
           f"device={device} compile={margs.compile} matmul={margs.matmul_precision} params={counts}")  # fmt: skip
+    if device.type == "cpu":  # counted on a copy of the run's work: one period, untimed
+        from torch.utils.flop_counter import FlopCounterMode
+
+        with FlopCounterMode(display=False) as counter:
+            for _ in range(period):
+                agent.train_step(buffer)
+        gflop = counter.get_total_flops() / period / 1e9
+        print(f"arithmetic: {gflop:.2f} GFLOP per step")
     wall, cpu = [], []
     for i in range(args.periods + 1):
         if device.type == "cuda":
             torch.cuda.synchronize()
+        rate = matmul_rate(device)
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(period):
             agent.train_step(buffer)
@@ -76,7 +99,7 @@ def main():
             wall.append(dt)
             cpu.append(dc)
         print(f"period {i}{' (warm-up)' if i == 0 else ''}: {dt:.1f} ms/step wall, {dc:.1f} ms/step process CPU "
-              f"(load avg {os.getloadavg()[0]:.2f})")  # fmt: skip
+              f"(load avg {os.getloadavg()[0]:.2f}, matmul {rate:.0f} GFLOP/s)")  # fmt: skip
     # process CPU time / threads approximates the wall time on an otherwise idle machine
     print(f"median: {statistics.median(wall):.1f} ms/step wall, {statistics.median(cpu):.1f} ms/step process CPU "
           f"over {args.periods} periods of {period} steps (load avg {' '.join(f'{x:.2f}' for x in os.getloadavg())})")  # fmt: skip
