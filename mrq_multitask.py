@@ -78,8 +78,10 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import io
 import json
 import os
 import random
@@ -253,6 +255,23 @@ def network_dims(args: Args) -> dict:
                 zs_dim=s["latent_dim"], num_q=args.num_q or s["num_q"])  # fmt: skip
 
 
+def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
+    """tyro.cli with its boxed error message (unknown flag, unparsable value) squeezed into one line."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv, **kwargs)
+    except SystemExit as e:
+        if not e.code:  # --help
+            sys.stderr.write(captured.getvalue())
+            raise
+        # the box's first section is the message; later sections are help text
+        body = [line.strip().strip("│").strip() for line in captured.getvalue().splitlines()[1:]]
+        end = next((i for i, line in enumerate(body) if set(line) <= set("─╰╯ ")), len(body))
+        print(f"error: {' '.join(dict.fromkeys(body[:end]))} (see --help)", file=sys.stderr)
+        sys.exit(2)
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     """tyro with the preset's values as defaults; choice errors are one line (tyro prints a box)."""
     argv = sys.argv[1:] if argv is None else argv
@@ -265,7 +284,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         if value is not None and value not in choices:
             fail(f"invalid {flag} '{value}'; valid: {', '.join(choices)}")
     preset = known.preset or "mmbench"
-    return tyro.cli(Args, args=argv, default=Args(preset=preset, **PRESETS[preset]))
+    return tyro_cli(argv, default=Args(preset=preset, **PRESETS[preset]))
 
 
 def fail(msg: str):

@@ -88,9 +88,11 @@ Usage: python ppo_mbrep.py --env-id Humanoid-v4 --model-size large --mb-rep
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import importlib.metadata
+import io
 import json
 import math
 import os
@@ -196,6 +198,23 @@ class Args:
     """Weights & Biases project"""
 
 
+def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
+    """tyro.cli with its boxed error message (unknown flag, unparsable value) squeezed into one line."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv, **kwargs)
+    except SystemExit as e:
+        if not e.code:  # --help
+            sys.stderr.write(captured.getvalue())
+            raise
+        # the box's first section is the message; later sections are help text
+        body = [line.strip().strip("│").strip() for line in captured.getvalue().splitlines()[1:]]
+        end = next((i for i, line in enumerate(body) if set(line) <= set("─╰╯ ")), len(body))
+        print(f"error: {' '.join(dict.fromkeys(body[:end]))} (see --help)", file=sys.stderr)
+        sys.exit(2)
+
+
 def parse_args() -> Args:
     """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
     pre = argparse.ArgumentParser(add_help=False)
@@ -212,7 +231,7 @@ def parse_args() -> Args:
         if value is not None and value not in valid:
             print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
             sys.exit(2)
-    return tyro.cli(Args)
+    return tyro_cli()
 
 
 MODEL_SIZES = {

@@ -83,8 +83,10 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
+import io
 import json
 import math
 import os
@@ -186,6 +188,23 @@ class Args:
     """write the probe features with their task ids to <run_dir>/features.npz at the end of the run"""
 
 
+def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
+    """tyro.cli with its boxed error message (unknown flag, unparsable value) squeezed into one line."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv, **kwargs)
+    except SystemExit as e:
+        if not e.code:  # --help
+            sys.stderr.write(captured.getvalue())
+            raise
+        # the box's first section is the message; later sections are help text
+        body = [line.strip().strip("│").strip() for line in captured.getvalue().splitlines()[1:]]
+        end = next((i for i, line in enumerate(body) if set(line) <= set("─╰╯ ")), len(body))
+        print(f"error: {' '.join(dict.fromkeys(body[:end]))} (see --help)", file=sys.stderr)
+        sys.exit(2)
+
+
 def parse_args() -> Args:
     """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
     pre = argparse.ArgumentParser(add_help=False)
@@ -202,7 +221,7 @@ def parse_args() -> Args:
         if value is not None and value not in valid:
             print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
             sys.exit(2)
-    return tyro.cli(Args)
+    return tyro_cli()
 
 
 # Encoder-free widths matched to MR.Q's parameter count (module docstring); num_q is MR.Q's ensemble size.

@@ -1,4 +1,5 @@
-"""Every script answers a bad choice or an unknown task with one line on stderr and exit status 2."""
+"""Every script answers a bad choice, an unknown task or flag, or an unparsable value with one line on stderr
+and exit status 2."""
 
 import os
 import subprocess
@@ -30,3 +31,21 @@ def test_unknown_task_is_one_line(script):
     out = _run(script, "--tasks", "walker-wlak", "--total-timesteps", "10")
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "walker-walk" in out.stderr
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize(
+    "argv, needle",
+    [(["--bogus-flag", "3"], "--bogus-flag"), (["--seed", "abc"], "abc")],
+    ids=["unknown-flag", "bad-value"],
+)
+def test_parse_errors_are_one_line(script, argv, needle):
+    out = _run(script, *argv)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and needle in out.stderr and "Traceback" not in out.stderr
+    assert "╭" not in out.stderr  # tyro's box squeezed to its message
+
+
+def test_help_still_prints():
+    out = _run("td3_multitask.py", "--help")
+    assert out.returncode == 0 and "--total-timesteps" in out.stdout
