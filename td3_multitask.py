@@ -193,7 +193,9 @@ def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
-            return tyro.cli(Args, args=argv, **kwargs)
+            args = tyro.cli(Args, args=argv, **kwargs)
+        sys.stderr.write(captured.getvalue())  # a successful parse keeps its warnings
+        return args
     except SystemExit as e:
         if not e.code:  # --help
             sys.stderr.write(captured.getvalue())
