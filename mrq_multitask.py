@@ -475,6 +475,11 @@ class Policy(nn.Module):
 # ==============================================================================================================
 
 
+def take(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """t[idx] for an index tensor of any shape, via index_select: 1.5-3.5x faster than advanced indexing on CPU."""
+    return t.index_select(0, idx.flatten()).view(*idx.shape, *t.shape[1:])
+
+
 class Batch(NamedTuple):
     obs: torch.Tensor  # (B, L+1, obs)
     action: torch.Tensor  # (B, L, act), already masked
@@ -570,9 +575,6 @@ class ReplayBuffer:
             + (slot.unsqueeze(1) + torch.arange(length + 1, device=self.device)) % self.capacity
         )
         steps = idx[:, :length]
-
-        def take(t, i):  # index_select is several times faster than t[i] for these gathers on CPU
-            return t.index_select(0, i.flatten()).view(*i.shape, *t.shape[1:])
 
         return Batch(take(self.obs, idx), take(self.action, steps), take(self.reward, steps),
                      take(self.not_done, steps), self.env_tasks[env], start, idx)  # fmt: skip
@@ -851,12 +853,7 @@ class MRQAgent:
                 for start in buffer.sample_starts(a.batch_size, a.target_update_freq):
                     b = buffer.gather(start, horizon)
                     rows = buffer.filled_row(b.idx[:, 1 : a.enc_horizon + 1])
-                    # index_select, not cache[rows]: about 1.5x faster on CPU
-                    target_zs = (
-                        cache.index_select(0, rows.flatten()).view(*rows.shape, -1)
-                        if cache is not None
-                        else None
-                    )
+                    target_zs = take(cache, rows) if cache is not None else None
                     self.update_encoder(b, buffer.terminates, target_zs)
         self.updates += 1
         b = buffer.gather(buffer.sample_starts(a.batch_size)[0], horizon)
