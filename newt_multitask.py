@@ -47,10 +47,12 @@ included) so padded dims never enter a network; the replay keeps whole episodes 
 training device, with capacity `min(buffer_size, total_timesteps)` records.
 
 Compute: MPPI plans every env at once as one (num_envs, num_samples, horizon, 16) batch, with no host syncs in
-the planner or the update; the Q ensemble is one batched matmul per layer. `--compile` compiles acting and the
-two loss forwards (backward passes and optimizer steps stay eager). Planning dominates on a CPU (one acting step
-at the defaults: ~0.8 s for one env with the small model, ~80 s for the 21 dmcontrol envs with the base model on a
-loaded 2-core machine); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
+the planner or the update; the Q ensemble is one batched matmul per layer. Every first layer applies its
+task-embedding block once per task (TaskLinear), not once per sampled row, and SimNorm and Mish use CPU-friendly
+forms of the same functions (on a 2-core CPU together 1.6-1.9x faster planning, 1.4x faster updates). `--compile`
+compiles acting and the two loss forwards (backward passes and optimizer steps stay eager). Planning dominates on
+a CPU (one acting step at the defaults on 2 cores: ~0.1 s for one env with the small model, ~5.4 s for the 21
+dmcontrol envs with the base model); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
 """
 
 from __future__ import annotations
@@ -256,20 +258,71 @@ class SimNorm(nn.Module):
         self.dim = dim
 
     def forward(self, x):
-        return F.softmax(x.unflatten(-1, (-1, self.dim)), dim=-1).flatten(-2)
+        # Softmax along a non-contiguous dim of size `dim`: on CPU ~8x faster than over a trailing dim of 8.
+        groups = x.unflatten(-1, (-1, self.dim)).transpose(-1, -2)
+        return F.softmax(groups, dim=-2).transpose(-1, -2).flatten(-2)
+
+
+class Mish(nn.Mish):
+    """x tanh(softplus(x)); without autograd as x n(n+2) / (n(n+2) + 2) with n = e^x (the same function).
+
+    The rational form needs one exp instead of three transcendentals: ~3x faster on CPU, which matters in MPPI
+    (planning is all no-grad forwards). Under autograd the fused kernel is kept, its backward being cheaper.
+    """
+
+    def forward(self, x):
+        if x.requires_grad:
+            return F.mish(x)
+        n = x.clamp(max=20.0).exp()  # beyond 20, tanh(softplus(x)) is 1 in fp32
+        n = n * (n + 2)
+        return x * n / (n + 2)
 
 
 class NormedLinear(nn.Sequential):
     """Linear -> LayerNorm -> activation (Mish unless given)."""
 
     def __init__(self, in_dim: int, out_dim: int, act: nn.Module | None = None):
-        super().__init__(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), act or nn.Mish())
+        super().__init__(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), act or Mish())
 
 
-def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None) -> nn.Sequential:
-    """NormedLinear hidden layers; the output is NormedLinear with `out_act` if given, else a plain Linear."""
+def expand_task(task: torch.Tensor, lead: torch.Size) -> torch.Tensor:
+    """Task ids whose shape is a prefix of `lead`, broadcast to `lead`."""
+    return task.view(*task.shape, *([1] * (len(lead) - task.dim()))).expand(lead)
+
+
+class TaskLinear(nn.Linear):
+    """Linear over [x, e_task] called as `layer((x, task_emb, task))`: W [x, e] + b = W_x x + (W_e e + b)[task].
+
+    The task block is computed once per task and looked up instead of multiplied for every row: the embedding is
+    half of every first layer's input, a third of the planner's matmul work. The weight is one (out, in + E) matrix.
+    """
+
+    def __init__(self, in_dim: int, task_dim: int, out_dim: int):
+        super().__init__(in_dim + task_dim, out_dim)
+        self.x_dim = in_dim
+
+    def forward(self, inputs):
+        x, task_emb, task = inputs
+        w_x, w_e = self.weight.split([self.x_dim, task_emb.shape[-1]], dim=1)
+        # an embedding lookup: its backward is a fast dense scatter (index_put's is serial on CPU)
+        per_task = F.embedding(
+            expand_task(task, x.shape[:-1]).reshape(-1), F.linear(task_emb, w_e, self.bias)
+        )
+        out = torch.addmm(per_task, x.reshape(-1, self.x_dim), w_x.T)
+        return out.view(*x.shape[:-1], self.out_features)
+
+
+def mlp(
+    in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None, task_dim: int = 0
+) -> nn.Sequential:
+    """NormedLinear hidden layers; the output is NormedLinear with `out_act` if given, else a plain Linear.
+
+    With `task_dim`, the first layer is a TaskLinear and the network is called as `net((x, task_emb, task))`.
+    """
     dims = [in_dim, *hidden]
     layers = [NormedLinear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)]
+    if task_dim:
+        layers[0][0] = TaskLinear(in_dim, task_dim, hidden[0])
     layers.append(
         NormedLinear(dims[-1], out_dim, out_act) if out_act is not None else nn.Linear(dims[-1], out_dim)
     )
@@ -277,15 +330,19 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None 
 
 
 class QEnsemble(nn.Module):
-    """`num_q` Q-networks [z, e, a] -> 2 NormedLinear(mlp_dim) -> num_bins logits, as one batched computation.
+    """`num_q` Q-networks [z, a, e] -> 2 NormedLinear(mlp_dim) -> num_bins logits, as one batched computation.
 
     Weights are stacked over members and applied with batched matmuls; `members` picks a subset (the two random
     members of a min/avg reduction) and `detach` evaluates with frozen weights (gradient only through inputs).
+    With `task_dim`, the last `task_dim` input rows of the first layer take the task embedding, applied once per
+    task as in TaskLinear: call `q(x, task_emb, task)` with x = [z, a].
     """
 
-    def __init__(self, num_q: int, in_dim: int, mlp_dim: int, out_dim: int, dropout: float):
+    def __init__(
+        self, num_q: int, in_dim: int, mlp_dim: int, out_dim: int, dropout: float, task_dim: int = 0
+    ):
         super().__init__()
-        dims = [in_dim, mlp_dim, mlp_dim, out_dim]
+        dims = [in_dim + task_dim, mlp_dim, mlp_dim, out_dim]
         self.weights = nn.ParameterList(
             [nn.Parameter(torch.empty(num_q, i, o)) for i, o in zip(dims[:-1], dims[1:], strict=True)]
         )
@@ -293,23 +350,29 @@ class QEnsemble(nn.Module):
         self.ln_weights = nn.ParameterList([nn.Parameter(torch.ones(num_q, 1, mlp_dim)) for _ in range(2)])
         self.ln_biases = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, mlp_dim)) for _ in range(2)])
         self.num_q, self.dropout = num_q, dropout
-        self.act = (
-            nn.Mish()
-        )  # a module (no parameters) so the dormant-neuron metric can hook the hidden layers
+        self.act = Mish()  # a module (no parameters) so the dormant-neuron metric can hook the hidden layers
         for w in self.weights[:-1]:
             nn.init.trunc_normal_(w, std=0.02)
         nn.init.zeros_(self.weights[-1])  # zero-initialised output, as TD-MPC2
 
-    def forward(self, x, members: torch.Tensor | None = None, detach: bool = False):
+    def forward(self, x, task_emb=None, task=None, members: torch.Tensor | None = None, detach: bool = False):
         def pick(p):
             p = p if members is None else p.index_select(0, members)
             return p.detach() if detach else p
 
         n = self.num_q if members is None else members.shape[0]
-        lead = x.shape[:-1]
-        h = x.reshape(1, -1, x.shape[-1]).expand(n, -1, -1)
+        lead, x_dim = x.shape[:-1], x.shape[-1]
+        h = x.reshape(1, -1, x_dim).expand(n, -1, -1)
+        biases, weights = [pick(b) for b in self.biases], [pick(w) for w in self.weights]
+        if task_emb is not None:
+            w_x, w_e = weights[0].split([x_dim, task_emb.shape[-1]], dim=1)
+            per_task = torch.baddbmm(biases[0], task_emb.expand(n, -1, -1), w_e)  # (n, num_tasks, mlp_dim)
+            # member k's rows sit at k * num_tasks + task in the flattened table
+            index = expand_task(task, lead).reshape(1, -1)
+            index = index + task_emb.shape[0] * torch.arange(n, device=x.device).unsqueeze(1)
+            biases[0], weights[0] = F.embedding(index, per_task.flatten(0, 1)), w_x
         for k in range(3):
-            h = torch.baddbmm(pick(self.biases[k]), h, pick(self.weights[k]))
+            h = torch.baddbmm(biases[k], h, weights[k])
             if k < 2:
                 if k == 0 and self.dropout > 0:
                     h = F.dropout(h, self.dropout, self.training)
@@ -383,38 +446,35 @@ class WorldModel(nn.Module):
         self.register_buffer("discount", torch.as_tensor(discounts), persistent=False)
         simnorm = SimNorm(args.simnorm_dim)
         enc_hidden = [size["enc_dim"]] * max(size["num_enc_layers"] - 1, 1)
-        self.encoder = mlp(obs_dim + emb_dim, enc_hidden, latent, simnorm)
-        self.dynamics = mlp(latent + emb_dim + act_dim, [hidden, hidden], latent, simnorm)
-        self.reward_net = mlp(latent + emb_dim + act_dim, [hidden, hidden], args.num_bins)
-        self.pi_net = mlp(latent + emb_dim, [hidden, hidden], 2 * act_dim)
+        self.encoder = mlp(obs_dim, enc_hidden, latent, simnorm, emb_dim)
+        self.dynamics = mlp(latent + act_dim, [hidden, hidden], latent, simnorm, emb_dim)
+        self.reward_net = mlp(latent + act_dim, [hidden, hidden], args.num_bins, task_dim=emb_dim)
+        self.pi_net = mlp(latent, [hidden, hidden], 2 * act_dim, task_dim=emb_dim)
         self.apply(init_linear)
         nn.init.zeros_(self.reward_net[-1].weight)
-        self.qs = QEnsemble(size["num_q"], latent + emb_dim + act_dim, hidden, args.num_bins, args.q_dropout)
-        self.target_qs = QEnsemble(
-            size["num_q"], latent + emb_dim + act_dim, hidden, args.num_bins, args.q_dropout
-        )
+        q_dims = (size["num_q"], latent + act_dim, hidden, args.num_bins, args.q_dropout, emb_dim)
+        self.qs, self.target_qs = QEnsemble(*q_dims), QEnsemble(*q_dims)
         self.target_qs.load_state_dict(self.qs.state_dict())
         self.target_qs.requires_grad_(False)
         self.twohot = TwoHot(args.num_bins, args.vmin, args.vmax)
         self.num_q = size["num_q"]
 
-    def _cat(self, x, task, *more):
-        e = self.task_emb[task]
-        e = e.view(*task.shape, *([1] * (x.dim() - 1 - task.dim())), -1).expand(*x.shape[:-1], -1)
-        return torch.cat([x, e, *more], dim=-1)
+    def _in(self, x, task, *more):
+        """Input of a task-conditioned net: ([x, *more], task table, task)."""
+        return torch.cat([x, *more], dim=-1) if more else x, self.task_emb, task
 
     def mask(self, task, like):
         m = self.action_mask[task]
         return m.view(*task.shape, *([1] * (like.dim() - 1 - task.dim())), -1)
 
     def encode(self, obs, task):
-        return self.encoder(self._cat(obs, task))
+        return self.encoder(self._in(obs, task))
 
     def next(self, z, a, task):
-        return self.dynamics(self._cat(z, task, a))
+        return self.dynamics(self._in(z, task, a))
 
     def reward_logits(self, z, a, task):
-        return self.reward_net(self._cat(z, task, a))
+        return self.reward_net(self._in(z, task, a))
 
     def reward(self, z, a, task):
         return self.twohot.decode(self.reward_logits(z, a, task))
@@ -422,7 +482,7 @@ class WorldModel(nn.Module):
     def pi(self, z, task):
         """Returns (sampled action, deterministic action tanh(mean), scaled entropy (..., 1))."""
         mask = self.mask(task, z)
-        mean, raw = self.pi_net(self._cat(z, task)).chunk(2, dim=-1)
+        mean, raw = self.pi_net(self._in(z, task)).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
         mean, log_std = mean * mask, log_std * mask
         eps = torch.randn_like(mean) * mask
@@ -433,13 +493,13 @@ class WorldModel(nn.Module):
         return action, torch.tanh(mean), scaled_entropy
 
     def q_logits(self, z, a, task):
-        return self.qs(self._cat(z, task, a))
+        return self.qs(*self._in(z, task, a))
 
     def q(self, z, a, task, reduce: Literal["min", "avg"], target: bool = False, detach: bool = False):
         """Decoded Q of two distinct random ensemble members, reduced by min or mean -> (..., 1)."""
         members = torch.randperm(self.num_q, device=z.device)[:2]
         net = self.target_qs if target else self.qs
-        values = self.twohot.decode(net(self._cat(z, task, a), members=members, detach=detach))
+        values = self.twohot.decode(net(*self._in(z, task, a), members=members, detach=detach))
         return values.min(0).values if reduce == "min" else values.mean(0)
 
 
@@ -887,12 +947,12 @@ def probe_metrics(
     model.eval()
     with torch.no_grad():
         z = model.encode(obs, task)
-        mean = model.pi_net(model._cat(z, task)).chunk(2, dim=-1)[0]
+        mean = model.pi_net(model._in(z, task)).chunk(2, dim=-1)[0]
         action = torch.tanh(mean * model.mask(task, mean))
         out = {"srank_z": float(srank(z)), "pca95_z": float(pca_dim(z))}
         nets = {
-            "actor": ([model.pi_net], lambda: model.pi_net(model._cat(z, task))),
-            "critic": ([model.qs], lambda: model.qs(model._cat(z, task, action))),
+            "actor": ([model.pi_net], lambda: model.pi_net(model._in(z, task))),
+            "critic": ([model.qs], lambda: model.qs(*model._in(z, task, action))),
             "model": (
                 [model.encoder, model.dynamics, model.reward_net],
                 lambda: (

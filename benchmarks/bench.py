@@ -15,8 +15,9 @@ acting calls. It reports:
 | env steps/s | environment steps per second of the full training loop after the seeding phase (acting, env stepping, storing, updating) |
 | peak MB | peak resident memory of the worker (CUDA: also the peak allocated GPU memory) |
 
-The first 3 timed calls of each kind are warm-up and dropped. Numbers depend on the machine: the README table
-says which one produced it.
+The first 3 timed calls of each kind are warm-up and dropped. The run's closing evaluation is not measured; for
+Newt it acts from the policy prior instead of planning (a planned evaluation of 1000-step episodes would dominate
+a CPU run). Numbers depend on the machine: the README table says which one produced it.
 """
 
 from __future__ import annotations
@@ -163,6 +164,12 @@ def worker(args) -> dict:
         module.update = _timed(module.update, times, "update", args.device)
     else:
         setattr(cls, update_name, _timed(getattr(cls, update_name), times, "update", args.device))
+
+    if args.algo == "newt":  # main() looks evaluate up at call time
+        evaluate = module.evaluate
+        module.evaluate = lambda agent, vec, episodes, seed, step, use_plan: evaluate(
+            agent, vec, episodes, seed, step, False
+        )
 
     with tempfile.TemporaryDirectory() as run_dir:
         flags = _flags(args.algo, module, args, run_dir)

@@ -23,3 +23,20 @@ def test_bench_tiny_run_writes_json(tmp_path):
     assert 0 < row["update_ms"] < 60_000 and 0 < row["act_ms"] < 10_000
     assert row["env_steps_per_s"] > 0 and row["peak_rss_mb"] > 50
     assert "| td3_multitask.py | small |" in result.stdout
+
+
+def test_bench_newt_times_planned_and_prior_acting(tmp_path):
+    """Newt's row has both acting times, and the closing evaluation (from the prior) keeps a CPU run short.
+
+    Newt samples finished episodes only: the 500 seeding steps are one whole cartpole episode.
+    """
+    out = tmp_path / "bench.json"
+    cmd = [sys.executable, "benchmarks/bench.py", "--algos", "newt", "--sizes", "small", "--tasks", "cartpole-balance",
+           "--learning-starts", "500", "--total-timesteps", "530", "--utd", "0.25", "--out", str(out)]  # fmt: skip
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (row,) = json.loads(out.read_text())["results"]
+    assert row["algo"] == "newt" and row["act_plan_calls"] >= 25 and row["act_policy_calls"] >= 100
+    assert row["act_plan_ms"] > row["act_policy_ms"] > 0 and row["update_calls"] >= 5
+    assert "| newt_multitask.py | small |" in result.stdout

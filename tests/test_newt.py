@@ -230,6 +230,47 @@ def test_q_ensemble_matches_per_member_computation():
     assert torch.allclose(q(x, members=torch.tensor([2, 0])), out[[2, 0]])
 
 
+def test_task_conditioned_layers_equal_concatenated_input():
+    """TaskLinear and a task-conditioned QEnsemble compute W [x, e_task] + b, values and gradients alike."""
+    torch.manual_seed(0)
+    emb, task = torch.randn(3, 5), torch.tensor([2, 0, 2, 1])
+    x = torch.randn(4, 6, 7, requires_grad=True)
+    concat = torch.cat([x, emb[task].unsqueeze(1).expand(4, 6, 5)], dim=-1)
+    layer = nm.TaskLinear(7, 5, 9)
+    out = layer((x, emb, task))
+    assert torch.allclose(out, torch.nn.functional.linear(concat, layer.weight, layer.bias), atol=1e-6)
+    (grad_x, grad_w) = torch.autograd.grad(out.square().sum(), (x, layer.weight))
+    ref = torch.autograd.grad(
+        torch.nn.functional.linear(concat, layer.weight, layer.bias).square().sum(), (x, layer.weight)
+    )
+    assert torch.allclose(grad_x, ref[0], atol=1e-5) and torch.allclose(grad_w, ref[1], atol=1e-5)
+    q = nm.QEnsemble(3, 7, 16, 5, 0.0, task_dim=5)
+    for w in q.weights:
+        torch.nn.init.normal_(w)
+    plain = nm.QEnsemble(3, 12, 16, 5, 0.0)
+    plain.load_state_dict(q.state_dict())
+    members = torch.tensor([2, 0])
+    assert torch.allclose(q(x, emb, task), plain(concat), atol=1e-4)
+    out = q(x, emb, task, members=members)
+    assert torch.allclose(out, plain(concat, members=members), atol=1e-4)
+    grad_q = torch.autograd.grad(out.sum(), q.weights[0])[0]
+    assert torch.allclose(
+        grad_q, torch.autograd.grad(plain(concat, members=members).sum(), plain.weights[0])[0], atol=1e-3
+    )
+
+
+def test_fast_simnorm_and_mish_match_reference():
+    torch.manual_seed(0)
+    x = torch.randn(64, 48) * 4
+    ref = torch.softmax(x.view(64, 6, 8), dim=-1).view(64, 48)
+    assert torch.allclose(nm.SimNorm(8)(x), ref, atol=1e-6)
+    x = torch.cat([torch.linspace(-60, 60, 1001), torch.randn(1000) * 3])
+    assert torch.allclose(nm.Mish()(x), torch.nn.functional.mish(x), rtol=1e-5, atol=1e-6)  # no-grad form
+    assert torch.equal(
+        nm.Mish()(x.requires_grad_()), torch.nn.functional.mish(x)
+    )  # autograd: the fused kernel
+
+
 def test_srank_of_known_rank_and_spectrum():
     g = torch.Generator().manual_seed(0)
     low_rank = torch.randn(200, 5, generator=g) @ torch.randn(5, 64, generator=g)
@@ -356,8 +397,8 @@ TINY = [
 ]  # fmt: skip
 
 
-def run_script(*argv, timeout=600):
-    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+def run_script(*argv, timeout=600, threads=1):
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": str(threads)}
     return subprocess.run(
         [sys.executable, "newt_multitask.py", *argv],
         cwd=ROOT,
@@ -482,18 +523,18 @@ def test_bad_inputs_exit_2(argv, needle):
 
 @pytest.mark.slow
 def test_learns_cartpole_balance(tmp_path):
-    """Learning check (CPU, ~1 h): cartpole-balance, small model, 20k env steps.
+    """Learning check (CPU, ~50 min): cartpole-balance, small model, Newt's planner (512 x 6), 20k env steps.
 
-    Lighter planning than Newt's (128 samples x 3 iterations) and utd 0.5 to fit 20k steps on a CPU; constrained
-    planning off, since single-task learning from scratch needs the planner's own exploration (Newt starts it at
-    the policy prior; with it on this run scored 0.49 after 10k steps, the policy's log-std having fallen to ~-5).
+    utd 0.5 and batch 128 so that 20k steps of one env get enough updates on a CPU (the preset's 0.075 gives
+    ~1,100); constrained planning off, since single-task learning from scratch needs the planner's own exploration
+    (Newt starts it at the policy prior; with it on, a lighter-planner run scored 0.49 after 10k steps, the
+    policy's log-std having fallen to ~-5).
     """
     res = run_script(
         "--tasks", "cartpole-balance", "--model-size", "small", "--total-timesteps", "20000", "--utd", "0.5",
-        "--batch-size", "128", "--num-samples", "128", "--num-elites", "16", "--num-pi-trajs", "8",
-        "--iterations", "3", "--no-constrained-planning", "--task-encoder", "onehot", "--eval-every", "5000",
+        "--batch-size", "128", "--no-constrained-planning", "--eval-every", "5000",
         "--run-dir", str(tmp_path / "run"),
-        timeout=3 * 3600,
+        timeout=3 * 3600, threads=2,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     score = float(res.stdout.strip().splitlines()[-1].split("avg_score=")[1])
