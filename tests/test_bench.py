@@ -8,21 +8,26 @@ import sys
 from conftest import ROOT
 
 
-def test_bench_tiny_run_writes_json(tmp_path):
-    out = tmp_path / "bench.json"
-    cmd = [sys.executable, "benchmarks/bench.py", "--algos", "td3", "--sizes", "small", "--tasks", "cartpole-balance",
-           "--learning-starts", "300", "--total-timesteps", "420", "--utd", "0.25", "--out", str(out)]  # fmt: skip
+def run_bench(out, algo: str, learning_starts: int, total: int):
+    """One small-size bench of `algo` on cartpole-balance at UTD 0.25; returns (stdout, JSON report)."""
+    cmd = [sys.executable, "benchmarks/bench.py", "--algos", algo, "--sizes", "small", "--tasks", "cartpole-balance",
+           "--learning-starts", str(learning_starts), "--total-timesteps", str(total), "--utd", "0.25",
+           "--out", str(out)]  # fmt: skip
     env = os.environ | {"OMP_NUM_THREADS": "1"}
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
-    report = json.loads(out.read_text())
+    return result.stdout, json.loads(out.read_text())
+
+
+def test_bench_tiny_run_writes_json(tmp_path):
+    stdout, report = run_bench(tmp_path / "bench.json", "td3", 300, 420)
     assert report["meta"]["device"] == "cpu" and report["meta"]["tasks"] == ["cartpole-balance"]
     (row,) = report["results"]
     assert row["algo"] == "td3" and row["size"] == "small"
     assert row["params"] > 100_000 and row["update_calls"] >= 20 and row["act_calls"] >= 100
     assert 0 < row["update_ms"] < 60_000 and 0 < row["act_ms"] < 10_000
     assert row["env_steps_per_s"] > 0 and row["peak_rss_mb"] > 50
-    assert "| td3_multitask.py | small |" in result.stdout
+    assert "| td3_multitask.py | small |" in stdout
 
 
 def test_bench_newt_times_planned_and_prior_acting(tmp_path):
@@ -30,13 +35,8 @@ def test_bench_newt_times_planned_and_prior_acting(tmp_path):
 
     Newt samples finished episodes only: the 500 seeding steps are one whole cartpole episode.
     """
-    out = tmp_path / "bench.json"
-    cmd = [sys.executable, "benchmarks/bench.py", "--algos", "newt", "--sizes", "small", "--tasks", "cartpole-balance",
-           "--learning-starts", "500", "--total-timesteps", "530", "--utd", "0.25", "--out", str(out)]  # fmt: skip
-    env = os.environ | {"OMP_NUM_THREADS": "1"}
-    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
-    (row,) = json.loads(out.read_text())["results"]
+    stdout, report = run_bench(tmp_path / "bench.json", "newt", 500, 530)
+    (row,) = report["results"]
     assert row["algo"] == "newt" and row["act_plan_calls"] >= 25 and row["act_policy_calls"] >= 100
     assert row["act_plan_ms"] > row["act_policy_ms"] > 0 and row["update_calls"] >= 5
-    assert "| newt_multitask.py | small |" in result.stdout
+    assert "| newt_multitask.py | small |" in stdout
