@@ -10,7 +10,7 @@ scripts write them) and draws, as PNG and PDF:
 | `score_vs_steps_<suite>` | suite-average normalised score against env steps, mean over seeds with a 95% bootstrap band, one line per algorithm (MR.Q solid, Newt dashed) |
 | `score_vs_hours_<suite>` | the same against wall-clock hours |
 | `per_task_<suite>` | one panel per task of the suite |
-| `representation_<metric>` | SRank, 95%-d and dormant-neuron fractions from `train.csv` over training |
+| `representation_<metric>` | SRank, 95%-d and dormant-neuron fractions from `train.csv` over training, one panel per feature or network |
 | `score_vs_model_size`, `score_vs_utd` | final score of runs that differ only in model size, or only in UTD |
 | `ppo_return_vs_model_size` | final PPO evaluation return against model size, with and without `--mb-rep` |
 | `pca_<run>` | 2-D PCA of the features a run saved with `--save-features`, coloured by task |
@@ -201,22 +201,32 @@ def _label(members: list[Run]) -> str:
 
 
 def plot_representation_metrics(runs: list[Run], out: Path, written: list[Path]) -> None:
+    """One figure per metric family, one panel per measured feature or network, one line per run."""
     for prefix, title in METRIC_PREFIXES.items():
-        keyed = [
-            (r, k) for r in runs for k in r.train if k.startswith(prefix) and np.isfinite(r.train[k]).any()
-        ]
-        if not keyed:
+        keys = sorted(
+            {k for r in runs for k in r.train if k.startswith(prefix) and np.isfinite(r.train[k]).any()}
+        )
+        if not keys:
             continue
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for run, key in keyed:
-            finite = np.isfinite(run.train[key])
-            steps = run.train["step"][finite]
-            ax.plot(steps, run.train[key][finite], STYLES.get(run.algo, "-"),
-                    label=f"{run.label} {key[len(prefix):]} (seed {run.config.get('seed')})")  # fmt: skip
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel(title)
-        ax.set_title(f"{title} over training")
-        ax.legend(fontsize=6)
+        cols = min(3, len(keys))
+        rows = -(-len(keys) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.4 * rows), squeeze=False)
+        for ax, key in zip(axes.flat, keys, strict=False):  # spare panels are switched off below
+            for run in runs:
+                values = run.train.get(key)
+                if values is None or not np.isfinite(values).any():
+                    continue
+                finite = np.isfinite(values)
+                ax.plot(run.train["step"][finite], values[finite], STYLES.get(run.algo, "-"),
+                        label=f"{_label([run])} (seed {run.config.get('seed')})")  # fmt: skip
+            ax.set_title(key[len(prefix) :], fontsize=9)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel(title)
+            ax.legend(fontsize=5)
+        for ax in axes.flat[len(keys) :]:
+            ax.axis("off")
+        fig.suptitle(f"{title} over training")
+        fig.tight_layout()
         _save(fig, out, f"representation_{prefix.rstrip('_')}", written)
 
 
