@@ -15,9 +15,10 @@ acting calls. It reports:
 | env steps/s | environment steps per second of the full training loop after the seeding phase (acting, env stepping, storing, updating) |
 | peak MB | peak resident memory of the worker (CUDA: also the peak allocated GPU memory) |
 
-The first 3 timed calls of each kind are warm-up and dropped. The run's closing evaluation is not measured; for
-Newt it acts from the policy prior instead of planning (a planned evaluation of 1000-step episodes would dominate
-a CPU run). Numbers depend on the machine: the README table says which one produced it.
+The first 3 timed calls of each kind are warm-up and dropped. The run's evaluations act through the same timed
+calls; for Newt they act from the policy prior instead of planning (a planned evaluation plans every step of
+every episode and would dominate a CPU run), so Newt's policy column comes from them and its planning column
+from the training loop. Numbers depend on the machine: the README table says which one produced it.
 """
 
 from __future__ import annotations
