@@ -243,6 +243,9 @@ LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 EVAL_SEED_OFFSET = 10_000
 # Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them).
 CHECKPOINT_KEYS = ("model_size", "task_encoder", "horizon", "num_bins", "simnorm_dim")
+# First-layer input order [x, action, task embedding]; checkpoints of the earlier [x, e, a] order have no tag and
+# would load without a shape error, so they are refused by it.
+NET_LAYOUT = "task-embedding-last"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1144,6 +1147,10 @@ def main(args: Args):
             valid = False
         if not valid:
             raise ValueError(f"'{args.checkpoint}' is not a newt_multitask checkpoint")
+        if ckpt.get("layout") != NET_LAYOUT:
+            raise ValueError(
+                f"'{args.checkpoint}' was written by an older newt_multitask.py (other layer layout)"
+            )
         for key in CHECKPOINT_KEYS:
             if ckpt["config"][key] != getattr(args, key):
                 raise ValueError(
@@ -1288,6 +1295,7 @@ def main(args: Args):
     def checkpoint(step: int):
         state = {
             "config": {**asdict(args), "tasks": tasks},
+            "layout": NET_LAYOUT,
             "agent": agent.state_dict(),
             "global_step": step,
             "num_updates": num_updates,

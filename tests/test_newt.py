@@ -491,10 +491,15 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
 
     junk = tmp_path / "junk.pt"
     junk.write_text("not a checkpoint")
+    untagged = tmp_path / "untagged.pt"  # as written before the [x, a, e] first-layer layout
+    state = torch.load(ckpt, weights_only=False)
+    del state["layout"]
+    torch.save(state, untagged)
     bad_resumes = [
         (["--tasks", "walker-walk", "--checkpoint", ckpt, *TINY], "tasks"),  # other tasks
         (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--model-size", "base"], "model_size"),
         (["--tasks", *tasks, "--checkpoint", str(junk), *TINY], "not a newt_multitask checkpoint"),
+        (["--tasks", *tasks, "--checkpoint", str(untagged), *TINY], "older newt_multitask.py"),
     ]
     for argv, needle in bad_resumes:
         res = run_script(*argv)
