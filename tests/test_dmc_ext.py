@@ -1,7 +1,10 @@
-"""Tests of dmc_ext.py: the 16 dmcontrol-ext tasks (sizes, episode length, reward ranges, reward sanity from
-hand-set physics states, seeding) and the project's own MJCF bodies (structure as described in mmbench.md)."""
+"""Tests of suites/dmc_ext.py: the 16 dmcontrol-ext tasks (rollouts identical to MMBench's own, sizes, episode
+length, reward ranges, reward sanity from hand-set physics states, seeding) and the project's own MJCF bodies
+(structure as described in mmbench.md)."""
 
+import functools
 import os
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -9,7 +12,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import dmc_ext  # noqa: E402
+from suites import dmc_ext  # noqa: E402
 
 # (obs dim, action dim) from reference/mmbench.md section 2
 SIZES = {
@@ -32,8 +35,52 @@ SIZES = {
 }
 
 
+REFERENCE_ROLLOUTS = Path(__file__).resolve().parent / "data" / "dmc_ext_reference_rollouts.npz"
+REFERENCE_SEEDS = (0, 3)
+
+
 def flat(observation) -> np.ndarray:
     return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in observation.values()])
+
+
+@functools.cache
+def reference_rollouts() -> dict[str, np.ndarray]:
+    with np.load(REFERENCE_ROLLOUTS) as data:
+        return {key: data[key] for key in data.files}
+
+
+def test_reference_rollouts_cover_every_task():
+    tasks = {key.split("|")[0] for key in reference_rollouts()}
+    assert tasks == set(dmc_ext.TASK_NAMES)
+
+
+@pytest.mark.parametrize("seed", REFERENCE_SEEDS)
+@pytest.mark.parametrize("task", dmc_ext.TASK_NAMES)
+def test_rollout_matches_mmbench(task, seed):
+    """Ours against MMBench's own task code and MJCF (dm-control 1.0.28, mujoco 3.3.0), both built with
+    random=seed and driven by the stored actions: a body or task that differs in any physical fact drifts
+    within a few steps."""
+    reference = reference_rollouts()
+    actions = reference[f"{task}|{seed}|actions"]
+    expected_obs = reference[f"{task}|{seed}|observations"]
+    expected_rewards = reference[f"{task}|{seed}|rewards"]
+    env = dmc_ext.load(task, seed)
+    timestep = env.reset()
+    keys = [f"{name}:{np.asarray(value).size}" for name, value in timestep.observation.items()]
+    assert keys == reference[f"{task}|{seed}|obs_keys"].tolist()
+    observations, rewards = [flat(timestep.observation)], []
+    for action in actions:
+        timestep = env.step(action)
+        observations.append(flat(timestep.observation))
+        rewards.append(timestep.reward)
+    observations = np.array(observations)
+    np.testing.assert_allclose(
+        observations[0], expected_obs[0], rtol=0, atol=1e-6, err_msg="reset observation"
+    )
+    np.testing.assert_allclose(
+        observations[1:51], expected_obs[1:51], rtol=0, atol=1e-4, err_msg="first 50 steps"
+    )
+    np.testing.assert_allclose(rewards, expected_rewards, rtol=0, atol=1e-4, err_msg="rewards over 300 steps")
 
 
 def reward_at(task: str, qpos: dict | None = None, qvel: dict | None = None) -> float:
@@ -206,16 +253,21 @@ def test_reacher_three_target_is_reachable():
         assert np.linalg.norm(env.physics.named.model.geom_pos["target", :2]) <= 0.2 < 0.27
 
 
-def test_longer_floor_only_where_running_backwards():
+def test_floor_lengths_as_in_mmbench():
+    """MMBench's walker and cheetah copies (used by all their tasks) have a floor twice as long as
+    dm_control's; the new legged bodies have a 200 m floor; the hopper keeps the stock one."""
+
     def floor_half_length(task):
         physics = dmc_ext.load(task, seed=0).physics
-        planes = physics.model.geom_type == 0  # mjGEOM_PLANE
+        planes = physics.model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
         return float(physics.model.geom_size[planes][0, 0])
 
-    assert (
-        floor_half_length("walker-walk-backward") == 500 and floor_half_length("walker-run-backward") == 500
-    )
-    assert floor_half_length("cheetah-run-backward") == 200 and floor_half_length("cheetah-jump") == 100
+    assert floor_half_length("walker-walk-backward") == floor_half_length("walker-run-backward") == 500
+    for task in ("cheetah-run-backward", "cheetah-run-front", "cheetah-run-back", "cheetah-jump"):
+        assert floor_half_length(task) == 200
+    for task in ("jumper-jump", "spinner-spin", "giraffe-run"):
+        assert floor_half_length(task) == 200
+    assert floor_half_length("hopper-hop-backward") == 50
 
 
 @pytest.mark.parametrize(
@@ -235,10 +287,12 @@ def test_new_bodies_match_the_described_structure(task, mass, friction, gears, l
     np.testing.assert_allclose(model.actuator_gear[:, 0], gears)
     np.testing.assert_allclose(model.actuator_ctrlrange, [[-1, 1]] * len(gears))
     assert list(model.jnt_limited[:3]) == [0, 0, 0]  # planar root: slide x, slide z, hinge y
+    # as in MMBench every body geom (eyes included) collides; only MuJoCo's parent-child filter applies
+    assert model.geom_contype[body_geoms].all() and model.geom_conaffinity[body_geoms].all()
+    assert model.nexclude == 0 and model.npair == 0
     if leg_range is not None:
         np.testing.assert_allclose(np.degrees(model.jnt_range[3:]), [[-leg_range, leg_range]] * len(gears))
         np.testing.assert_allclose(model.jnt_stiffness[3:], 220)
-        assert not model.geom_contype[body_geoms].any()  # the legs meet inside the torso: no self-contacts
     else:
         neck = model.joint("neck")
         np.testing.assert_allclose(np.degrees(neck.range), [-5, 20])
@@ -251,3 +305,6 @@ def test_reacher_three_structure():
     np.testing.assert_allclose(model.actuator_gear[:, 0], 0.05)
     assert model.opt.timestep == 0.02
     assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    # joints .09 apart; MMBench's hand capsule is .1 long (half-length .05), reaching past the fingertip
+    np.testing.assert_allclose(model.body_pos[model.body("finger").id], [0.09, 0, 0])
+    assert model.geom_size[model.geom("hand").id, 1] == pytest.approx(0.05)

@@ -1,5 +1,6 @@
 """Env layer: registry, MMBench protocol of every task, padding, multitask vector env, embeddings, errors."""
 
+import os
 import subprocess
 import sys
 
@@ -12,18 +13,50 @@ from conftest import ROOT
 CORE_TASKS = [t for s in ("dmcontrol", "mujoco", "metaworld") for t in envs.SUITES[s]]
 
 
+# MMBench's domains and held-out groups with their task counts (tdmpc2/common/__init__.py TASK_SET, tasks.json)
+MMBENCH_SUITE_SIZES = {
+    "dmcontrol": 21, "dmcontrol-ext": 16, "metaworld": 49, "maniskill": 36, "mujoco": 6, "box2d": 8,
+    "robodesk": 6, "ogbench": 12, "pygame": 19, "atari": 27,
+    "dmcontrol-heldout": 12, "maniskill-heldout": 11, "ogbench-heldout": 2, "pygame-heldout": 9,
+}  # fmt: skip
+MMBENCH = np.load(ROOT / "assets" / "mmbench_clip_text_embeddings.npz")
+
+
 def test_suite_sizes_and_order():
-    assert {s: len(t) for s, t in envs.SUITES.items()} == {
-        "dmcontrol": 21,
-        "dmcontrol-ext": 16,
-        "mujoco": 6,
-        "metaworld": 49,
-    }
+    assert {"dmcontrol", "dmcontrol-ext", "dmcontrol-heldout", "mujoco", "metaworld"} <= set(envs.SUITES)
+    for suite, names in envs.SUITES.items():
+        assert len(names) == MMBENCH_SUITE_SIZES[suite], suite
     assert envs.SUITES["dmcontrol"][:3] == ("walker-stand", "walker-walk", "walker-run")
     assert envs.SUITES["metaworld"][0] == "mw-assembly" and envs.SUITES["metaworld"][-1] == "mw-hand-insert"
     assert "mw-shelf-place" not in envs.TASKS
     assert max(s.obs_dim for s in envs.TASKS.values()) <= envs.MAX_OBS_DIM
     assert max(s.action_dim for s in envs.TASKS.values()) <= envs.MAX_ACTION_DIM
+
+
+def test_every_task_has_mmbench_action_dim_and_episode_length():
+    """tasks.json's action_dim and max_episode_steps (as shipped beside MMBench's task vectors)."""
+    dims = zip(MMBENCH["action_dim"], MMBENCH["max_episode_steps"], strict=True)
+    table = dict(zip(MMBENCH["names"].tolist(), dims, strict=True))
+    for name, spec in envs.TASKS.items():
+        assert (spec.action_dim, spec.episode_length) == tuple(int(v) for v in table[name]), name
+
+
+def test_soup_and_heldout_are_mmbench_mixtures():
+    names = MMBENCH["names"].tolist()
+    assert len(names) == 234
+    soup_domains = [d for d in envs.SOUP_DOMAINS if d in envs.SUITES]
+    built = [t for d in soup_domains for t in envs.SUITES[d]]
+    assert set(built) <= set(names[:200]) and not set(built) & set(names[200:])
+    assert sum(MMBENCH_SUITE_SIZES[d] for d in envs.SOUP_DOMAINS) == 200
+    assert sum(MMBENCH_SUITE_SIZES[d] for d in envs.HELDOUT_DOMAINS) == 34
+    assert [t for t in names[200:] if t in envs.TASKS] == [
+        t for d in envs.HELDOUT_DOMAINS if d in envs.SUITES for t in envs.SUITES[d]
+    ]
+    if all(d in envs.SUITES for d in envs.SOUP_DOMAINS):
+        assert len(envs.resolve_tasks("soup")) == 200
+    else:
+        with pytest.raises(envs.NotAvailableError, match="not build yet"):
+            envs.resolve_tasks("soup")
 
 
 @pytest.mark.parametrize("task", CORE_TASKS)
@@ -43,7 +76,8 @@ def test_task_random_episode(task):
         assert not terminated
         assert truncated == (t == spec.episode_length)
     assert 0.0 <= info["score"] <= 1.0
-    assert np.isnan(info["success"]) == (spec.suite != "metaworld")
+    assert spec.has_success == (spec.suite == "metaworld")
+    assert info["success"] in (0.0, 1.0) and (spec.has_success or info["success"] == 0.0)
     if spec.suite == "metaworld":
         assert info["score"] == info["success"]
     else:
@@ -146,10 +180,10 @@ def test_multitask_vector_env_mixed_lengths():
 def test_embeddings_distinct_and_meaningful():
     texts = [s.instruction for s in envs.TASKS.values()]
     assert len(set(texts)) == len(texts), "two registered tasks share an instruction"
-    emb = envs.task_embeddings(list(envs.TASKS))
+    emb = envs.task_embeddings(list(envs.TASKS), encoder="minilm")
     assert emb.shape == (len(envs.TASKS), 384) and emb.dtype == np.float32
     assert len({row.tobytes() for row in emb}) == len(emb)
-    e = envs.task_embeddings(["walker-walk", "walker-run", "mw-assembly"])
+    e = envs.task_embeddings(["walker-walk", "walker-run", "mw-assembly"], encoder="minilm")
     cos = (e / np.linalg.norm(e, axis=1, keepdims=True)) @ (e / np.linalg.norm(e, axis=1, keepdims=True)).T
     assert cos[0, 1] > cos[0, 2]
 
@@ -159,7 +193,29 @@ def test_shipped_embeddings_match_fresh_computation():
     pytest.importorskip("sentence_transformers")
     names = list(envs.TASKS)
     fresh = envs.compute_minilm([envs.TASKS[n].instruction for n in names])
-    np.testing.assert_allclose(envs.task_embeddings(names), fresh, atol=1e-5)
+    np.testing.assert_allclose(envs.task_embeddings(names, encoder="minilm"), fresh, atol=1e-5)
+
+
+def test_mmbench_vectors_are_the_benchmarks():
+    """The default encoder: MMBench's 512-d vectors, unnormalised, shared where MMBench's texts are the same."""
+    names = list(envs.TASKS)
+    emb = envs.task_embeddings(names)
+    assert emb.shape == (len(names), 512) and emb.dtype == np.float32
+    table = dict(zip(MMBENCH["names"].tolist(), MMBENCH["embeddings"], strict=True))
+    np.testing.assert_array_equal(emb, np.stack([table[n] for n in names]))
+    norms = np.linalg.norm(emb, axis=1)
+    assert norms.min() > 14.5 and norms.max() < 17.5
+    for a, b in [("cartpole-balance", "cartpole-balance-sparse"), ("finger-turn-easy", "finger-turn-hard")]:
+        np.testing.assert_array_equal(*envs.task_embeddings([a, b]))
+    assert not np.array_equal(*envs.task_embeddings(["walker-walk", "walker-run"]))
+    vec = envs.make_multitask_env(["walker-walk", "mw-reach"], seed=0)
+    assert vec.encoder == "mmbench" and vec.task_embeddings.shape == (2, 512)
+    vec.close()
+
+
+def test_mmbench_vector_missing_names_the_way_out():
+    with pytest.raises(envs.NotAvailableError, match="my-own-task.*--embedding minilm"):
+        envs.mmbench_embeddings(["walker-walk", "my-own-task"])
 
 
 def test_onehot_uses_registry_index():
@@ -180,10 +236,44 @@ def test_bad_names_raise_value_error():
     assert envs.resolve_tasks(suite="mujoco", tasks=["walker-walk"]) == ["walker-walk"]
 
 
-def test_dmcontrol_ext_without_module_is_a_clear_error(monkeypatch):
-    monkeypatch.setitem(sys.modules, "dmc_ext", None)  # makes `import dmc_ext` fail
-    with pytest.raises(envs.NotAvailableError, match="not available yet"):
+def test_dmcontrol_ext_without_dm_control_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "dm_control", None)  # makes `import dm_control` fail
+    with pytest.raises(envs.NotAvailableError, match="pip install dm-control"):
         envs.make_env("giraffe-run", 0)
+
+
+def test_inverted_pendulum_pays_nothing_from_the_falling_substep():
+    """MMBench: a sub-step whose env reports the fall already pays 0, and so does every later one."""
+    import gymnasium as gym
+
+    env = envs.make_env("mujoco-inverted-pendulum", seed=4)
+    env.reset(seed=4)
+    reference = gym.make("InvertedPendulum-v4").unwrapped
+    reference.reset(seed=4)
+    fallen, expected, got = False, [], []
+    for _ in range(40):
+        total = 0.0
+        for _ in range(2):  # action repeat 2, action 1 * high (3)
+            _, r, terminated, _, _ = reference.step(np.array([3.0]))
+            fallen = fallen or terminated
+            total += 0.0 if fallen else r
+        expected.append(total)
+        got.append(env.step(np.ones(1))[1])
+    assert fallen and 0 < sum(expected) < 40, "the pole should fall within 40 steps under a constant push"
+    assert got == expected
+
+
+def test_mujoco_gl_is_picked_when_unset():
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    code = "import os, envs; e = envs.make_env('walker-walk', 0); e.reset(); e.step([0.0] * 6); print(os.environ['MUJOCO_GL'])"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] in ("egl", "osmesa", "disable")
+
+
+@pytest.mark.parametrize("task", list(envs.TASKS))
+def test_gymnasium_env_checker(task):
+    envs.check_task(task)
 
 
 def test_missing_package_names_pip_package(monkeypatch):

@@ -3,11 +3,14 @@
 MMBench (Hansen et al., "Learning Massively Multitask World Models for Continuous Control", the Newt paper)
 extends the DMControl suite with reward variants of stock bodies and four new bodies. This module rebuilds
 them on top of `dm_control.suite`: the stock bodies load dm_control's own MJCF from the installed package
-(changed in memory where a task needs it), the new bodies load this project's MJCF files in `assets/`
-(`reacher_three.xml`, `jumper.xml`, `spinner.xml`, `giraffe.xml`). Every reward is built from
-`dm_control.utils.rewards.tolerance` and lies in [0, 1] per control step; every episode is 1000 control steps
-(500 agent steps with MMBench's action repeat of 2). `load(task, seed)` returns a
-`dm_control.rl.control.Environment`, exactly like `dm_control.suite.load(..., task_kwargs={"random": seed})`.
+(with the longer floor of MMBench's copy where it has one), the new bodies load this project's MJCF files in
+`suites/assets/` (`reacher_three.xml`, `jumper.xml`, `spinner.xml`, `giraffe.xml`), written from the physical
+facts of MMBench's files (geometry, masses, joints, actuators, contacts, options). Every task reproduces
+MMBench's own rollouts (`tests/data/dmc_ext_reference_rollouts.npz`, dm-control 1.0.28, mujoco 3.3.0;
+checked by `tests/test_dmc_ext.py`). Every reward is built from `dm_control.utils.rewards.tolerance` and lies
+in [0, 1] per control step; every episode is 1000 control steps (500 agent steps with MMBench's action
+repeat of 2). `load(task, seed)` returns a `dm_control.rl.control.Environment`, exactly like
+`dm_control.suite.load(..., task_kwargs={"random": seed})`.
 
 Notation: tol(x, [lo, hi], m, sigmoid, v) = `rewards.tolerance` (1 inside the bounds, falling to v at
 distance m outside; gaussian with v = 0.1 unless stated). speed = forward velocity of the torso subtree,
@@ -15,10 +18,10 @@ angmom = its angular momentum about y.
 
 | task | body | reward per control step |
 |---|---|---|
-| walker-walk/run-backward | walker, floor twice as long | stand * (5 tol(-speed, [S, inf), S/2, linear, .5) + 1) / 6, S = 1 / 8 |
-| cheetah-run-backward | cheetah, floor twice as long | tol(-speed, [8, inf), 8, linear, 0) |
-| cheetah-run-front/back | cheetah | lift the back/front foot and the torso to 1.2 while running at >= 6 |
-| cheetah-jump | cheetah | mean over both feet of: stand on the other foot at height 1.2, speed within +-0.5 |
+| walker-walk/run-backward | walker, 2x floor | stand * (5 tol(-speed, [S, inf), S/2, linear, .5) + 1) / 6, S = 1 / 8 |
+| cheetah-run-backward | cheetah, 2x floor | tol(-speed, [8, inf), 8, linear, 0) |
+| cheetah-run-front/back | cheetah, 2x floor | lift the back/front foot and the torso to 1.2 while running at >= 6 |
+| cheetah-jump | cheetah, 2x floor | mean over both feet of: stand on the other foot at height 1.2, speed within +-0.5 |
 | hopper-hop-backward | hopper | [torso-foot height in [0.6, 2]] * tol(-speed, [1, inf), 0.5, linear, .5) |
 | reacher-three-easy/hard | 3-link reacher | [finger within target radius (0.05 / 0.015) + finger radius] |
 | cup-spin | ball-in-cup | (1 - in_cup) (tol(dist, [.5, inf), .25, lin, .5) + 2 tol(ball speed, [6, inf), 3, lin, .5)) / 3 |
@@ -26,6 +29,14 @@ angmom = its angular momentum about y.
 | jumper-jump, spinner-jump | jumper / spinner | tol(torso height, [1.5, inf), 0.75) |
 | spinner-spin(-backward) | spinner | (2 tol(+-angmom, [8, inf), 8, lin, 0) + 3 tol(+-speed, [8, inf), 8, lin, 0)) / 5 |
 | giraffe-run | giraffe | tol(head height, [.5, inf), .25) * (3 tol(speed, [10, inf), 10, linear, 0) + 1) / 4 |
+
+Bodies (MMBench's): reacher-three = three .09 links (hand capsule .1 long), contacts off; jumper / spinner =
+a ball of radius .22 with two eye spheres and 2 / 5 springy legs (hinges at its centre, +-35 deg, stiffness
+220), 2 kg; giraffe = a cheetah-like runner with a stiff, weakly actuated long neck and a head, 16 kg.
+In these three legged bodies every geom may touch every geom of a body that is not its parent or child:
+the legs of the jumper and spinner touch each other, the giraffe's neck its front thigh. "2x floor": the floor
+plane of MMBench's walker and cheetah copies is twice as long as dm_control's; that only changes the rendered
+plane (MuJoCo planes are infinite for collisions).
 
 Initial states follow the base tasks: cheetah-like bodies (cheetah, jumper, spinner, giraffe) draw every
 limited joint uniformly in its range and settle for 200 physics steps; walker, hopper and reacher draw limited
@@ -244,9 +255,9 @@ TASKS: dict[str, TaskDef] = {
     "walker-walk-backward": backward_walker(1.0),
     "walker-run-backward": backward_walker(8.0),
     "cheetah-run-backward": legged(lambda: stock_model(cheetah, 2.0), run_backward),
-    "cheetah-run-front": legged(lambda: stock_model(cheetah), lambda p: run_on_one_leg(p, "bfoot")),
-    "cheetah-run-back": legged(lambda: stock_model(cheetah), lambda p: run_on_one_leg(p, "ffoot")),
-    "cheetah-jump": legged(lambda: stock_model(cheetah), cheetah_jump),
+    "cheetah-run-front": legged(lambda: stock_model(cheetah, 2.0), lambda p: run_on_one_leg(p, "bfoot")),
+    "cheetah-run-back": legged(lambda: stock_model(cheetah, 2.0), lambda p: run_on_one_leg(p, "ffoot")),
+    "cheetah-jump": legged(lambda: stock_model(cheetah, 2.0), cheetah_jump),
     "hopper-hop-backward": TaskDef(hopper.Physics, lambda: stock_model(hopper), BackwardHopper, 0.02),
     "reacher-three-easy": reacher_three(0.05),
     "reacher-three-hard": reacher_three(0.015),
@@ -261,11 +272,8 @@ TASKS: dict[str, TaskDef] = {
 assert tuple(TASKS) == TASK_NAMES
 
 
-def load(task: str, seed: int) -> control.Environment:
-    """Builds a dmcontrol-ext task as a dm_control Environment seeded with `seed` (1000 control steps)."""
-    if task not in TASKS:
-        raise ValueError(f"unknown dmcontrol-ext task {task!r}; valid: {', '.join(TASK_NAMES)}")
-    spec = TASKS[task]
+def build(spec: TaskDef, seed: int) -> control.Environment:
+    """A dm_control Environment of one task definition, seeded with `seed` (1000 control steps)."""
     physics = spec.physics.from_xml_string(*spec.model())
     return control.Environment(
         physics,
@@ -273,3 +281,10 @@ def load(task: str, seed: int) -> control.Environment:
         time_limit=EPISODE_CONTROL_STEPS * spec.control_timestep,
         control_timestep=spec.control_timestep,
     )
+
+
+def load(task: str, seed: int) -> control.Environment:
+    """Builds a dmcontrol-ext task as a dm_control Environment seeded with `seed` (1000 control steps)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown dmcontrol-ext task {task!r}; valid: {', '.join(TASK_NAMES)}")
+    return build(TASKS[task], seed)

@@ -1,6 +1,9 @@
-<!-- Three-link planar reacher (MMBench reacher-three-*), written for this project.
-     Three hinges about z: an unlimited shoulder, then two joints limited to +-80 degrees, each link 0.09 long,
-     so the fingertip reaches 0.27 from the base, which covers every target (radius <= 0.20). -->
+<!-- Three-link planar reacher (MMBench reacher-three-easy/-hard), this project's MJCF of MMBench's body
+     (nicklashansen/newt, tdmpc2/envs/tasks/reacher_three_links.xml): the same geometry, masses, joints and
+     actuators, so rollouts match. Three hinges about z: an unlimited shoulder, then two joints limited to
+     +-80 degrees, the joints .09 apart; the fingertip sits .09 past the wrist, so it reaches .27 from the
+     base, which covers every target (radius <= .20). The hand capsule is .1 long, reaching .01 past the
+     fingertip's centre (as in MMBench; its length sets the hand's mass and inertia). Contacts are off. -->
 <mujoco model="three-link planar reacher">
   <include file="./common/skybox.xml"/>
   <include file="./common/visual.xml"/>
@@ -34,7 +37,7 @@
         <geom name="forearm" fromto="0 0 0 .09 0 0"/>
         <body name="hand" pos=".09 0 0">
           <joint name="wrist" limited="true" range="-80 80"/>
-          <geom name="hand" fromto="0 0 0 .08 0 0"/>
+          <geom name="hand" fromto="0 0 0 .1 0 0"/>
           <body name="finger" pos=".09 0 0">
             <camera name="hand" pos="0 0 .2" mode="track"/>
             <geom name="finger" type="sphere" size=".01" material="effector"/>

@@ -1,68 +1,79 @@
-<!-- Spinner (MMBench spinner-*), written for this project: the jumper's torso with five evenly spaced legs
-     (one straight up), so the body can roll like a star-shaped wheel or push itself off the floor.
-     Body parts do not collide with each other (the legs meet inside the torso), only with the floor. -->
+<!-- Spinner (MMBench spinner-spin, -spin-backward, -jump), this project's MJCF of MMBench's spinner body
+     (nicklashansen/newt, tdmpc2/envs/tasks/spinner.xml): the same geometry, masses, joints, actuators and
+     contacts, so rollouts match. The jumper's ball and eyes with five springy legs instead of two, spread
+     evenly (72 degrees apart, one straight up), so that the body can roll like a star-shaped wheel or push
+     itself off the floor. Every geom collides (contype = conaffinity = 1): legs with the floor and with each
+     other (sibling bodies that cross inside the ball), eyes with the floor; the ball and its own legs never
+     touch (MuJoCo skips parent-child pairs). -->
 <mujoco model="spinner">
   <include file="./common/skybox.xml"/>
   <include file="./common/visual.xml"/>
   <include file="./common/materials.xml"/>
 
+  <!-- All masses come from the geom volumes at one density, then scaled to 2 kg in total. -->
   <compiler settotalmass="2"/>
   <statistic center="0 0 .7" extent="2"/>
   <option timestep="0.01"/>
 
   <default>
     <default class="body">
-      <joint type="hinge" axis="0 1 0" limited="true" range="-35 35" stiffness="220" damping="5" armature=".1"/>
-      <geom contype="0" conaffinity="1" condim="3" friction=".15 .1 .1" material="self"/>
+      <joint type="hinge" axis="0 1 0" limited="true" stiffness="8" damping=".01" armature=".1"/>
+      <geom contype="1" conaffinity="1" condim="3" friction=".15 .1 .1" material="self"/>
+      <!-- A leg: stiff spring to its rest angle, +-35 degrees of travel. -->
       <default class="leg">
+        <joint range="-35 35" stiffness="220" damping="5"/>
         <geom type="capsule" fromto="0 0 0 0 0 .566" size=".052"/>
       </default>
       <default class="foot">
         <geom type="sphere" pos="0 0 .566" size=".078"/>
       </default>
+      <default class="eye">
+        <geom type="sphere" size=".037" material="eye"/>
+      </default>
     </default>
     <default class="root">
-      <joint limited="false" damping="0" armature="0" stiffness="0"/>
-    </default>
-    <default class="eye">
-      <geom type="sphere" size=".03" contype="0" conaffinity="0" material="effector"/>
+      <joint limited="false" stiffness="0" damping="0" armature="0"/>
     </default>
     <motor ctrllimited="true" ctrlrange="-1 1" gear="100"/>
   </default>
 
   <worldbody>
-    <geom name="ground" type="plane" conaffinity="1" pos="0 0 0" size="200 .8 .5" material="grid"/>
+    <geom name="ground" type="plane" conaffinity="1" pos="98 0 0" size="200 .8 .5" material="grid"/>
     <body name="torso" pos="0 0 .9" childclass="body">
       <light name="light" pos="0 0 2" mode="trackcom"/>
       <camera name="side" pos="0 -3 0" quat="0.707 0.707 0 0" mode="trackcom"/>
+      <camera name="back" pos="-1.8 -1.3 .8" xyaxes=".45 -.9 0 .3 .15 .94" mode="trackcom"/>
       <joint name="rootx" type="slide" axis="1 0 0" class="root"/>
       <joint name="rootz" type="slide" axis="0 0 1" class="root"/>
       <joint name="rooty" type="hinge" axis="0 1 0" class="root"/>
       <geom name="torso" type="sphere" size=".22"/>
-      <geom name="eye_left" class="eye" pos=".2 -.08 .08"/>
-      <geom name="eye_right" class="eye" pos=".2 .08 .08"/>
+      <!-- The eyes sit on the camera side (-y), one either side of the top. -->
+      <geom name="eye_left" class="eye" pos="-.06 -.16 .12"/>
+      <geom name="eye_right" class="eye" pos=".06 -.16 .12"/>
+      <!-- The legs' local +z points along the leg; leg0 points straight up, the others follow every 72
+           degrees about y (leg1 forward and up, leg2 and leg3 below, leg4 back and up). -->
       <body name="leg0" euler="0 0 0">
-        <joint name="leg0"/>
+        <joint name="leg0" class="leg"/>
         <geom name="leg0" class="leg"/>
         <geom name="foot0" class="foot"/>
       </body>
       <body name="leg1" euler="0 72 0">
-        <joint name="leg1"/>
+        <joint name="leg1" class="leg"/>
         <geom name="leg1" class="leg"/>
         <geom name="foot1" class="foot"/>
       </body>
       <body name="leg2" euler="0 144 0">
-        <joint name="leg2"/>
+        <joint name="leg2" class="leg"/>
         <geom name="leg2" class="leg"/>
         <geom name="foot2" class="foot"/>
       </body>
       <body name="leg3" euler="0 216 0">
-        <joint name="leg3"/>
+        <joint name="leg3" class="leg"/>
         <geom name="leg3" class="leg"/>
         <geom name="foot3" class="foot"/>
       </body>
       <body name="leg4" euler="0 288 0">
-        <joint name="leg4"/>
+        <joint name="leg4" class="leg"/>
         <geom name="leg4" class="leg"/>
         <geom name="foot4" class="foot"/>
       </body>
