@@ -2,28 +2,87 @@
 
 The first experiment of the paper (its Figure 1): standard PPO against PPO whose actor and critic read a
 latent state z = phi(s) trained with predictive (model-based) objectives, as MR.Q's encoder is
-(Fujimoto et al., 2025, "Towards General-Purpose Model-Free Reinforcement Learning"). Plain PPO follows
-CleanRL's `ppo_continuous_action.py` (Huang et al., 2022, "The 37 Implementation Details of PPO") in every
-detail: a vector of gymnasium envs, observation normalisation and discounted-return reward scaling (both
-clipped to +-10), GAE(lambda), minibatch epochs, the clipped surrogate, the clipped value loss, an entropy
-bonus, global gradient-norm clipping, linear learning-rate annealing, a state-independent log-std and
-orthogonal initialisation. The normalisation statistics are this file's own running mean/variance (one for
-observations, one for the discounted return), shared by all sub-envs (CleanRL's wrappers keep one per
-sub-env), stored in every checkpoint and frozen during evaluation (deterministic mean action, actions
-clipped to the action bounds as CleanRL's ClipAction does).
+(Fujimoto et al., 2025, "Towards General-Purpose Model-Free Reinforcement Learning").
 
-Truncation (gymnasium 1.x, SAME_STEP autoreset): when sub-env i ends an episode, the returned observation is
-already the next episode's reset observation and `infos["final_obs"][i]` is the true last one. A truncated
-step is bootstrapped from V(final_obs); only a termination is terminal; the GAE recursion never crosses the
-reset step.
+Plain PPO (`--no-mb-rep` and the other defaults) computes what CleanRL's `ppo_continuous_action.py` computes
+(Huang et al., 2022, "The 37 Implementation Details of PPO"; CleanRL master, written for gymnasium 0.29.1,
+and its gymnasium-1.x port, vwxyzjn/cleanrl PR #516, which uses SAME_STEP autoreset as this file does).
+Checked on CPU: with the same seed and flags, the weights after training are bitwise equal to those
+PR #516's script saves when run on this project's gymnasium 1.4 (given the observation space its
+TransformObservation call lacks, below), on Hopper-v4 (2 envs x 256 steps x 3 iterations, terminations)
+and HalfCheetah-v4 (1100 steps x 2 iterations: a truncation and a remainder minibatch). What is matched:
+
+- Each sub-env is gymnasium's `gym.make(env_id)` wrapped, innermost first, in FlattenObservation,
+  RecordEpisodeStatistics, ClipAction, NormalizeObservation, TransformObservation (clip to +-10),
+  NormalizeReward(gamma) and TransformReward (clip to +-10): gymnasium's single-env wrappers, so every
+  sub-env keeps its own statistics, inside a SyncVectorEnv with SAME_STEP autoreset (a finished sub-env is
+  reset within the same `step`; the returned observation is the new episode's, infos["final_obs"] the last
+  one). The sampled action is stored unclipped; ClipAction clips what the simulator gets.
+- Observation statistics (running mean/variance, Chan et al.'s parallel update from mean 0, variance 1,
+  count 1e-4) are updated with every observation a sub-env's wrapper sees, before it is normalised:
+  the first reset observation, each step's observation and, at an episode end, both the final observation
+  and the next episode's reset observation (the autoreset passes through the wrappers).
+  o' = clip(float32((o - mean) / sqrt(var + 1e-8)), -10, 10).
+- Reward scaling, per sub-env: G <- gamma (1 - term_t) G + r_t, with term_t the current step's termination;
+  the return statistics are updated with G every step, then r' = clip(r_t / sqrt(var_G + 1e-8), -10, 10).
+  G is never reset on a truncation or a reset, and a terminal step leaves G = r_t, which the next episode
+  carries on from. gymnasium 0.29.1 (CleanRL master's pin) and 1.4 agree on this; gym's wrapper, which
+  CleanRL's first versions used, and early gymnasium releases instead set G = 0 after every termination or
+  truncation, after scaling the reward.
+- done = term | trunc. By default a truncation is treated as a termination: no bootstrap from the final
+  observation, exactly as CleanRL (`--bootstrap-truncation` changes this, below).
+- GAE(lambda) over the rollout, returns R = A + V; each epoch reshuffles the flat batch index with numpy's
+  global RNG (`np.random.shuffle`, the same array shuffled again each epoch) and takes minibatches of
+  batch_size // num_minibatches in order (a remainder forms a last, smaller minibatch); advantages are
+  normalised per minibatch (unbiased std + 1e-8); the clipped surrogate, the clipped value loss and the
+  entropy bonus are summed; the global gradient norm is clipped to 0.5; Adam (eps 1e-5); the learning rate
+  is frac * lr with frac = 1 - (iteration - 1) / num_iterations; with --target-kl the epochs stop once the
+  last minibatch's approximate KL exceeds it. num_iterations = total_timesteps // (num_envs * num_steps).
+- Networks: separate actor and critic Tanh MLPs (64x64 at `small`), orthogonal initialisation (gain sqrt 2,
+  heads 0.01 and 1.0), a state-independent log-std initialised to 0, built in CleanRL's order (critic
+  first) so that a seed gives the same initial weights. Seeding as CleanRL: python, numpy and torch with
+  --seed, cudnn deterministic, sub-env i reset with seed + i.
+
+gymnasium 1.4 also has vector wrappers (`gymnasium.wrappers.vector.NormalizeObservation` /
+`NormalizeReward`) that keep one set of statistics for all sub-envs, update them with the whole batch and,
+under SAME_STEP autoreset, see only the observations `step` returns, so they never update with (nor
+normalise) a final observation. CleanRL does not use them and neither does this file. gymnasium 1.4
+requires TransformObservation's observation-space argument, which CleanRL's call omits; the clip does not
+change the space, so it is passed unchanged (no numerical effect).
+
+What differs from CleanRL's script, exactly:
+
+- `--bootstrap-truncation` (off by default): a truncated step is bootstrapped from V(final_obs), the
+  wrapper-normalised infos["final_obs"]; only a termination is terminal; the GAE recursion still never
+  crosses the reset step.
+- Evaluation: CleanRL's training script does not evaluate (its optional post-training `cleanrl_utils`
+  evaluation rebuilds the wrapped env with fresh, updating statistics and samples stochastic actions).
+  Here evaluations run at step 0, every --eval-every steps and at the end, on separate envs without the
+  normalisers: the deterministic mean action clipped to the action bounds, observations normalised with
+  the training statistics frozen (the sub-envs' statistics merged by Chan's formula, which for --num-envs 1
+  are sub-env 0's own), raw (unscaled) episode returns. Evaluation draws from no global RNG, so it does not
+  change training.
+- Logging: train.csv and TensorBoard `losses/` hold means over all minibatches of an update (CleanRL logs
+  the last minibatch's values and the mean clipfrac); steps/s leaves out the step-0 evaluation.
+- Checkpoints (CleanRL saves only the final weights): networks, optimisers, RNG states and every sub-env's
+  wrapper state (observation and return statistics, the accumulator G). A resume resets the envs, since
+  simulator states are not saved: episodes in progress are cut and the reset observations enter the
+  statistics, as any reset's do.
+- Input checks: a configuration whose minibatches would hold fewer than 2 samples is refused (CleanRL
+  would normalise a single advantage into NaN); `--device` replaces CleanRL's `--cuda`.
 
 PPO losses on a minibatch (ratio rho = pi(a|s) / pi_old(a|s), A normalised per minibatch):
 
     L_pi = mean(max(-A rho, -A clip(rho, 1 - eps, 1 + eps)))
     L_V  = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2))     (--clip-vloss)
     L    = L_pi - c_ent H[pi] + c_V L_V
+    delta_t = r_t + gamma (1 - done_t) V(s_{t+1}) - V(s_t)                                    (default, CleanRL)
     delta_t = r_t + gamma (1 - term_t) V'_{t+1} - V(s_t),  V'_{t+1} = V(final_obs_t) if trunc_t else V(s_{t+1})
+                                                                                       (--bootstrap-truncation)
     A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},    R_t = A_t + V(s_t)
+
+(s_{t+1} is the observation `step` returned, the next episode's first one where step t ended an episode;
+r_t is the scaled reward.)
 
 `--mb-rep` adds an encoder z = phi(s) (Linear-LayerNorm-ELU, twice, as MR.Q's state encoder) read by the
 actor and critic heads, an action embedding z_a = ELU(W a) and a latent model g(z, z_a) -> (z', r, d).
@@ -39,9 +98,10 @@ MR.Q's two-hot classification because scaled rewards are clipped to +-10 and nea
 z.detach(), as MR.Q does (value and policy never shape its encoder). It is the default because summing the
 losses under PPO's global norm clip (0.5) lets the representation gradient decide how far the policy moves.
 `--rep-optimizer joint` adds `--rep-coef * L_rep` to the PPO loss under one optimiser and lets the PPO
-gradient reach phi as well. One representation update per PPO minibatch, on `minibatch_size` windows
-sampled from the current rollout; phi_bar <- lerp(phi_bar, phi, --rep-tau) after each.
-`--no-mb-rep` (default) is plain PPO: separate actor and critic MLPs on the normalised raw state.
+gradient reach phi as well. One representation update per PPO minibatch, on as many windows as the
+minibatch has samples, drawn from the current rollout; phi_bar <- lerp(phi_bar, phi, --rep-tau) after each.
+The environment pipeline, the PPO update and the evaluation are the same in both modes; the
+representation's successor targets s'_i are the wrapper-normalised final observations at episode ends.
 
 Model sizes (`--model-size`; the actor and critic trunks are identical in both modes: `layers` Tanh layers
 of width `hidden` each; `latent` is the width of z, of the encoder and of the latent model, whose action
@@ -73,12 +133,13 @@ Default hyperparameters (source: CleanRL `ppo_continuous_action.py` unless marke
 | --update-epochs | 10 | | --rep-horizon | 5 (MR.Q enc_horizon) |
 | --norm-adv | True | | --rep-lr / --rep-tau | 3e-4 (this project) / 0.01 (ScaleMRL EMA) |
 | --eval-every | 50,000 (this project) | | --eval-episodes | 10 (MR.Q) |
+| --bootstrap-truncation | False (= CleanRL) | | | |
 
 Outputs (run dir): config.json, eval.csv (`step,wallclock_s,task,suite,episode_return,score,success`; task =
 env id; score = MMBench score for the two gym envs whose protocol MMBench keeps exactly, HalfCheetah-v4 ->
 clip(R,0,15000)/15000 and Reacher-v4 -> 1 + clip(R,-50,0)/50, suite "mujoco"; otherwise suite "gym" and score
-empty), train.csv, TensorBoard, checkpoints/{latest,step_N}.pt (networks, optimisers, normalisation
-statistics, counters, RNG states; a resume resets the envs, since simulator states are not saved). The last
+empty), train.csv, TensorBoard, checkpoints/{latest,step_N}.pt (networks, optimisers, every sub-env's
+normalisation state, counters, RNG states; a resume needs the same --num-envs and resets the envs). The last
 line printed is `final: step=<N> avg_score=<X.XXX>` where avg_score is the MMBench score when the env has one
 and the mean evaluation return otherwise.
 
@@ -112,6 +173,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from gymnasium.wrappers.utils import update_mean_var_count_from_moments
 from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
@@ -169,6 +231,8 @@ class Args:
     """global gradient-norm clip (for each optimiser)"""
     target_kl: float | None = None
     """stop the epochs of an update early when the approximate KL exceeds this"""
+    bootstrap_truncation: bool = False
+    """bootstrap a truncated step from V(final observation) (off = CleanRL: a truncation ends the return)"""
     rep_optimizer: Literal["separate", "joint"] = "separate"
     """--mb-rep: `separate` trains the encoder on L_rep alone with its own Adam (heads read z.detach());
     `joint` adds rep_coef * L_rep to the PPO loss under one optimiser"""
@@ -212,6 +276,7 @@ def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
             raise
         # the box's first section is the message; later sections are help text
         body = [line.strip().strip("│").strip() for line in captured.getvalue().splitlines()[1:]]
+        body = [line for line in body if set(line) != {"-"}]  # tyro's dashed rules separate, they say nothing
         end = next((i for i, line in enumerate(body) if set(line) <= set("─╰╯ ")), len(body))
         print(f"error: {' '.join(dict.fromkeys(body[:end]))} (see --help)", file=sys.stderr)
         sys.exit(2)
@@ -266,31 +331,6 @@ def mmbench_score(env_id: str, returns: np.ndarray) -> np.ndarray | None:
         return None
     _, low, high = MMBENCH_SCORES[env_id]
     return (np.clip(returns, low, high) - low) / (high - low)
-
-
-class RunningMeanStd:
-    """Running mean and variance over batches (Chan et al.'s parallel update), in float64 on the host."""
-
-    def __init__(self, shape: tuple[int, ...] = ()):
-        self.mean = np.zeros(shape, np.float64)
-        self.var = np.ones(shape, np.float64)
-        self.count = 1e-4
-
-    def update(self, x: np.ndarray) -> None:
-        batch_mean, batch_var, n = x.mean(0), x.var(0), x.shape[0]
-        delta, total = batch_mean - self.mean, self.count + n
-        self.mean = self.mean + delta * n / total
-        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
-        self.count = total
-
-    def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
-        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip).astype(np.float32)
-
-    def state_dict(self) -> dict:
-        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.mean, self.var, self.count = state["mean"].copy(), state["var"].copy(), state["count"]
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -354,8 +394,9 @@ class Agent(nn.Module):
             self.encoder = StateEncoder(obs_dim, size["latent"])
             self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
             self.model = LatentModel(size["latent"], action_dim)
-        self.actor_mean = tanh_mlp(head_in, size["hidden"], size["layers"], action_dim, out_std=0.01)
+        # critic before actor, as CleanRL builds them, so that a seed gives CleanRL's initial weights
         self.critic = tanh_mlp(head_in, size["hidden"], size["layers"], 1, out_std=1.0)
+        self.actor_mean = tanh_mlp(head_in, size["hidden"], size["layers"], action_dim, out_std=0.01)
         self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -397,17 +438,23 @@ def compute_gae(
     last_value: torch.Tensor,
     terminations: torch.Tensor,
     truncations: torch.Tensor,
-    final_values: torch.Tensor,
     gamma: float,
     gae_lambda: float,
+    final_values: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and returns for (T, N) rollouts. Step t goes from obs[t] to obs[t+1], which is a reset
-    observation if step t ended the episode; final_values[t] = V(final_obs) is read where truncations[t].
-    last_value (N,) is V of the observation after the rollout. Returns (advantages, returns)."""
+    observation if step t ended the episode; last_value (N,) is V of the observation after the rollout.
+    final_values None (CleanRL): a truncation ends the return as a termination does. final_values (T, N) =
+    V(final_obs), read only where truncated: a truncated step is bootstrapped from it (--bootstrap-truncation).
+    Returns (advantages, returns)."""
+    dones = torch.maximum(terminations, truncations)
     next_values = torch.cat([values[1:], last_value[None]], 0)
-    next_values = torch.where(truncations.bool(), final_values, next_values) * (1.0 - terminations)
+    if final_values is None:
+        next_values = next_values * (1.0 - dones)
+    else:
+        next_values = torch.where(truncations.bool(), final_values, next_values) * (1.0 - terminations)
     deltas = rewards + gamma * next_values - values
-    not_done = 1.0 - torch.maximum(terminations, truncations)
+    not_done = 1.0 - dones
     advantages = torch.zeros_like(rewards)
     running = torch.zeros_like(last_value)
     for t in reversed(range(rewards.shape[0])):
@@ -493,10 +540,12 @@ def update(agent: Agent, optimizers: dict, rollout: dict[str, torch.Tensor], arg
     minibatch = batch_size // args.num_minibatches
     joint = args.rep_optimizer == "joint"
     metrics: dict[str, list[torch.Tensor]] = {}
+    order = np.arange(batch_size)
     for _ in range(args.update_epochs):
-        order = torch.randperm(batch_size, device=flat["rewards"].device)
-        for start in range(0, minibatch * args.num_minibatches, minibatch):
-            idx = order[start : start + minibatch]
+        np.random.shuffle(order)  # numpy's global RNG, reshuffling the same array each epoch, as CleanRL
+        order_on_device = torch.as_tensor(order, device=flat["rewards"].device)
+        for start in range(0, batch_size, minibatch):  # a remainder forms a last, smaller minibatch
+            idx = order_on_device[start : start + minibatch]
             _, logprob, entropy, value = agent.get_action_and_value(flat["obs"][idx], flat["actions"][idx])
             adv = flat["advantages"][idx]
             if args.norm_adv:
@@ -514,7 +563,7 @@ def update(agent: Agent, optimizers: dict, rollout: dict[str, torch.Tensor], arg
             }
             if agent.mb_rep:
                 rep_loss, rep_stats = representation_loss(
-                    agent, sample_windows(rollout, minibatch, args.rep_horizon)
+                    agent, sample_windows(rollout, idx.shape[0], args.rep_horizon)
                 )
                 stats |= rep_stats
                 if joint:
@@ -535,10 +584,85 @@ def update(agent: Agent, optimizers: dict, rollout: dict[str, torch.Tensor], arg
     return {k: torch.stack(v).mean() for k, v in metrics.items()}
 
 
-def make_vector_env(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
+OBS_CLIP = REWARD_CLIP = 10.0  # CleanRL's clip of normalised observations and scaled rewards
+NORM_EPS = 1e-8  # gymnasium's epsilon under the square root of both normalisers
+
+
+def make_env(env_id: str, gamma: float) -> typing.Callable[[], gym.Env]:
+    """One training sub-env with CleanRL's wrapper stack (gymnasium's single-env wrappers, innermost first),
+    so each sub-env keeps its own observation and return statistics."""
+
+    def thunk() -> gym.Env:
+        env = gym.wrappers.FlattenObservation(gym.make(env_id))
+        env = gym.wrappers.RecordEpisodeStatistics(env)  # inside the scaling: logs raw episode returns
+        env = gym.wrappers.ClipAction(env)
+        env = gym.wrappers.NormalizeObservation(env, epsilon=NORM_EPS)
+        # gymnasium 1.x wants the output space; clipping leaves NormalizeObservation's space as it is
+        env = gym.wrappers.TransformObservation(
+            env, lambda obs: np.clip(obs, -OBS_CLIP, OBS_CLIP), env.observation_space
+        )
+        env = gym.wrappers.NormalizeReward(env, gamma=gamma, epsilon=NORM_EPS)
+        return gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -REWARD_CLIP, REWARD_CLIP))
+
+    return thunk
+
+
+def make_train_envs(env_id: str, num_envs: int, gamma: float) -> gym.vector.SyncVectorEnv:
     return gym.vector.SyncVectorEnv(
-        [lambda: gym.make(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+        [make_env(env_id, gamma) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
     )
+
+
+def make_eval_envs(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
+    """Envs without the normalisers: evaluation normalises with frozen training statistics, sums raw rewards."""
+    return gym.vector.SyncVectorEnv(
+        [lambda: gym.wrappers.FlattenObservation(gym.make(env_id)) for _ in range(num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+
+
+def normaliser_states(envs: gym.vector.SyncVectorEnv) -> list[dict]:
+    """Each sub-env's wrapper state: observation and return statistics and the reward accumulator G."""
+
+    def moments(rms) -> dict:
+        return {"mean": np.copy(rms.mean), "var": np.copy(rms.var), "count": rms.count}
+
+    return [
+        {
+            "obs": moments(env.get_wrapper_attr("obs_rms")),
+            "return": moments(env.get_wrapper_attr("return_rms")),
+            "accumulator": np.copy(env.get_wrapper_attr("discounted_reward")),
+        }
+        for env in envs.envs
+    ]
+
+
+def restore_normalisers(envs: gym.vector.SyncVectorEnv, states: list[dict]) -> None:
+    if len(states) != len(envs.envs):
+        raise UsageError(
+            f"checkpoint holds normalisation statistics for {len(states)} sub-envs, this run has "
+            f"{len(envs.envs)}; pass --num-envs {len(states)}"
+        )
+    for env, state in zip(envs.envs, states, strict=True):
+        for attr, key in (("obs_rms", "obs"), ("return_rms", "return")):
+            rms, saved = env.get_wrapper_attr(attr), state[key]
+            rms.mean, rms.var, rms.count = np.copy(saved["mean"]), np.copy(saved["var"]), saved["count"]
+        env.set_wrapper_attr("discounted_reward", np.copy(state["accumulator"]))
+
+
+def frozen_obs_statistics(envs: gym.vector.SyncVectorEnv) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, var) of the sub-envs' observation statistics combined with Chan et al.'s formula (for one
+    sub-env: its own), for evaluation."""
+    first, *others = [env.get_wrapper_attr("obs_rms") for env in envs.envs]
+    mean, var, count = first.mean, first.var, first.count
+    for rms in others:
+        mean, var, count = update_mean_var_count_from_moments(mean, var, count, rms.mean, rms.var, rms.count)
+    return np.copy(mean), np.copy(var)
+
+
+def normalize_frozen(obs: np.ndarray, mean: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """NormalizeObservation's and the clip's arithmetic, without updating the statistics."""
+    return np.clip(np.float32((obs - mean) / np.sqrt(var + NORM_EPS)), -OBS_CLIP, OBS_CLIP)
 
 
 def check_env_id(env_id: str) -> None:
@@ -562,16 +686,16 @@ def check_env_id(env_id: str) -> None:
 
 @torch.no_grad()
 def evaluate(
-    agent: Agent, obs_rms: RunningMeanStd, env_id: str, episodes: int, seed: int, device
+    agent: Agent, obs_stats: tuple[np.ndarray, np.ndarray], env_id: str, episodes: int, seed: int, device
 ) -> np.ndarray:
-    """Returns of `episodes` deterministic (mean-action) episodes, one per parallel env, using the frozen
-    training normalisation statistics."""
-    vec = make_vector_env(env_id, episodes)
+    """Raw returns of `episodes` deterministic (mean-action) episodes, one per parallel env, with the
+    observations normalised by the frozen training statistics obs_stats = (mean, var)."""
+    vec = make_eval_envs(env_id, episodes)
     low, high = vec.single_action_space.low, vec.single_action_space.high
     obs, _ = vec.reset(seed=seed)
     returns, finished = np.zeros(episodes), np.zeros(episodes, bool)
     while not finished.all():
-        action = agent.mean_action(torch.as_tensor(obs_rms.normalize(obs), device=device))
+        action = agent.mean_action(torch.as_tensor(normalize_frozen(obs, *obs_stats), device=device))
         obs, reward, term, trunc, _ = vec.step(np.clip(action.cpu().numpy(), low, high))
         returns += reward * ~finished
         finished |= term | trunc
@@ -594,13 +718,12 @@ class CsvLog:
         self.file.flush()
 
 
-def save_checkpoint(path: Path, agent: Agent, optimizers: dict, obs_rms, ret_rms, meta: dict) -> None:
+def save_checkpoint(path: Path, agent: Agent, optimizers: dict, normalisers: list[dict], meta: dict) -> None:
     state = {
         **meta,
         "agent": agent.state_dict(),
         "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-        "obs_rms": obs_rms.state_dict(),
-        "ret_rms": ret_rms.state_dict(),
+        "normalisers": normalisers,
         "rng": {
             "python": random.getstate(),
             "numpy": np.random.get_state(),
@@ -614,8 +737,8 @@ def save_checkpoint(path: Path, agent: Agent, optimizers: dict, obs_rms, ret_rms
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str, agent: Agent, optimizers: dict, obs_rms, ret_rms, identity: dict) -> dict:
-    """Restores networks, optimisers and normalisation statistics in place; returns the checkpoint."""
+def load_checkpoint(path: str, agent: Agent, optimizers: dict, envs, identity: dict) -> dict:
+    """Restores networks, optimisers and the sub-envs' normalisation state in place; returns the checkpoint."""
     if not Path(path).is_file():
         raise UsageError(f"checkpoint '{path}' does not exist")
     state = torch.load(path, map_location="cpu", weights_only=False)
@@ -624,11 +747,15 @@ def load_checkpoint(path: str, agent: Agent, optimizers: dict, obs_rms, ret_rms,
         raise UsageError(
             f"checkpoint was made for {theirs}, this run is {identity}; pass matching --env-id/--model-size/--mb-rep/--rep-optimizer"
         )
+    if "normalisers" not in state:
+        raise UsageError(
+            f"checkpoint '{path}' has no per-sub-env normalisation state (made by an older ppo_mbrep.py); "
+            "start a fresh run"
+        )
+    restore_normalisers(envs, state["normalisers"])
     agent.load_state_dict(state["agent"])
     for k, o in optimizers.items():
         o.load_state_dict(state["optimizers"][k])
-    obs_rms.load_state_dict(state["obs_rms"])
-    ret_rms.load_state_dict(state["ret_rms"])
     return state
 
 
@@ -661,9 +788,11 @@ def validate(args: Args) -> None:
         raise UsageError(
             f"--total-timesteps {args.total_timesteps} is less than one rollout (num_envs * num_steps = {batch_size})"
         )
-    if batch_size // args.num_minibatches < 2:
+    minibatch = batch_size // args.num_minibatches
+    if minibatch < 2 or batch_size % minibatch == 1:  # one sample would normalise its advantage into NaN
         raise UsageError(
-            f"--num-minibatches {args.num_minibatches} leaves fewer than 2 samples per minibatch of a {batch_size}-step rollout"
+            f"--num-minibatches {args.num_minibatches} leaves a minibatch of fewer than 2 samples in a "
+            f"{batch_size}-step rollout (minibatches of {batch_size} // {args.num_minibatches}, the remainder last)"
         )
     if args.mb_rep and args.rep_horizon > args.num_steps:
         raise UsageError(f"--rep-horizon {args.rep_horizon} exceeds --num-steps {args.num_steps}")
@@ -701,20 +830,18 @@ def run(args: Args) -> None:
 
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
-    envs = make_vector_env(args.env_id, args.num_envs)
+    envs = make_train_envs(args.env_id, args.num_envs, args.gamma)
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     action_dim = int(np.prod(envs.single_action_space.shape))
-    low, high = envs.single_action_space.low, envs.single_action_space.high
     agent = Agent(obs_dim, action_dim, args.model_size, args.mb_rep, args.rep_optimizer == "separate").to(
         device
     )
     optimizers = make_optimizers(agent, args)
-    obs_rms, ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd()
     identity = {"env_id": args.env_id, "model_size": args.model_size, "mb_rep": args.mb_rep}
     identity |= {"rep_optimizer": args.rep_optimizer} if args.mb_rep else {}
     global_step, iteration, elapsed_before = 0, 0, 0.0
     if args.checkpoint is not None:
-        state = load_checkpoint(args.checkpoint, agent, optimizers, obs_rms, ret_rms, identity)
+        state = load_checkpoint(args.checkpoint, agent, optimizers, envs, identity)
         global_step, iteration, elapsed_before = (
             state["global_step"],
             state["iteration"],
@@ -763,7 +890,8 @@ def run(args: Args) -> None:
         return elapsed_before + time.time() - start_time
 
     def run_evaluation() -> float:
-        returns = evaluate(agent, obs_rms, args.env_id, args.eval_episodes, args.seed + 10_000, device)
+        obs_stats = frozen_obs_statistics(envs)
+        returns = evaluate(agent, obs_stats, args.env_id, args.eval_episodes, args.seed + 10_000, device)
         scores = mmbench_score(args.env_id, returns)
         mean_return = float(returns.mean())
         score = None if scores is None else float(scores.mean())
@@ -806,11 +934,8 @@ def run(args: Args) -> None:
         "actions": torch.zeros(shape + (action_dim,), device=device),
         **{k: torch.zeros(shape, device=device) for k in ("logprobs", "rewards", "terminations", "truncations", "dones", "values", "final_values")},
     }  # fmt: skip
-    raw_obs, _ = envs.reset(seed=args.seed + iteration)
-    obs_rms.update(raw_obs)
-    next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), device=device)
-    discounted_return = np.zeros(args.num_envs)
-    episode_return = np.zeros(args.num_envs)
+    reset_obs, _ = envs.reset(seed=args.seed + iteration)  # sub-env i gets seed + i, as CleanRL's reset
+    next_obs = torch.as_tensor(reset_obs, device=device)  # already normalised by the wrappers
     # a fresh run evaluates at step 0; a resume of a finished run evaluates once so it still has a final line
     avg_score = run_evaluation() if global_step == 0 or iteration >= num_iterations else float("nan")
     # steps/s leaves out the step-0 evaluation but counts later ones, as CleanRL's SPS does
@@ -828,32 +953,29 @@ def run(args: Args) -> None:
             rollout["obs"][step] = next_obs
             with torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(next_obs)
-            rollout["actions"][step] = action
+            rollout["actions"][step] = action  # unclipped, as sampled; ClipAction clips what the env gets
             rollout["logprobs"][step] = logprob
             rollout["values"][step] = value
-            raw_obs, reward, term, trunc, infos = envs.step(np.clip(action.cpu().numpy(), low, high))
+            obs, reward, term, trunc, infos = envs.step(action.cpu().numpy())
             done = term | trunc
-            episode_return += reward
-            finished_returns += episode_return[done].tolist()
-            episode_return[done] = 0.0
-            discounted_return = discounted_return * args.gamma + reward
-            ret_rms.update(discounted_return)
-            scaled_reward = np.clip(reward / np.sqrt(ret_rms.var + 1e-8), -10, 10)
-            discounted_return[done] = 0.0
-            obs_rms.update(raw_obs)
-            next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), device=device)
-            successor = next_obs.clone()
+            next_obs = torch.as_tensor(obs, device=device)
+            successor = next_obs
+            # a finished episode's successor is its final observation (normalised by the wrappers too)
             if done.any():
-                final = obs_rms.normalize(np.stack(infos["final_obs"][done]))
+                successor = next_obs.clone()
+                final = np.stack(infos["final_obs"][done])
                 successor[torch.as_tensor(done, device=device)] = torch.as_tensor(final, device=device)
-                if trunc.any():  # other rows keep stale values, which compute_gae reads only where truncated
+                if args.bootstrap_truncation and trunc.any():  # other rows keep stale values, never read
                     with torch.no_grad():
                         rollout["final_values"][step] = torch.where(
                             torch.as_tensor(trunc, device=device), agent.value(successor), 0.0
                         )
+                episodes = infos["final_info"]
+                if "episode" in episodes:  # RecordEpisodeStatistics: raw return of each finished episode
+                    finished_returns += episodes["episode"]["r"][episodes["_episode"]].tolist()
             rollout["next_obs"][step] = successor
             for key, x in (
-                ("rewards", scaled_reward),
+                ("rewards", reward),
                 ("terminations", term),
                 ("truncations", trunc),
                 ("dones", done),
@@ -862,14 +984,17 @@ def run(args: Args) -> None:
         with torch.no_grad():
             advantages, returns = compute_gae(
                 rollout["rewards"], rollout["values"], agent.value(next_obs), rollout["terminations"],
-                rollout["truncations"], rollout["final_values"], args.gamma, args.gae_lambda,
+                rollout["truncations"], args.gamma, args.gae_lambda,
+                rollout["final_values"] if args.bootstrap_truncation else None,
             )  # fmt: skip
         metrics = update(agent, optimizers, rollout | {"advantages": advantages, "returns": returns}, args)
 
         metrics = {k: float(v) for k, v in metrics.items()}
-        var_returns = returns.var()
+        var_returns = returns.var(correction=0)  # np.var, as CleanRL
         metrics["explained_variance"] = (
-            float(1 - (returns - rollout["values"]).var() / var_returns) if var_returns > 0 else float("nan")
+            float(1 - (returns - rollout["values"]).var(correction=0) / var_returns)
+            if var_returns > 0
+            else float("nan")
         )
         metrics["learning_rate"] = optimizers["ppo"].param_groups[0]["lr"]
         metrics["sps"] = (global_step - start_step) / (time.time() - sps_start)
@@ -905,7 +1030,9 @@ def run(args: Args) -> None:
                 "args": asdict(args),
             }
             for name in (f"step_{global_step}.pt", "latest.pt"):
-                save_checkpoint(run_dir / "checkpoints" / name, agent, optimizers, obs_rms, ret_rms, meta)
+                save_checkpoint(
+                    run_dir / "checkpoints" / name, agent, optimizers, normaliser_states(envs), meta
+                )
         progress.update(batch_size)
         progress.set_postfix(sps=f"{metrics['sps']:.0f}", avg_score=f"{avg_score:.3f}")
 

@@ -1,4 +1,5 @@
-"""Tests of ppo_mbrep.py: GAE, PPO losses, the representation loss, model sizes, checkpoints, smoke runs."""
+"""Tests of ppo_mbrep.py: CleanRL's env pipeline and GAE, PPO losses and minibatches, the representation
+loss, model sizes, checkpoints, bad input, smoke runs."""
 
 import copy
 import csv
@@ -8,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -37,6 +39,166 @@ def final_line(out: str) -> str:
 TINY = ("--num-envs", "2", "--num-steps", "512", "--num-minibatches", "4", "--update-epochs", "2")
 
 
+class CounterEnv(gym.Env):
+    """Deterministic test env: obs = (t + seed, episode), reward = a * t + 0.5 with a in [-1, 1]. Odd-numbered
+    episodes terminate at t = 3, even ones run into the time limit (5 steps) and are truncated."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.offset, self.episode = float(seed), 0
+        self.episode, self.t = self.episode + 1, 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        reward = float(action[0]) * self.t + 0.5
+        return self._obs(), reward, self.episode % 2 == 1 and self.t == 3, False, {}
+
+    def _obs(self):
+        return np.array([self.t + self.offset, self.episode], np.float64)
+
+
+COUNTER = "PPOTestCounter-v0"
+gym.register(id=COUNTER, entry_point=CounterEnv, max_episode_steps=5)
+
+
+def stats_with_prior(samples: np.ndarray, prior_mass: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and (population) variance of the samples together with gymnasium's prior: `prior_mass`
+    pseudo-samples of mean 0 and variance 1."""
+    total = len(samples) + prior_mass
+    mean = samples.sum(0) / total
+    var = (prior_mass * (1.0 + mean**2) + ((samples - mean) ** 2).sum(0)) / total
+    return mean, var
+
+
+# --- CleanRL's env pipeline -----------------------------------------------------------------------------------
+
+
+def test_wrapper_statistics_and_scaling_match_hand_computation():
+    """Per sub-env: the observation statistics see the reset observation, every step's observation and, at an
+    episode end, the final and the next reset observation; the reward accumulator G <- gamma (1 - term) G + r
+    survives truncations; scaled reward = clip(r / sqrt(var_G + 1e-8), +-10); actions are clipped."""
+    gamma, steps = 0.9, 12
+    envs = ppo_mbrep.make_train_envs(COUNTER, 2, gamma)
+    raw = gym.vector.SyncVectorEnv(
+        [lambda: gym.make(COUNTER) for _ in range(2)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    obs, _ = envs.reset(seed=3)
+    raw_obs, _ = raw.reset(seed=3)
+    seen = [[o] for o in raw_obs]  # what each sub-env's observation normaliser must have seen
+    accumulator, accumulated = np.zeros(2), [[], []]
+    ends = {"term": 0, "trunc": 0}
+    rng = np.random.default_rng(0)
+    for _ in range(steps):
+        action = rng.uniform(-2.0, 2.0, (2, 1)).astype(np.float32)  # half of them out of bounds
+        obs, reward, term, trunc, infos = envs.step(action)
+        raw_obs, raw_reward, raw_term, raw_trunc, raw_infos = raw.step(np.clip(action, -1.0, 1.0))
+        assert (term == raw_term).all() and (trunc == raw_trunc).all()
+        ends["term"] += int(term.sum())
+        ends["trunc"] += int(trunc.sum())
+        for i in range(2):
+            if term[i] or trunc[i]:
+                seen[i].append(raw_infos["final_obs"][i])
+                mean, var = stats_with_prior(np.array(seen[i]))
+                expected_final = np.clip(np.float32((seen[i][-1] - mean) / np.sqrt(var + 1e-8)), -10, 10)
+                np.testing.assert_allclose(infos["final_obs"][i], expected_final, rtol=1e-6, atol=1e-6)
+            seen[i].append(raw_obs[i])
+            mean, var = stats_with_prior(np.array(seen[i]))
+            expected_obs = np.clip(np.float32((raw_obs[i] - mean) / np.sqrt(var + 1e-8)), -10, 10)
+            np.testing.assert_allclose(obs[i], expected_obs, rtol=1e-6, atol=1e-6)
+
+            accumulator[i] = gamma * (1.0 - raw_term[i]) * accumulator[i] + raw_reward[i]
+            accumulated[i].append(accumulator[i])
+            _, var_g = stats_with_prior(np.array(accumulated[i]))
+            expected_reward = np.clip(raw_reward[i] / np.sqrt(var_g + 1e-8), -10.0, 10.0)
+            assert reward[i] == pytest.approx(expected_reward, rel=1e-9, abs=1e-12)
+    assert ends == {"term": 4, "trunc": 2}  # steps 3 and 11 terminate, step 8 truncates, on both sub-envs
+    assert np.abs(np.array(accumulated)).max() > 0 and (np.abs(reward) <= 10).all()
+
+    states = ppo_mbrep.normaliser_states(envs)
+    for i, state in enumerate(states):
+        mean, var = stats_with_prior(np.array(seen[i]))
+        assert state["obs"]["count"] == pytest.approx(len(seen[i]) + 1e-4, rel=1e-12)
+        assert len(seen[i]) == 1 + steps + 3  # three episode ends each add the final observation
+        np.testing.assert_allclose(state["obs"]["mean"], mean, rtol=1e-10)
+        np.testing.assert_allclose(state["obs"]["var"], var, rtol=1e-10)
+        np.testing.assert_allclose(state["accumulator"], [accumulator[i]], rtol=1e-12)
+        assert state["return"]["count"] == pytest.approx(steps + 1e-4, rel=1e-12)
+    # evaluation's frozen statistics: both sub-envs' observations together, with both priors
+    mean, var = stats_with_prior(np.array(seen[0] + seen[1]), prior_mass=2e-4)
+    frozen_mean, frozen_var = ppo_mbrep.frozen_obs_statistics(envs)
+    np.testing.assert_allclose(frozen_mean, mean, rtol=1e-10)
+    np.testing.assert_allclose(frozen_var, var, rtol=1e-10)
+    ppo_mbrep.normalize_frozen(raw_obs, frozen_mean, frozen_var)
+    assert ppo_mbrep.normaliser_states(envs)[0]["obs"]["count"] == states[0]["obs"]["count"]  # frozen
+    envs.close()
+    raw.close()
+
+
+def test_frozen_statistics_of_one_sub_env_are_its_own():
+    envs = ppo_mbrep.make_train_envs(COUNTER, 1, 0.99)
+    envs.reset(seed=0)
+    for _ in range(4):
+        envs.step(np.zeros((1, 1), np.float32))
+    rms = envs.envs[0].get_wrapper_attr("obs_rms")
+    mean, var = ppo_mbrep.frozen_obs_statistics(envs)
+    assert np.array_equal(mean, rms.mean) and np.array_equal(var, rms.var)
+    envs.close()
+
+
+def run_counter(tmp_path, monkeypatch, **overrides) -> list[dict]:
+    """Runs ppo_mbrep.run in-process on CounterEnv and records, for each update, the rollout, the agent's
+    values of its successor observations (taken before the update changes the agent) and what compute_gae got."""
+    records: list[dict] = []
+    real_gae, real_update = ppo_mbrep.compute_gae, ppo_mbrep.update
+
+    def gae(*args, **kwargs):
+        final_values = args[7] if len(args) > 7 else kwargs.get("final_values")
+        # the rollout buffers are reused by the next iteration: keep copies
+        records.append({"final_values": None if final_values is None else final_values.clone()})
+        advantages, returns = real_gae(*args, **kwargs)
+        records[-1] |= {"advantages": advantages, "returns": returns}
+        return advantages, returns
+
+    def update(agent, optimizers, rollout, args):
+        with torch.no_grad():
+            records[-1] |= {"rollout": {k: v.clone() for k, v in rollout.items()}}
+            records[-1]["successor_values"] = agent.value(rollout["next_obs"])
+        return real_update(agent, optimizers, rollout, args)
+
+    monkeypatch.setattr(ppo_mbrep, "compute_gae", gae)
+    monkeypatch.setattr(ppo_mbrep, "update", update)
+    args = ppo_mbrep.Args(env_id=COUNTER, num_envs=2, num_steps=16, num_minibatches=4, update_epochs=1,
+                          total_timesteps=64, eval_episodes=1, device="cpu", run_dir=str(tmp_path), **overrides)  # fmt: skip
+    ppo_mbrep.run(args)
+    return records
+
+
+@pytest.mark.parametrize("bootstrap", [False, True])
+def test_truncated_return_is_bootstrapped_only_with_the_flag(tmp_path, monkeypatch, bootstrap):
+    records = run_counter(tmp_path, monkeypatch, bootstrap_truncation=bootstrap)
+    assert len(records) == 2
+    for record in records:
+        rollout, returns = record["rollout"], record["returns"]
+        trunc = rollout["truncations"].bool()
+        assert trunc.any() and rollout["terminations"].bool().any()
+        # the return of a truncated step: its reward alone (CleanRL), or plus gamma V(final obs) with the flag
+        bootstrap_term = 0.99 * record["successor_values"][trunc]
+        expected = rollout["rewards"][trunc] + (bootstrap_term if bootstrap else 0.0)
+        torch.testing.assert_close(returns[trunc], expected)
+        if bootstrap:
+            torch.testing.assert_close(record["final_values"][trunc], record["successor_values"][trunc])
+        else:
+            assert record["final_values"] is None
+        # a terminated step's return is its reward either way
+        term = rollout["terminations"].bool()
+        torch.testing.assert_close(returns[term], rollout["rewards"][term])
+
+
 # --- GAE ------------------------------------------------------------------------------------------------------
 
 
@@ -49,13 +211,18 @@ def test_gae_hand_computed_with_truncation_and_termination():
     term = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
     trunc = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
     final_values = torch.tensor([[7.0, 7.0], [7.0, 7.0], [0.9, 7.0], [7.0, 7.0]])  # 7s must never be read
-    adv, ret = ppo_mbrep.compute_gae(rewards, values, last_value, term, trunc, final_values, gamma, lam)
-    # env 0: deltas 1+.9*.4-.5, 1-.4 (terminal), 1+.9*.9-.3 (truncated: bootstrap V(final)), 1+.9*.1-.2
-    # the recursion is cut after steps 1 and 2, so only A_0 carries A_1
-    expected0 = [0.86 + gamma * lam * 0.6, 0.6, 1.51, 0.89]
     expected1 = [0.9 * 0.72**3, 0.9 * 0.72**2, 0.9 * 0.72, 0.9]
+    # --bootstrap-truncation: env 0 deltas 1+.9*.4-.5, 1-.4 (terminal), 1+.9*.9-.3 (truncated: bootstrap
+    # V(final)), 1+.9*.1-.2; the recursion is cut after steps 1 and 2, so only A_0 carries A_1
+    adv, ret = ppo_mbrep.compute_gae(rewards, values, last_value, term, trunc, gamma, lam, final_values)
+    expected0 = [0.86 + gamma * lam * 0.6, 0.6, 1.51, 0.89]
     torch.testing.assert_close(adv, torch.tensor([expected0, expected1]).T)
     torch.testing.assert_close(ret, adv + values)
+    # default (CleanRL): the truncated step is terminal, delta 1 - .3, and its return is its reward
+    adv, ret = ppo_mbrep.compute_gae(rewards, values, last_value, term, trunc, gamma, lam)
+    expected0 = [0.86 + gamma * lam * 0.6, 0.6, 0.7, 0.89]
+    torch.testing.assert_close(adv, torch.tensor([expected0, expected1]).T)
+    assert ret[2, 0].item() == pytest.approx(1.0)
 
 
 # --- PPO losses -----------------------------------------------------------------------------------------------
@@ -79,6 +246,35 @@ def test_clipped_surrogate_and_value_clipping_values():
         new_logprob, old_logprob, adv, new_value, old_value, returns, 0.2, False
     )
     assert v_plain.item() == pytest.approx(0.5 * (1.0 + 0.01 + 0.25) / 3)
+
+
+def test_minibatches_walk_a_numpy_shuffle_as_cleanrl(monkeypatch):
+    """Each epoch reshuffles one index array with numpy's global RNG; minibatches of batch // num_minibatches
+    are taken in order and the remainder forms a last, smaller one (11 samples, 3 minibatches: 3, 3, 3, 2)."""
+    args = ppo_mbrep.Args(num_minibatches=3, update_epochs=2)
+    agent = ppo_mbrep.Agent(5, 2, "small", False, True)
+    rollout = fake_rollout(num_steps=11, num_envs=1)
+    rollout["obs"][:, 0, 0] = torch.arange(11.0)  # each sample's obs carries its flat index
+    with torch.no_grad():
+        actions, logprobs, _, values = agent.get_action_and_value(rollout["obs"])
+    rollout |= {"actions": actions, "logprobs": logprobs, "values": values}
+    rollout |= {"advantages": torch.randn_like(values), "returns": values + torch.randn_like(values)}
+    visited = []
+    real = agent.get_action_and_value
+
+    def recording(obs, action=None):
+        visited.append(obs[:, 0].long().tolist())
+        return real(obs, action)
+
+    monkeypatch.setattr(agent, "get_action_and_value", recording)
+    np.random.seed(7)
+    ppo_mbrep.update(agent, ppo_mbrep.make_optimizers(agent, args), rollout, args)
+    np.random.seed(7)
+    order, expected = np.arange(11), []
+    for _ in range(2):
+        np.random.shuffle(order)
+        expected += [order[start : start + 3].tolist() for start in range(0, 11, 3)]
+    assert visited == expected and [len(v) for v in visited] == [3, 3, 3, 2] * 2
 
 
 # --- representation -------------------------------------------------------------------------------------------
@@ -176,52 +372,52 @@ def test_parameter_counts_increase_with_size_and_trunks_match():
 # --- checkpoints ----------------------------------------------------------------------------------------------
 
 
-def make_agent_state(mb_rep: bool, seed: int):
+def make_agent_state(mb_rep: bool, seed: int, num_envs: int = 2):
     torch.manual_seed(seed)
     args = ppo_mbrep.Args(mb_rep=mb_rep)
-    agent = ppo_mbrep.Agent(5, 2, "small", mb_rep, True)
-    return (
-        agent,
-        ppo_mbrep.make_optimizers(agent, args),
-        ppo_mbrep.RunningMeanStd((5,)),
-        ppo_mbrep.RunningMeanStd(),
-    )
+    agent = ppo_mbrep.Agent(2, 1, "small", mb_rep, True)
+    return agent, ppo_mbrep.make_optimizers(agent, args), ppo_mbrep.make_train_envs(COUNTER, num_envs, 0.99)
 
 
 @pytest.mark.parametrize("mb_rep", [False, True])
 def test_checkpoint_reload_gives_identical_deterministic_actions(tmp_path, mb_rep):
-    agent, optimizers, obs_rms, ret_rms = make_agent_state(mb_rep, seed=0)
-    rng = np.random.default_rng(0)
-    obs_rms.update(rng.normal(3.0, 5.0, (100, 5)))
-    ret_rms.update(rng.normal(0.0, 2.0, (100,)))
-    identity = {"env_id": "X-v4", "model_size": "small", "mb_rep": mb_rep}
+    agent, optimizers, envs = make_agent_state(mb_rep, seed=0)
+    envs.reset(seed=0)
+    for _ in range(7):  # moves both sub-envs' statistics and reward accumulators off their initial values
+        envs.step(np.full((2, 1), 0.5, np.float32))
+    identity = {"env_id": COUNTER, "model_size": "small", "mb_rep": mb_rep}
     meta = {"identity": identity, "global_step": 7, "iteration": 1, "wallclock_s": 1.0}
     path = tmp_path / "checkpoints" / "latest.pt"
-    ppo_mbrep.save_checkpoint(path, agent, optimizers, obs_rms, ret_rms, meta)
+    ppo_mbrep.save_checkpoint(path, agent, optimizers, ppo_mbrep.normaliser_states(envs), meta)
     assert not path.with_suffix(".tmp").exists()
 
-    agent2, optimizers2, obs_rms2, ret_rms2 = make_agent_state(mb_rep, seed=1)
-    state = ppo_mbrep.load_checkpoint(str(path), agent2, optimizers2, obs_rms2, ret_rms2, identity)
+    agent2, optimizers2, envs2 = make_agent_state(mb_rep, seed=1)
+    state = ppo_mbrep.load_checkpoint(str(path), agent2, optimizers2, envs2, identity)
     assert state["global_step"] == 7
-    raw = rng.normal(3.0, 5.0, (16, 5))
+    for saved, loaded in zip(
+        ppo_mbrep.normaliser_states(envs), ppo_mbrep.normaliser_states(envs2), strict=True
+    ):
+        for key in ("obs", "return"):
+            assert np.array_equal(saved[key]["mean"], loaded[key]["mean"])
+            assert np.array_equal(saved[key]["var"], loaded[key]["var"])
+            assert saved[key]["count"] == loaded[key]["count"] > 1
+        assert np.array_equal(saved["accumulator"], loaded["accumulator"]) and saved["accumulator"][0] != 0
+    stats, stats2 = ppo_mbrep.frozen_obs_statistics(envs), ppo_mbrep.frozen_obs_statistics(envs2)
+    raw = np.random.default_rng(0).normal(3.0, 5.0, (16, 2))
     with torch.no_grad():
-        before = agent.mean_action(torch.as_tensor(obs_rms.normalize(raw)))
-        after = agent2.mean_action(torch.as_tensor(obs_rms2.normalize(raw)))
+        before = agent.mean_action(torch.as_tensor(ppo_mbrep.normalize_frozen(raw, *stats)))
+        after = agent2.mean_action(torch.as_tensor(ppo_mbrep.normalize_frozen(raw, *stats2)))
     assert torch.equal(before, after)
-    assert ret_rms2.var == ret_rms.var
-    with pytest.raises(ppo_mbrep.UsageError):
-        ppo_mbrep.load_checkpoint(
-            str(path), agent2, optimizers2, obs_rms2, ret_rms2, identity | {"model_size": "large"}
-        )
-
-
-def test_running_mean_std_matches_numpy():
-    rms = ppo_mbrep.RunningMeanStd((3,))
-    data = np.random.default_rng(0).normal(2.0, 3.0, (300, 3))
-    for chunk in np.split(data, 30):
-        rms.update(chunk)
-    np.testing.assert_allclose(rms.mean, data.mean(0), rtol=1e-4)
-    np.testing.assert_allclose(rms.var, data.var(0), rtol=1e-3)
+    with pytest.raises(ppo_mbrep.UsageError, match="model_size"):
+        ppo_mbrep.load_checkpoint(str(path), agent2, optimizers2, envs2, identity | {"model_size": "large"})
+    _, _, envs3 = make_agent_state(mb_rep, seed=1, num_envs=3)
+    with pytest.raises(ppo_mbrep.UsageError, match="--num-envs 2"):
+        ppo_mbrep.load_checkpoint(str(path), agent2, optimizers2, envs3, identity)
+    old_format = torch.load(path, weights_only=False)
+    del old_format["normalisers"]
+    torch.save(old_format, tmp_path / "old.pt")
+    with pytest.raises(ppo_mbrep.UsageError, match="older ppo_mbrep.py"):
+        ppo_mbrep.load_checkpoint(str(tmp_path / "old.pt"), agent2, optimizers2, envs2, identity)
 
 
 # --- bad input ------------------------------------------------------------------------------------------------
@@ -235,6 +431,8 @@ def test_running_mean_std_matches_numpy():
         (["--total-timesteps", "-5"], "--total-timesteps"),
         (["--num-steps", "4", "--num-minibatches", "1", "--rep-horizon", "5", "--mb-rep"], "--rep-horizon"),
         (["--eval-only"], "--checkpoint"),
+        (["--num-steps", "7", "--num-minibatches", "2", "--total-timesteps", "7"], "fewer than 2 samples"),
+        (["--bootstrap-truncation", "maybe"], "error: Unrecognized options: maybe"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(monkeypatch, capsys, flags, needle):
@@ -244,6 +442,16 @@ def test_bad_input_exits_2_with_one_line(monkeypatch, capsys, flags, needle):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0]
+
+
+def test_device_cuda_without_cuda_exits_2_with_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(sys, "argv", ["ppo_mbrep.py", "--device", "cuda"])
+    with pytest.raises(SystemExit) as exc:
+        ppo_mbrep.main()
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "CUDA is not available" in err[0] and "auto, cpu" in err[0]
 
 
 def test_bad_model_size_exits_2(monkeypatch):
