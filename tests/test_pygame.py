@@ -7,11 +7,11 @@ import importlib.util
 import sys
 from pathlib import Path
 
-import mmbench_fixture
 import numpy as np
 import pytest
 
 import envs
+import mmbench_fixture
 from suites import pygame as pygame_suite
 
 SHARED_TABLE = Path(__file__).resolve().parents[1] / "assets" / "mmbench_clip_text_embeddings.npz"
@@ -75,7 +75,16 @@ def test_rollout_matches_mmbench(task, seed):
 
 # games whose whole recorded rollout (not only its first 50 steps) is checked: the tremor's first shake, for one,
 # comes after step 50; add a game here once its full rollout matches
-FULL_HORIZON_GAMES = ("pong", "cartpole", "point_maze")
+FULL_HORIZON_GAMES = (
+    "pong",
+    "cartpole",
+    "point_maze",
+    "cowboy",
+    "coinrun",
+    "spaceship",
+    "bird_attack",
+    "highway",
+)
 
 
 @pytest.mark.parametrize(
@@ -174,3 +183,79 @@ def test_project_defined_mazes_are_new_layouts():
         env.reset()
         layouts.add(env.backend.game.grid.tobytes())
     assert len(layouts) >= 3
+
+
+@pytest.mark.parametrize("task", ["pygame-coinrun", "pygame-spaceship"])
+def test_global_rng_draws_come_from_the_game(task):
+    """MMBench draws coinrun's and spaceship's trails from numpy's global RNG; here each game draws them from its
+    own seeded RandomState: the caller's global state is untouched, a seeded reset is reproducible on its own,
+    and `reset()` goes on to new trails."""
+    np.random.seed(123)
+    outside = np.random.get_state()[1].copy()
+    env = envs.make_env(task, seed=5)
+    first = env.reset(seed=5)[0]
+    for _ in range(100):
+        env.step(np.zeros(env.spec_.action_dim))
+    assert np.array_equal(env.reset(seed=5)[0], first)
+    np.random.seed(999)  # whatever the caller does to the global RNG
+    assert np.array_equal(envs.make_env(task, seed=5).reset()[0], first)
+    assert not np.array_equal(env.reset()[0], first)
+    assert np.array_equal(np.random.get_state()[1][:10], np.random.RandomState(999).get_state()[1][:10])
+    np.random.seed(123)
+    envs.make_env(task, seed=5).reset(seed=5)
+    assert np.array_equal(np.random.get_state()[1], outside)
+
+
+def test_spaceship_asteroid_outlives_the_episode():
+    """MMBench's reset never clears the asteroid: one on screen at the end of an episode flies on into the next
+    (`reset()`), while `reset(seed)` starts over as a new game."""
+    env = envs.make_env("pygame-spaceship", seed=0)
+    game = env.backend.game
+    first = env.reset(seed=0)[0]
+    for seed in range(50):  # find a step with an asteroid on screen, then start a new episode there
+        env.reset(seed=seed)
+        for _ in range(200):
+            env.step(np.zeros(2))
+            if game.asteroid is not None and game.asteroid[0] < 150:
+                break
+        if game.asteroid is not None and game.asteroid[0] < 150:
+            break
+    rock = list(game.asteroid[:2])
+    obs = env.reset()[0]
+    assert obs[12] * 224 == pytest.approx(rock[0], abs=1e-3) and obs[13] * 224 == pytest.approx(
+        rock[1], abs=1e-3
+    )
+    assert np.array_equal(env.reset(seed=0)[0], first)
+
+
+def test_highway_crash_flag_stays_without_frames():
+    """MMBench counts the crash flag down only while drawing; its state rollouts keep it at 1 after a crash, and
+    here drawing frames does not change it."""
+    env = envs.make_env("pygame-highway", seed=0)
+    env.reset(seed=0)
+    flags = []
+    for t in range(500):
+        obs, reward, *_ = env.step(np.array([1.0, 0.0]) if t % 40 < 20 else np.array([-1.0, 0.3]))
+        if t % 7 == 0:
+            env.backend.render()
+        flags.append(obs[4])
+    crash = flags.index(1.0)
+    assert set(flags[:crash]) == {0.0} and set(flags[crash:]) == {1.0}
+
+
+@pytest.mark.parametrize(
+    "task", ["pygame-cowboy", "pygame-coinrun", "pygame-spaceship", "pygame-bird-attack", "pygame-highway"]
+)
+def test_frames_render_headless_part_b(task):
+    env = envs.make_env(task, seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for t in range(260 if "bird" in task else 60):  # far enough for the boss bird to appear
+        env.step(rng.uniform(-1, 1, env.spec_.action_dim))
+        if t % 25 == 0:
+            env.backend.render()
+    game = env.backend.game
+    state = game.np_random.bit_generator.state
+    frame = env.backend.render()
+    assert frame.shape == (224, 224, 3) and frame.dtype == np.uint8 and frame.std() > 5, task
+    assert game.np_random.bit_generator.state == state, f"{task}: drawing moved the state's RNG"

@@ -9,8 +9,8 @@ re-created from the reference's facts in this package: one module per game, on t
 - Score: clip((R - lo) / (hi - lo), 0, 1) with MMBench's per-game (lo, hi) below; point-maze: score = success flag
   of the step (agent inside the goal), the only games with a success notion. Discount: MMBench's heuristic of the
   episode length (tasks.json gives none).
-- Seeding: `reset(seed)` re-creates the game's generator as gymnasium does; coinrun and spaceship also draw from
-  numpy's global RNG, as MMBench does.
+- Seeding: `reset(seed)` re-creates the game's generator as gymnasium does; what coinrun and spaceship take from
+  numpy's global RNG in MMBench comes from a per-game RandomState seeded the same way.
 
 Held-out tasks (suite `pygame-heldout`, not in `soup`): MMBench's tasks.json lists point-maze var4-var8 and reacher
 easy/hard/var1/var2, but its code (75def92) builds only point-maze-var4 and reacher-easy/-hard. The other five are

@@ -31,8 +31,9 @@ reference computes it in (numpy 2 keeps float32 * python float in float32): the 
 Random numbers: `self.np_random` is a `numpy.random.Generator` made exactly as gymnasium's `reset(seed=s)` makes
 it (`np.random.default_rng(s)`: PCG64 over SeedSequence(s)); draw from it in the reference's order, one call for
 one call, with the same method (`uniform`, `integers`, `choice`, `random`, ...) and the same arguments, or the
-stream shifts. A game whose reference draws from numpy's global RNG (`np.random.rand`, ...) draws from it too, in
-the same order. Draws the reference makes only while rendering (visual noise) stay in `draw` and use a separate
+stream shifts. A game whose reference draws from numpy's global RNG (`np.random.rand`, ...) draws those numbers,
+in the same order, from its own `np.random.RandomState` seeded like `np_random` (see `coinrun.GlobalRngGame`):
+the same numbers under MMBench's seeding, and the caller's global RNG is never touched. Draws the reference makes only while rendering (visual noise) stay in `draw` and use a separate
 `self.render_rng`, so state rollouts never depend on whether frames are drawn (say so in the game's docstring if
 the reference differs). A reference constructor that already plays one episode start (several call
 `self.reset()` unseeded) is mirrored with `reset_on_construction = True`: the base then runs `new_episode()` once
