@@ -76,15 +76,9 @@ def test_rollout_matches_mmbench(task, seed):
 # games whose whole recorded rollout (not only its first 50 steps) is checked: the tremor's first shake, for one,
 # comes after step 50; add a game here once its full rollout matches
 FULL_HORIZON_GAMES = (
-    "pong",
-    "cartpole",
-    "point_maze",
-    "cowboy",
-    "coinrun",
-    "spaceship",
-    "bird_attack",
-    "highway",
-)
+    "pong", "cartpole", "point_maze", "cowboy", "coinrun", "spaceship", "bird_attack", "highway", "landing",
+    "air_hockey", "rocket_collect", "chase_evade", "coconut_dodge",
+)  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -244,9 +238,11 @@ def test_highway_crash_flag_stays_without_frames():
 
 
 @pytest.mark.parametrize(
-    "task", ["pygame-cowboy", "pygame-coinrun", "pygame-spaceship", "pygame-bird-attack", "pygame-highway"]
-)
-def test_frames_render_headless_part_b(task):
+    "task",
+    ["pygame-cowboy", "pygame-coinrun", "pygame-spaceship", "pygame-bird-attack", "pygame-highway",
+     "pygame-landing", "pygame-air-hockey", "pygame-rocket-collect", "pygame-chase-evade", "pygame-coconut-dodge"],
+)  # fmt: skip
+def test_frames_render_headless_of_every_arcade_game(task):
     env = envs.make_env(task, seed=0)
     env.reset()
     rng = np.random.default_rng(0)
