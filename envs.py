@@ -13,6 +13,12 @@ backend is a module of `suites/` (task table, how to build and step one task), r
 |                   |       |                       | clipped return score                                            |
 | metaworld         | 49    | suites/metaworld.py   | Meta-World v3, goal-observable, goals re-sampled per reset,     |
 |                   |       |                       | 100 steps, repeat 2, score = success flag at the final step     |
+| atari             | 27    | suites/atari.py       | ALE RAM observations, continuous actions, 1000 steps            |
+| robodesk          | 6     | suites/robodesk.py    | RoboDesk, 100 steps, score = success                            |
+| ogbench           | 12+2  | suites/ogbench.py     | OGBench point/ant mazes, arena, ant, antball; dense goal reward |
+| box2d             | 8     | suites/box2d.py       | 5 BipedalWalker terrains, 3 LunarLander variants, 250 steps     |
+| pygame            | 19+9  | suites/pygame/        | MMBench's own 2-D games, 200-500 steps                          |
+| maniskill         | 36+11 | suites/maniskill.py   | ManiSkill3 on the CPU simulator (16 tasks need asset downloads) |
 
 `--suite soup` is MMBench's 200-task training mixture (its ten domains in MMBench's order) and `--suite heldout`
 its held-out tasks; both need every domain built (`python envs.py list --suite soup` says which are).
@@ -262,8 +268,9 @@ def compute_clip(texts: list[str]) -> np.ndarray:
     import torch
 
     try:
-        tokenizer = transformers.AutoTokenizer.from_pretrained(CLIP_MODEL)
-        model = transformers.CLIPTextModel.from_pretrained(CLIP_MODEL).eval()
+        # the local cache only: nothing is downloaded at run time (and no screen of retry warnings when offline)
+        tokenizer = transformers.AutoTokenizer.from_pretrained(CLIP_MODEL, local_files_only=True)
+        model = transformers.CLIPTextModel.from_pretrained(CLIP_MODEL, local_files_only=True).eval()
     except Exception as exc:  # no weights in the local cache and no network
         raise NotAvailableError(
             f"CLIP weights '{CLIP_MODEL}' could not be loaded ({type(exc).__name__}); on a machine with internet run "
@@ -468,16 +475,22 @@ def _random_episode(task: str, seed: int) -> tuple[float, float, float]:
 
 
 def _cmd_check(suite: str, seed: int) -> int:
-    failures, tasks = 0, resolve_tasks(suite)
+    failures, unavailable, tasks = 0, 0, resolve_tasks(suite)
     print(f"{'task':32s} {'random score':>12s} {'return':>10s} {'steps/s':>8s}  status")
     for name in tasks:
         try:
             score, ret, sps = _random_episode(name, seed)
             print(f"{name:32s} {score:12.3f} {ret:10.1f} {sps:8.0f}  ok", flush=True)
+        except NotAvailableError as exc:  # a missing package or asset on this machine, not a broken task
+            unavailable += 1
+            print(f"{name:32s} {'':12s} {'':10s} {'':8s}  unavailable: {exc}", flush=True)
         except Exception as exc:  # report every broken task, then fail
             failures += 1
             print(f"{name:32s} {'':12s} {'':10s} {'':8s}  FAILED: {type(exc).__name__}: {exc}", flush=True)
-    print(f"{suite}: {len(tasks) - failures} ok, {failures} failed")
+    ok = len(tasks) - failures - unavailable
+    print(
+        f"{suite}: {ok} ok, {failures} failed" + (f", {unavailable} unavailable here" if unavailable else "")
+    )
     return 1 if failures else 0
 
 

@@ -22,9 +22,25 @@ sg = no gradient, bar = target network):
 s / sbar are MR.Q's reward scale (mean |r| of the buffer, refreshed every target period, target one period
 behind); S is Newt's RunningScale (EMA of the P95-P5 range of the batch Q, at least 1).
 
-Replay: one buffer for all envs (a ring per env, each step stored once; an episode's last observation gets a
-record of its own), windows of consecutive steps inside an episode, LAP priorities
-p = max_i |Q_i - y| clipped below at min_priority, raised to alpha, new steps enter at the running maximum.
+Replay: one buffer on the training device for all envs (a ring per env, each step stored once, observations at
+the mixture's widest native size; an episode's last observation gets a record of its own), windows of
+consecutive steps inside an episode. `--sampling episodes` (mmbench) is the rule of torchrl's SliceSampler that
+Newt and ScaleMRL use: a stored episode uniformly (the one still being collected counts once it has a complete
+window), then a window start uniformly inside it, so at equal steps per env a task's share of a batch is
+proportional to 1 / its episode length. `--sampling windows` (original) is MR.Q's: uniform over all valid window starts, or with
+`--prioritized` LAP, p = max_i |Q_i - y| clipped below at min_priority, raised to alpha, new steps entering at
+the running maximum. LAP goes with windows only (its priorities are per start; choosing the episode first would
+overrule them). At start the run prints the buffer's bytes and device and refuses, before any env is built, a
+buffer that does not fit in 90% of the device's free memory.
+
+Task input: `--embedding` (mmbench by default: MMBench's own 512-d vectors, so runs compare with the paper's and
+Newt's) is concatenated to the encoder's and the policy's inputs, and the networks take the padded 128-d
+observation and 16-d action (finetuning on other tasks keeps the shapes). A single-task run under
+`--preset original` builds MR.Q's own networks instead (`--native-shapes`: the task's own observation and action
+sizes, no task input; same parameter count as facebookresearch/MRQ, 3,847,237 on cartpole-balance).
+
+Checkpoints: `checkpoints/step_N.pt` holds networks, optimisers, scales, counters and RNG states; `latest.pt`
+holds the same plus the replay buffer, and only it can resume a run. `--finetune` and `--eval-only` read either.
 
 Presets (`--preset`; every value is a flag of its own that overrides it; `config.json` has the resolved ones):
 
@@ -38,16 +54,18 @@ Presets (`--preset`; every value is a flag of its own that overrides it; `config
 |                              | (one encoder update per RL update,     | burst of 250 encoder updates on fresh   |
 |                              | on the same batch)                     | samples at each copy                    |
 | value normalisation          | newt (RunningScale in the policy loss) | mrq (lagged buffer mean |r|)            |
-| batch / buffer               | 1024 / 1M (ScaleMRL: 10M)              | 256 / 1M                                |
+| batch / buffer (transitions) | 1024 / 10M                             | 256 / 1M                                |
+| replay sampling              | episodes (torchrl SliceSampler)        | windows, LAP                            |
 | enc / Q horizon              | 5 / 5                                  | 5 / 3                                   |
 | lr / enc lr scale / wd       | 3e-4 / 0.3 / 1e-4                      | 3e-4 / 1/3 (enc 1e-4) / 1e-4            |
 | grad clip enc / value        | 20 / 20                                | off / 20                                |
 | utd                          | 0.075                                  | 1                                       |
 | discount                     | per task (envs.py)                     | 0.99                                    |
 | learning starts              | 5 x num_envs x longest episode         | 10,000                                  |
-| LAP prioritisation           | off (ScaleMRL samples uniform windows; | on (alpha 0.4, min priority 1)          |
-|                              | with the unnormalised distributional Q |                                         |
-|                              | the min priority 1 would be arbitrary) |                                         |
+| LAP prioritisation           | off (ScaleMRL samples episodes; with   | on (alpha 0.4, min priority 1)          |
+|                              | the unnormalised distributional Q the  |                                         |
+|                              | min priority 1 would be arbitrary)     |                                         |
+| networks                     | padded 128/16 in, task embedding input | one task: native sizes, no task input   |
 | total timesteps              | 10M                                    | 500k (MR.Q's DMC budget)                |
 | shared by both               | exploration 0.2, target noise 0.2 clipped at 0.3, dyn/reward/done weights 1/0.1/0.1, |
 |                              | pre-activation weight 1e-5, za 256, two-hot range [-10, 10]                          |
@@ -69,6 +87,10 @@ complete window sampleable; replay actions are stored multiplied by the task's a
 never reach za; the policy uses the mean of 2 random Q members also when num_q = 2 (ScaleMRL: member 0);
 LAP priorities use the TD error of the replayed action (MR.Q's code reuses the Q of the policy's action).
 A resumed run restarts the environments (env states are not saved); the buffer closes the open episodes.
+The buffer is capped at what the run can fill (min(total_timesteps, buffer_size) transitions) and keeps at
+least one whole episode per env; a window that runs past a termination repeats the episode's final record
+(the losses mask it; the original reads the records that follow it in the ring). Newt stores an episode only once
+it has ended; here the open episode's complete windows are sampleable too.
 
 Usage:
     python mrq_multitask.py --tasks cartpole-balance --preset original
@@ -112,8 +134,10 @@ class Args:
     """hyperparameter preset: the multitask MR.Q of the paper, or MR.Q's own single-task values"""
     model_size: Literal["small", "base", "large", "xlarge"] = "base"
     """network widths/depths (table in the module docstring)"""
-    embedding: Literal["minilm", "clip", "onehot"] = "minilm"
-    """task-embedding encoder of the instructions (envs.task_embeddings)"""
+    embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
+    """task conditioning: MMBench's own 512-d vectors, minilm (384-d, any task), clip (local weights), onehot"""
+    native_shapes: bool | None = None
+    """MR.Q's own networks: native obs/action sizes, no task input (None: True for one task under --preset original)"""
     envs_per_task: int = 1
     """parallel training envs per task"""
     total_timesteps: int = 10_000_000
@@ -180,8 +204,10 @@ class Args:
     """EMA rate of the targets"""
     batch_size: int = 1024
     """replay batch size"""
-    buffer_size: int = 1_000_000
-    """replay capacity in records over all envs (capped at what the run can fill)"""
+    buffer_size: int = 10_000_000
+    """replay capacity in transitions over all envs, capped at what the run can fill (+ a record per episode end)"""
+    sampling: Literal["episodes", "windows"] = "episodes"
+    """replay: episodes = an episode uniformly, then a window in it (Newt/ScaleMRL); windows = uniform windows (MR.Q)"""
     discount: float | None = None
     """discount for every task (None: each task's own, from envs.py)"""
     enc_horizon: int = 5
@@ -215,7 +241,7 @@ class Args:
     za_dim: int = 256
     """action embedding width"""
     prioritized: bool = False
-    """LAP prioritised replay"""
+    """LAP prioritised replay (needs --sampling windows)"""
     alpha: float = 0.4
     """LAP exponent"""
     min_priority: float = 1.0
@@ -227,7 +253,8 @@ PRESETS = {
     "mmbench": {},  # the Args defaults are the mmbench column
     "original": dict(arch="mrq", num_q=2, q_bins=0, reward_bins=65, twohot_symlog=False, value_norm="mrq",
                      target_update="hard", batch_size=256, discount=0.99, q_horizon=3, enc_lr_scale=1 / 3,
-                     enc_grad_clip=0.0, utd=1.0, learning_starts=10_000, prioritized=True, total_timesteps=500_000),
+                     enc_grad_clip=0.0, utd=1.0, learning_starts=10_000, prioritized=True, sampling="windows",
+                     buffer_size=1_000_000, total_timesteps=500_000),
 }
 MODEL_SIZES = {
     "small": dict(enc_dim=128, mlp_dim=256, latent_dim=384, num_enc_layers=2, num_q=3),
@@ -242,7 +269,8 @@ ARCHS = {  # what --arch switches, besides the layer layout of network_dims()
 SIMNORM_DIM = 8
 METRICS = ("encoder_loss", "dyn_loss", "reward_loss", "done_loss", "value_loss", "policy_loss", "q_mean",
            "reward_scale", "policy_scale")
-CHOICES = {"--preset": tuple(PRESETS), "--model-size": tuple(MODEL_SIZES), "--device": ("auto", "cpu", "cuda")}
+CHOICES = {"--preset": tuple(PRESETS), "--model-size": tuple(MODEL_SIZES), "--device": ("auto", "cpu", "cuda"),
+           "--embedding": ("mmbench", "minilm", "clip", "onehot"), "--sampling": ("episodes", "windows")}
 # fmt: on
 
 
@@ -428,16 +456,23 @@ class QEnsemble(nn.Module):
 # ==============================================================================================================
 
 
+def network_io(native_shapes: bool, obs_dim: int, action_dim: int, task_dim: int) -> dict:
+    """Input/output widths of the networks. Padded (multitask): every MMBench task fits (obs 128, action 16) and
+    the task embedding is an input, so a finetune on other tasks keeps the shapes; the run's narrower data skip
+    the padded columns (MLP.forward, Encoder.zsa, Policy.forward). Native: MR.Q's own networks for one task."""
+    if native_shapes:
+        return dict(obs=obs_dim, action=action_dim, task=0)
+    return dict(obs=envs.MAX_OBS_DIM, action=envs.MAX_ACTION_DIM, task=task_dim)
+
+
 class Encoder(nn.Module):
     """zs = f(s, e), za = ELU(W a), zsa = g(zs, za), and the linear model head on zsa -> (done, next zs, reward)."""
 
-    def __init__(self, dims: dict, arch: dict, task_dim: int, za_dim: int, reward_bins: int):
+    def __init__(self, dims: dict, arch: dict, io: dict, za_dim: int, reward_bins: int):
         super().__init__()
         zs, mlp, common = dims["zs_dim"], dims["mlp_dim"], (arch["act"], arch["ln_affine"], arch["init"])
-        self.f = MLP(
-            envs.MAX_OBS_DIM, dims["enc_hidden"], zs, *common, out_act=arch["zs_act"], task_dim=task_dim
-        )
-        self.za = nn.Linear(envs.MAX_ACTION_DIM, za_dim)
+        self.f = MLP(io["obs"], dims["enc_hidden"], zs, *common, out_act=arch["zs_act"], task_dim=io["task"])
+        self.za = nn.Linear(io["action"], za_dim)
         self.g = MLP(zs + za_dim, [mlp, mlp], zs, *common)
         self.head = nn.Linear(zs, 1 + zs + reward_bins)
         for lin in (self.za, self.head):
@@ -449,7 +484,9 @@ class Encoder(nn.Module):
         return self.f(obs, task, emb)
 
     def zsa(self, zs, action):
-        return self.g(torch.cat([zs, F.elu(self.za(action))], -1))
+        # actions are as wide as the run's widest task: the padded columns of W would multiply zeros
+        za = F.elu(F.linear(action, self.za.weight[:, : action.shape[-1]], self.za.bias))
+        return self.g(torch.cat([zs, za], -1))
 
     def model(self, zsa):
         done, next_zs, reward = self.head(zsa).split(self.split, -1)
@@ -457,16 +494,16 @@ class Encoder(nn.Module):
 
 
 class Policy(nn.Module):
-    """Deterministic a = mask_k * tanh(pi(zs, e)); also returns the pre-activation for its penalty."""
+    """Deterministic a = mask_k * tanh(pi(zs, e)) on the run's action width; also returns the pre-activation."""
 
-    def __init__(self, dims: dict, arch: dict, task_dim: int):
+    def __init__(self, dims: dict, arch: dict, io: dict):
         super().__init__()
         mlp = dims["mlp_dim"]
-        self.net = MLP(dims["zs_dim"], [mlp, mlp], envs.MAX_ACTION_DIM, arch["policy_act"], arch["ln_affine"],
-                       arch["init"], task_dim=task_dim)  # fmt: skip
+        self.net = MLP(dims["zs_dim"], [mlp, mlp], io["action"], arch["policy_act"], arch["ln_affine"],
+                       arch["init"], task_dim=io["task"])  # fmt: skip
 
     def forward(self, zs, task, emb, mask):
-        pre = self.net(zs, task, emb)
+        pre = self.net(zs, task, emb)[..., : mask.shape[-1]]  # outputs past the widest task act on nothing
         return pre.tanh() * mask, pre
 
 
@@ -494,22 +531,38 @@ class ReplayBuffer:
     """All envs in one device buffer: a ring of `capacity` records per env, flat index = env * capacity + slot.
 
     A record holds (obs_t, a_t, r_t, not_done_t) of one step; the last observation of an episode gets a record
-    of its own, so no observation is stored twice. `valid[i]` marks window starts whose `horizon` steps and
-    following observation belong to one episode (windows that run past a termination stay valid: the losses
-    mask them). Sampling is proportional to valid x priority (LAP) or to valid alone.
+    of its own, so no observation is stored twice. Observations are stored at the run's widest native size and
+    actions at its widest action size (the networks skip the padding), flags as bools. `valid[i]` marks window
+    starts whose `horizon` steps and following observation belong to one episode; the windows of a terminated
+    episode's last steps stay valid (the losses mask what follows the termination) and `gather` repeats the
+    episode's final record past it, so a window never reads another episode or an unwritten slot.
+
+    Episode table: the valid starts of an episode are contiguous, so each stored episode with at least one of them
+    is an entry (first remaining valid start, number of valid starts), kept per env in age order (a ring of
+    entries, doubled when full). The host updates it on add (it knows every count: no device read) and writes the
+    changed entries to the device copy that sampling reads; a ring overwriting an episode's first start moves it
+    one slot on with one window less, so a partly overwritten episode keeps its remaining windows. Sampling an
+    entry uniformly (episodes) or in proportion to its windows (uniform windows) is a cumulative sum over the
+    entries, not over the records; LAP's per-start priorities need the cumulative sum over the records.
     """
 
-    def __init__(self, num_envs, capacity, horizon, env_tasks, obs_dim, prioritized, device):
+    TABLE_START = 64  # entries per env to begin with
+
+    def __init__(
+        self, num_envs, capacity, horizon, env_tasks, obs_dim, action_dim, prioritized, sampling, device
+    ):
+        if capacity < horizon + 2:
+            raise ValueError(f"a ring of {capacity} records cannot hold a window of {horizon} steps")
         n = num_envs * capacity
-        self.num_envs, self.capacity, self.horizon, self.prioritized, self.device = (
-            num_envs, capacity, horizon, prioritized, device)  # fmt: skip
-        self.obs = torch.zeros(n, obs_dim, device=device)  # the run's widest task: the rest is padding
-        self.action = torch.zeros(n, envs.MAX_ACTION_DIM, device=device)
+        self.num_envs, self.capacity, self.horizon, self.prioritized, self.sampling, self.device = (
+            num_envs, capacity, horizon, prioritized, sampling, device)  # fmt: skip
+        self.obs = torch.zeros(n, obs_dim, device=device)
+        self.action = torch.zeros(n, action_dim, device=device)
         self.reward = torch.zeros(n, device=device)
-        self.not_done = torch.ones(n, device=device)
-        self.is_step = torch.zeros(n, device=device)
-        self.valid = torch.zeros(n, device=device)
-        self.priority = torch.ones(n, device=device)
+        self.not_done = torch.ones(n, dtype=torch.bool, device=device)
+        self.is_step = torch.zeros(n, dtype=torch.bool, device=device)
+        self.valid = torch.zeros(n, dtype=torch.bool, device=device)
+        self.priority = torch.ones(n, device=device) if prioritized else None
         self.max_priority = torch.ones((), device=device)
         self.terminates = torch.zeros((), device=device)  # 1 once any termination was stored
         self.env_tasks = torch.as_tensor(env_tasks, device=device)
@@ -517,67 +570,189 @@ class ReplayBuffer:
         self.pos = np.zeros(num_envs, dtype=np.int64)
         self.ep_len = np.zeros(num_envs, dtype=np.int64)
         self.count = np.zeros(num_envs, dtype=np.int64)  # records written per env, up to the capacity
+        # episode table, host side: (env, entry) -> first valid start (slot) and number of valid starts
+        self.ep_start = np.zeros((num_envs, self.TABLE_START), dtype=np.int64)
+        self.ep_windows = np.zeros((num_envs, self.TABLE_START), dtype=np.int64)
+        self.oldest = np.zeros(num_envs, dtype=np.int64)  # entry of each env's oldest stored episode
+        self.entries = np.zeros(num_envs, dtype=np.int64)  # entries in use per env
+        self.open_entry = np.zeros(num_envs, dtype=bool)  # the newest entry is the episode being collected
+        self._changed: list[tuple[np.ndarray, np.ndarray]] = []
+        self._upload_table()
+
+    @staticmethod
+    def record_bytes(obs_dim: int, action_dim: int, prioritized: bool) -> int:
+        """Bytes of one record: obs, action and reward (4 B per entry), 3 bool flags, a LAP priority."""
+        return 4 * (obs_dim + action_dim + 1) + 3 + 4 * prioritized
+
+    @staticmethod
+    def sampling_bytes(prioritized: bool) -> int:
+        """Scratch bytes per record while sampling: LAP's float weights and their cumulative sum (the episode
+        table's scratch is per episode)."""
+        return 8 if prioritized else 0
+
+    TENSORS = ("obs", "action", "reward", "not_done", "is_step", "valid")
+    HOST = ("pos", "ep_len", "count", "ep_start", "ep_windows", "oldest", "entries", "open_entry")
+
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        names = self.TENSORS + (("priority",) if self.prioritized else ())
+        return {k: getattr(self, k) for k in names}
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the records (the episode table on top is 12 B per entry)."""
+        return sum(t.nbytes for t in self._tensors().values())
 
     def _t(self, x, dtype=torch.float32):
         return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
 
+    # --- episode table (host side; the device copy is written once per add) ---------------------------------
+    def _upload_table(self):
+        self.table_start = self._t(self.ep_start, torch.long)
+        self.table_windows = self._t(self.ep_windows, torch.int32)
+        self._changed = []
+
+    def _touch(self, env: np.ndarray, entry: np.ndarray):
+        self._changed.append((env, entry))
+
+    def _write_table(self):
+        if self.table_start.shape != self.ep_start.shape:  # the table grew: a new device copy
+            self._upload_table()
+            return
+        if self._changed:
+            env, entry = (np.concatenate(x) for x in zip(*self._changed, strict=True))
+            flat = self._t(env * self.ep_start.shape[1] + entry, torch.long)
+            self.table_start.view(-1)[flat] = self._t(self.ep_start[env, entry], torch.long)
+            self.table_windows.view(-1)[flat] = self._t(self.ep_windows[env, entry], torch.int32)
+            self._changed = []
+
+    def _grow_table(self):
+        """Twice the entries per env, each env's ring of entries unrolled from its oldest."""
+        size = self.ep_start.shape[1]
+        order = (self.oldest[:, None] + np.arange(size)) % size
+        for name in ("ep_start", "ep_windows"):
+            rolled = np.take_along_axis(getattr(self, name), order, 1)
+            setattr(self, name, np.concatenate([rolled, np.zeros_like(rolled)], 1))
+        self.oldest[:] = 0
+
+    def _add_windows(self, env: np.ndarray, first: np.ndarray, new: np.ndarray):
+        """`new[i]` more valid starts of env[i]'s open episode, the earliest at slot first[i] if it has none yet."""
+        grow = new > 0
+        env, first, new = env[grow], first[grow], new[grow]
+        if not len(env):
+            return
+        fresh = ~self.open_entry[env]
+        if (self.entries[env[fresh]] >= self.ep_start.shape[1]).any():
+            self._grow_table()
+        size = self.ep_start.shape[1]
+        e = env[fresh]
+        entry = (self.oldest[e] + self.entries[e]) % size
+        self.ep_start[e, entry], self.ep_windows[e, entry] = first[fresh], 0
+        self.entries[e] += 1
+        self.open_entry[e] = True
+        newest = (self.oldest[env] + self.entries[env] - 1) % size
+        self.ep_windows[env, newest] += new
+        self._touch(env, newest)
+
+    def _overwrite(self, env: np.ndarray):
+        """The slots at pos[env] are about to be overwritten (the rings wrapped): they stop being window starts,
+        and an episode that started its windows there keeps the rest of them."""
+        slot = self.pos[env]
+        self.valid[self._t(self.base[env] + slot, torch.long)] = False
+        env = env[self.entries[env] > 0]
+        env = env[self.ep_start[env, self.oldest[env]] == self.pos[env]]
+        if not len(env):
+            return
+        entry = self.oldest[env]
+        self.ep_start[env, entry] = (self.ep_start[env, entry] + 1) % self.capacity
+        self.ep_windows[env, entry] -= 1
+        self._touch(env, entry)
+        gone = env[self.ep_windows[env, entry] == 0]
+        self.oldest[gone] = (self.oldest[gone] + 1) % self.ep_start.shape[1]
+        self.entries[gone] -= 1
+        self.open_entry[gone[self.entries[gone] == 0]] = (
+            False  # it was the open episode (a ring < an episode)
+        )
+
+    # --- adding and sampling ---------------------------------------------------------------------------------
     def add(self, obs, action, reward, terminated, truncated, final_obs):
         """One vector-env step: obs[j] is the observation a_j was taken in; final_obs[j] ends an episode."""
         terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+        width, h = self.obs.shape[1], self.horizon
+        every = np.arange(self.num_envs)
+        self._overwrite(every[self.count >= self.capacity])
         slot = self._t(self.base + self.pos, torch.long)
-        self.obs[slot], self.action[slot] = self._t(obs[:, : self.obs.shape[1]]), self._t(action)
-        self.reward[slot], self.not_done[slot] = self._t(reward), self._t(~terminated)
-        self.is_step[slot], self.valid[slot] = 1.0, 0.0
-        self.priority[slot] = self.max_priority
+        self.obs[slot] = self._t(np.asarray(obs)[:, :width])
+        self.action[slot] = self._t(np.asarray(action)[:, : self.action.shape[1]])
+        self.reward[slot], self.not_done[slot] = self._t(reward), self._t(~terminated, torch.bool)
+        self.is_step[slot] = True
+        if self.prioritized:
+            self.priority[slot] = self.max_priority
         self.ep_len += 1
-        ready = np.flatnonzero(self.ep_len > self.horizon)
-        self.valid[
-            self._t(self.base[ready] + (self.pos[ready] - self.horizon) % self.capacity, torch.long)
-        ] = 1.0
+        ready = np.flatnonzero(self.ep_len > h)  # the window ending at this observation is complete
+        start = (self.pos[ready] - h) % self.capacity
+        self.valid[self._t(self.base[ready] + start, torch.long)] = True
+        self._add_windows(ready, start, np.ones(len(ready), np.int64))
         last = self.pos.copy()
         self.pos = (self.pos + 1) % self.capacity
-        done = np.flatnonzero(np.logical_or(terminated, truncated))
+        done = np.flatnonzero(terminated | truncated)
         if len(done):
+            self._overwrite(done[self.count[done] + 1 >= self.capacity])
             f = self._t(self.base[done] + self.pos[done], torch.long)
-            self.obs[f], self.action[f], self.reward[f] = (
-                self._t(np.asarray(final_obs)[done, : self.obs.shape[1]]),
-                0.0,
-                0.0,
-            )
-            self.not_done[f], self.is_step[f], self.valid[f] = 1.0, 0.0, 0.0
+            self.obs[f] = self._t(np.asarray(final_obs)[done, :width])
+            self.action[f], self.reward[f], self.not_done[f], self.is_step[f] = 0.0, 0.0, True, False
             # the last `horizon` starts: complete if the episode terminated (later steps are masked), else
             # only the one whose window ends exactly at the final observation
-            for k in range(self.horizon):
-                ok = (self.ep_len[done] > k) & (terminated[done] | (k == self.horizon - 1))
-                idx = self.base[done] + (last[done] - k) % self.capacity
-                self.valid[self._t(idx, torch.long)] = torch.where(self._t(ok, torch.bool), 1.0, 0.0)
+            k = np.arange(h)  # start last - k
+            ok = (self.ep_len[done, None] > k) & (terminated[done, None] | (k == h - 1))
+            idx = self.base[done, None] + (last[done, None] - k) % self.capacity
+            self.valid[self._t(idx[ok], torch.long)] = True
+            self._add_windows(done, (last[done] - (ok * k).max(1)) % self.capacity, ok.sum(1))
             self.pos[done] = (self.pos[done] + 1) % self.capacity
-            self.ep_len[done] = 0
-            if np.any(terminated):
+            self.ep_len[done], self.open_entry[done] = 0, False
+            if terminated.any():
                 self.terminates.fill_(1.0)
-        self.count = np.minimum(self.count + 1 + np.isin(np.arange(self.num_envs), done), self.capacity)
+        self.count = np.minimum(self.count + 1 + np.isin(every, done), self.capacity)
+        self._write_table()
 
     def close_episodes(self):
         """After a resume the envs start new episodes; the open ones just stop (their tails stay unsampled)."""
         self.ep_len[:] = 0
+        self.open_entry[:] = False
+
+    def _nth(self, csum: torch.Tensor, m: int) -> torch.Tensor:
+        """m indices drawn with probability proportional to the integer weights whose cumulative sum is `csum`."""
+        pick = (torch.rand(m, device=self.device, dtype=torch.float64) * csum[-1]).long()
+        return torch.searchsorted(csum, torch.minimum(pick, csum[-1] - 1) + 1)
 
     def sample_starts(self, batch_size: int, n: int = 1) -> torch.Tensor:
-        """(n, B) window starts from one cumulative sum (valid x priority does not change between them)."""
-        weight = self.valid * self.priority if self.prioritized else self.valid
-        csum = weight.cumsum(0)
-        u = torch.rand(n * batch_size, device=self.device) * csum[-1]
-        return torch.searchsorted(csum, u, right=True).clamp_max(len(csum) - 1).view(n, batch_size)
+        """(n, B) window starts from one cumulative sum (the buffer does not change between the n batches)."""
+        m = n * batch_size
+        if self.prioritized:  # LAP: proportional to priority over the valid windows
+            csum = (self.valid * self.priority).cumsum(0)
+            u = torch.rand(m, device=self.device) * csum[-1]
+            return torch.searchsorted(csum, u, right=True).clamp_max(len(csum) - 1).view(n, batch_size)
+        windows = self.table_windows.view(-1)
+        # episodes: an episode uniformly, then one of its windows; windows: an episode in proportion to its
+        # windows, then one of them, i.e. every window equally likely
+        entry = self._nth((windows > 0 if self.sampling == "episodes" else windows).cumsum(0), m)
+        count = windows[entry].long()
+        offset = torch.minimum((torch.rand(m, device=self.device) * count).long(), count - 1)
+        env = entry // self.table_windows.shape[1]
+        start = env * self.capacity + (self.table_start.view(-1)[entry] + offset) % self.capacity
+        return start.view(n, batch_size)
 
     def gather(self, start: torch.Tensor, length: int) -> Batch:
         env, slot = start // self.capacity, start % self.capacity
-        idx = (
-            env.unsqueeze(1) * self.capacity
-            + (slot.unsqueeze(1) + torch.arange(length + 1, device=self.device)) % self.capacity
-        )
+        offset = torch.arange(length + 1, device=self.device).expand(len(start), -1)
+        ring = env.unsqueeze(1) * self.capacity
+        final = ~take(self.is_step, ring + (slot.unsqueeze(1) + offset) % self.capacity)
+        # past the episode's final record (a window after a termination) repeat that record: what follows it
+        # in the ring belongs to another episode or was not written yet
+        offset = torch.minimum(offset, (final.cumsum(1) == 0).sum(1, keepdim=True))
+        idx = ring + (slot.unsqueeze(1) + offset) % self.capacity
         steps = idx[:, :length]
-
         return Batch(take(self.obs, idx), take(self.action, steps), take(self.reward, steps),
-                     take(self.not_done, steps), self.env_tasks[env], start, idx)  # fmt: skip
+                     take(self.not_done, steps).float(), self.env_tasks[env], start, idx)  # fmt: skip
 
     def filled_records(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(obs, task) of every written record, env-major: record (env, slot) is row env * filled + slot."""
@@ -600,24 +775,32 @@ class ReplayBuffer:
     def filled(self) -> int:
         return int(self.count.max())
 
-    TENSORS = ("obs", "action", "reward", "not_done", "is_step", "valid", "priority")
-
     def state_dict(self) -> dict:
-        def rows(t):  # only the filled part of every env's ring
-            return t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : self.filled].cpu().clone()
+        """The filled part of every env's ring (a view of the live storage where no copy is needed: serialise it
+        before the next add)."""
 
-        return dict({k: rows(getattr(self, k)) for k in self.TENSORS}, capacity=self.capacity, pos=self.pos,
-                    ep_len=self.ep_len, count=self.count, max_priority=self.max_priority.cpu(),
-                    terminates=self.terminates.cpu())  # fmt: skip
+        def rows(t):
+            part = t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : self.filled]
+            return part.cpu() if part.is_cuda else part.contiguous()
+
+        return dict({k: rows(t) for k, t in self._tensors().items()}, capacity=self.capacity,
+                    max_priority=self.max_priority.cpu(), terminates=self.terminates.cpu(),
+                    **{k: getattr(self, k).copy() for k in self.HOST})  # fmt: skip
 
     def load_state_dict(self, sd: dict):
-        if sd["capacity"] != self.capacity or sd["obs"].shape[0] != self.num_envs:
-            raise ValueError(f"checkpoint buffer has {sd['obs'].shape[0]} envs x {sd['capacity']} records, this one "
-                             f"{self.num_envs} x {self.capacity}")  # fmt: skip
-        for k in self.TENSORS:
-            t = getattr(self, k)
-            t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : sd[k].shape[1]] = sd[k].to(self.device)
-        self.pos, self.ep_len, self.count = sd["pos"].copy(), sd["ep_len"].copy(), sd["count"].copy()
+        shape = (sd["obs"].shape[0], sd["capacity"], sd["obs"].shape[2], sd["action"].shape[2])
+        if shape != (self.num_envs, self.capacity, self.obs.shape[1], self.action.shape[1]):
+            raise ValueError(f"checkpoint buffer has {shape[0]} envs x {shape[1]} records of obs {shape[2]} / action "
+                             f"{shape[3]}, this one {self.num_envs} x {self.capacity} of {self.obs.shape[1]} / "
+                             f"{self.action.shape[1]}")  # fmt: skip
+        for k, t in self._tensors().items():
+            if k in sd:  # a run that turns --prioritized on starts its priorities at 1
+                t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : sd[k].shape[1]] = sd[k].to(
+                    self.device
+                )
+        for k in self.HOST:
+            setattr(self, k, sd[k].copy())
+        self._upload_table()
         self.max_priority.copy_(sd["max_priority"])
         self.terminates.copy_(sd["terminates"])
 
@@ -688,17 +871,18 @@ class MRQAgent:
                 torch.compile(f) for f in (self._encoder_loss, self._value_loss, self._policy_loss, self._act))  # fmt: skip
 
     def _build(self, arch: dict) -> tuple[Encoder, QEnsemble, Policy]:
-        a, d, task_dim = self.args, self.dims, self.emb.shape[1]
-        encoder = Encoder(d, arch, task_dim, a.za_dim, a.reward_bins)
+        a, d = self.args, self.dims
+        encoder = Encoder(d, arch, self.io, a.za_dim, a.reward_bins)
         value = QEnsemble(d["num_q"], d["zs_dim"], d["mlp_dim"], d["value_layers"], max(a.q_bins, 1), arch["act"],
                           arch["ln_affine"], arch["init"])  # fmt: skip
-        return tuple(n.to(self.device) for n in (encoder, value, Policy(d, arch, task_dim)))
+        return tuple(n.to(self.device) for n in (encoder, value, Policy(d, arch, self.io)))
 
     def set_tasks(self, emb, masks, discounts, obs_dim):
-        """Task tables of the run (a finetune swaps in new tasks under the same networks)."""
-        self.obs_dim = obs_dim
+        """Task tables of the run; data widths are the widest task's (obs_dim, action_dim)."""
+        self.obs_dim, self.action_dim = obs_dim, int(np.asarray(masks).sum(1).max())
+        self.io = network_io(bool(self.args.native_shapes), obs_dim, self.action_dim, np.shape(emb)[1])
         self.emb = torch.as_tensor(emb, dtype=torch.float32, device=self.device)
-        self.masks = torch.as_tensor(masks, dtype=torch.float32, device=self.device)
+        self.masks = torch.as_tensor(masks, dtype=torch.float32, device=self.device)[:, : self.action_dim]
         d = np.full(len(masks), self.args.discount) if self.args.discount is not None else discounts
         self.discounts = torch.as_tensor(d, dtype=torch.float32, device=self.device)
 
@@ -996,6 +1180,13 @@ def probe_metrics(agent: MRQAgent, probe: dict) -> tuple[dict, torch.Tensor]:
 # ==============================================================================================================
 
 
+def pad_actions(action: np.ndarray) -> np.ndarray:
+    """The run's action width -> the multitask env's MAX_ACTION_DIM (the envs drop the padding again)."""
+    out = np.zeros((len(action), envs.MAX_ACTION_DIM), dtype=np.float32)
+    out[:, : action.shape[1]] = action
+    return out
+
+
 def evaluate(agent: MRQAgent, vec, episodes: int, seed: int) -> list[dict]:
     """Deterministic actions until every sub-env finished `episodes` episodes; one row per task."""
     obs, _ = vec.reset(seed=seed)
@@ -1004,7 +1195,7 @@ def evaluate(agent: MRQAgent, vec, episodes: int, seed: int) -> list[dict]:
     results = [[] for _ in vec.task_names]
     while (count < episodes).any():
         action = agent.act(torch.as_tensor(obs, device=agent.device), task, explore=False)
-        obs, _, _, _, infos = vec.step(action.cpu().numpy())
+        obs, _, _, _, infos = vec.step(pad_actions(action.cpu().numpy()))
         if "final_info" in infos:
             fi = infos["final_info"]
             for j in np.flatnonzero(fi["_score"]):
@@ -1061,7 +1252,7 @@ def set_rng_states(s: dict):
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
-def run_config(args: Args, device, dims, tasks) -> dict:
+def run_config(args: Args, device, dims, tasks, **extra) -> dict:
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
                                 cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()  # fmt: skip
@@ -1073,11 +1264,22 @@ def run_config(args: Args, device, dims, tasks) -> dict:
     versions = dict(python=sys.version.split()[0], torch=torch.__version__, numpy=np.__version__,
                     gymnasium=gymnasium.__version__, mujoco=mujoco.__version__, tyro=tyro.__version__)  # fmt: skip
     return dict(args=dataclasses.asdict(args), resolved_tasks=tasks, network=dims, device=str(device),
-                versions=versions, git_commit=commit or None)  # fmt: skip
+                versions=versions, git_commit=commit or None, **extra)  # fmt: skip
+
+
+# 2: the replay buffer in latest.pt only, bool flags and episode heads in it, `network_io` (native shapes)
+CHECKPOINT_FORMAT = 2
+
+
+def checkpoint_states(agent: MRQAgent, buffer: ReplayBuffer, **state) -> tuple[dict, dict]:
+    """Contents of (step_N.pt, latest.pt): networks, optimisers, scales, counters and `state` in both; the replay
+    buffer (GBs at the references' 10M transitions) only in latest.pt, what a resume needs."""
+    step = dict(format=CHECKPOINT_FORMAT, agent=agent.state_dict(), network_io=agent.io, **state)
+    return step, dict(step, buffer=buffer.state_dict())
 
 
 # Flags that fix the networks (and, for a resume, the task list): a checkpoint must agree on them.
-SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "embedding")
+SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "native_shapes", "embedding")
 
 
 def load_checkpoint(path: str) -> dict:
@@ -1087,22 +1289,31 @@ def load_checkpoint(path: str) -> dict:
         raise ValueError(f"cannot read checkpoint '{path}': {type(e).__name__}") from None
     if not isinstance(ckpt, dict) or not {"args", "tasks"} <= ckpt.keys():
         raise ValueError(f"'{path}' is not a mrq_multitask.py checkpoint")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"'{path}' was written by an older mrq_multitask.py (checkpoint format "
+                         f"{ckpt.get('format', 1)}, this one reads {CHECKPOINT_FORMAT}); start a new run")  # fmt: skip
     return ckpt
 
 
-def check_checkpoint(ckpt: dict, args: Args, tasks: list[str], same_tasks: bool):
+def check_checkpoint(ckpt: dict, path: str, args: Args, tasks: list[str], resume: bool):
     old = ckpt["args"]
     for k in SHAPE_FLAGS:
+        if k == "embedding" and args.native_shapes:
+            continue  # MR.Q's own networks take no task input
         if old[k] != getattr(args, k):
             raise ValueError(f"checkpoint was made with --{k.replace('_', '-')} {old[k]}, this run has "
                              f"{getattr(args, k)}; pass --{k.replace('_', '-')} {old[k]}")  # fmt: skip
-    if same_tasks and ckpt["tasks"] != tasks:
+    if resume and ckpt["tasks"] != tasks:
         raise ValueError(f"checkpoint was made for tasks {' '.join(ckpt['tasks'])}; resume with the same --tasks "
                          "or use --finetune")  # fmt: skip
-    if same_tasks and old["envs_per_task"] != args.envs_per_task:
+    if resume and old["envs_per_task"] != args.envs_per_task:
         raise ValueError(
             f"checkpoint was made with --envs-per-task {old['envs_per_task']}; resume with the same"
         )
+    if resume and "buffer" not in ckpt:
+        latest = os.path.join(os.path.dirname(os.path.abspath(path)), "latest.pt")
+        raise ValueError(f"'{path}' holds no replay buffer (only latest.pt does): resume from {latest}, or load "
+                         "these weights with --finetune or --eval-only")  # fmt: skip
 
 
 # ==============================================================================================================
@@ -1126,10 +1337,70 @@ def validate(args: Args) -> list[str]:
         raise ValueError(f"checkpoint '{args.checkpoint}' does not exist")
     if args.q_bins == 1 or args.reward_bins < 2:
         raise ValueError("--q-bins must be 0 (scalar) or >= 2 and --reward-bins >= 2")
+    if args.prioritized and args.sampling != "windows":
+        # LAP's priorities are per window start; picking the episode first would overrule them
+        raise ValueError("--prioritized (LAP) needs --sampling windows; valid: --sampling windows with or without "
+                         "--prioritized, --sampling episodes with --no-prioritized")  # fmt: skip
     args.num_q = network_dims(args)["num_q"]
     if args.num_q < 2:
         raise ValueError("--num-q must be >= 2 (targets take the min of two members)")
     return envs.resolve_tasks(None if args.tasks else args.suite, args.tasks)
+
+
+def resolve_shapes(args: Args, tasks: list[str]):
+    """Resolves --native-shapes for the run's final task list (a resume defaults to the checkpoint's tasks)."""
+    if args.native_shapes is None:
+        args.native_shapes = args.preset == "original" and len(tasks) == 1
+    if args.native_shapes and len(tasks) > 1:
+        raise ValueError(f"--native-shapes (MR.Q's own networks) takes one task, this run has {len(tasks)}; "
+                         "pass --native-shapes False")  # fmt: skip
+
+
+def replay_capacity(args: Args, num_envs: int, min_len: int, max_len: int, horizon: int) -> int:
+    """Records per env ring: --buffer-size transitions shared by the envs plus their episodes' last observations,
+    capped at what the run can fill, and at least one whole episode (an episode never overwrites itself)."""
+    per_env = args.buffer_size // num_envs
+    if per_env < max_len:
+        raise ValueError(f"--buffer-size {args.buffer_size:,} leaves {per_env:,} transitions per env, less than one "
+                         f"episode ({max_len} steps); use at least {num_envs * max_len:,}")  # fmt: skip
+
+    def records(steps: int) -> int:
+        return steps + steps // min_len + 2
+
+    steps_per_env = -(-args.total_timesteps // num_envs)
+    return max(min(records(per_env), records(steps_per_env)), max_len + 2, horizon + 2)
+
+
+def free_memory(device: torch.device) -> int | None:
+    """Bytes the device can still allocate: CUDA's free memory, or the kernel's MemAvailable (None: unknown)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return None
+
+
+def human_bytes(n: int) -> str:
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+def check_buffer_fits(args: Args, num_envs: int, capacity: int, record: int, device: torch.device):
+    """The buffer plus its sampling scratch must fit in 90% of the device's free memory (the rest is for the
+    networks and the batches); checked before anything is allocated or any env is built."""
+    need = num_envs * capacity * (record + ReplayBuffer.sampling_bytes(args.prioritized))
+    free = free_memory(device)
+    if free is not None and need > 0.9 * free:
+        raise ValueError(f"the replay buffer needs {human_bytes(need)} ({num_envs} envs x {capacity:,} records of {record} B "
+                         f"+ sampling scratch) but {device} has {human_bytes(free)} free; lower --buffer-size (now "
+                         f"{args.buffer_size:,} transitions)")  # fmt: skip
 
 
 def main(argv: list[str] | None = None):
@@ -1140,8 +1411,13 @@ def main(argv: list[str] | None = None):
         resume = ckpt is not None and not (args.finetune or args.eval_only)
         if ckpt is not None and (resume or args.eval_only) and not args.tasks:
             tasks = ckpt["tasks"]  # a resume / evaluation defaults to the checkpoint's own tasks
+        resolve_shapes(args, tasks)
         if ckpt is not None:
-            check_checkpoint(ckpt, args, tasks, same_tasks=resume)
+            check_checkpoint(ckpt, args.checkpoint, args, tasks, resume)
+        if args.device == "cuda" and not torch.cuda.is_available():
+            build = "" if torch.version.cuda else ", a build without CUDA"
+            raise ValueError(f"--device cuda: no CUDA device is available (torch {torch.__version__}{build}); "
+                             "valid here: auto, cpu")  # fmt: skip
         if args.track:
             try:
                 import wandb
@@ -1161,12 +1437,39 @@ def main(argv: list[str] | None = None):
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
 
-    vec = envs.make_multitask_env(
-        tasks, seed=args.seed, envs_per_task=args.envs_per_task, encoder=args.embedding
-    )
-    eval_vec = envs.make_multitask_env(tasks, seed=args.seed + 10_000, encoder=args.embedding)
-    n_envs, max_len = vec.num_envs, int(vec.episode_lengths.max())
+    # everything that can fail is checked before any env is built: buffer size, embeddings, checkpoint shapes
+    specs = [envs.TASKS[t] for t in tasks]
+    n_envs, lengths = len(tasks) * args.envs_per_task, [s.episode_length for s in specs]
+    obs_dim, action_dim = max(s.obs_dim for s in specs), max(s.action_dim for s in specs)
     horizon = max(args.enc_horizon, args.q_horizon)
+    record = ReplayBuffer.record_bytes(obs_dim, action_dim, args.prioritized)
+    embedding = "none" if args.native_shapes else args.embedding
+    try:
+        capacity = (ckpt["buffer"]["capacity"] if resume else
+                    replay_capacity(args, n_envs, min(lengths), max(lengths), horizon))  # fmt: skip
+        check_buffer_fits(args, n_envs, capacity, record, device)
+        emb = (
+            np.zeros((len(tasks), 0), np.float32)
+            if args.native_shapes
+            else envs.task_embeddings(tasks, embedding)
+        )
+        net_io = network_io(args.native_shapes, obs_dim, action_dim, emb.shape[1])
+        if ckpt is not None and ckpt["network_io"] != net_io:
+            raise ValueError(f"checkpoint networks take obs/action/task-embedding widths {ckpt['network_io']}, this "
+                             f"run's {net_io}; finetune on tasks of the same sizes")  # fmt: skip
+    except ValueError as e:  # envs.NotAvailableError included (a missing model or weights)
+        fail(str(e))
+    print(f"task embedding: {embedding} ({emb.shape[1]}-d)" + (" -- MR.Q's own networks take no task input"
+                                                              if args.native_shapes else ""))  # fmt: skip
+
+    try:  # the embeddings are computed above, once; the envs' own copy is never read (onehot is free)
+        vec = envs.make_multitask_env(
+            tasks, seed=args.seed, envs_per_task=args.envs_per_task, encoder="onehot"
+        )
+        eval_vec = envs.make_multitask_env(tasks, seed=args.seed + 10_000, encoder="onehot")
+    except ValueError as e:  # a task whose backend package is missing
+        fail(str(e))
+    max_len = max(lengths)
     if args.learning_starts is None:
         args.learning_starts = 5 * n_envs * max_len
     args.learning_starts = max(args.learning_starts, n_envs * (horizon + 2))  # every ring needs a full window
@@ -1176,20 +1479,15 @@ def main(argv: list[str] | None = None):
         args.save_every = 5 * args.eval_every or args.total_timesteps
     dims = network_dims(args)
 
-    obs_dim = max(envs.TASKS[t].obs_dim for t in tasks)
-    agent = MRQAgent(args, vec.task_embeddings, vec.action_masks, vec.discounts, obs_dim, device)
-    steps_per_env = -(-args.total_timesteps // n_envs)
-    capacity = min(
-        args.buffer_size // n_envs, steps_per_env + steps_per_env // int(vec.episode_lengths.min()) + 2
-    )
-    if resume:  # the ring keeps its size when a resumed run gets a larger budget (it wraps around)
-        capacity = ckpt["buffer"]["capacity"]
-    buffer = ReplayBuffer(
-        n_envs, max(capacity, horizon + 2), horizon, vec.task_ids, obs_dim, args.prioritized, device
-    )
+    agent = MRQAgent(args, emb, vec.action_masks, vec.discounts, obs_dim, device)
+    buffer = ReplayBuffer(n_envs, capacity, horizon, vec.task_ids, obs_dim, action_dim, args.prioritized,
+                          args.sampling, device)  # fmt: skip
     counts = agent.param_counts()
     print(f"parameters: encoder {counts['encoder']:,}  value ({dims['num_q']} Q) {counts['value']:,}  "
           f"policy {counts['policy']:,}  total {sum(counts.values()):,}")  # fmt: skip
+    print(f"replay buffer: {n_envs} envs x {capacity:,} records of {record} B = {buffer.nbytes:,} bytes "
+          f"({human_bytes(buffer.nbytes)}) on {device}, sampling {args.sampling}"
+          f"{' + LAP' if args.prioritized else ''}")  # fmt: skip
 
     global_step, tokens, wall_offset = 0, 0.0, 0.0
     probe: dict | None = (
@@ -1212,8 +1510,11 @@ def main(argv: list[str] | None = None):
             label = tasks[0] if len(tasks) == 1 else (f"{len(tasks)}tasks" if args.tasks else args.suite)
             args.run_dir = os.path.join("runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}")
     os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
+    replay = dict(envs=n_envs, records_per_env=capacity, record_bytes=record, bytes=buffer.nbytes,
+                  device=str(device), sampling=args.sampling)  # fmt: skip
     with open(os.path.join(args.run_dir, "config.json"), "w") as f:
-        json.dump(run_config(args, device, dims, tasks), f, indent=2)
+        json.dump(run_config(args, device, dims, tasks, task_embedding=dict(encoder=embedding, dim=emb.shape[1]),
+                             network_io=net_io, replay=replay), f, indent=2)  # fmt: skip
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
@@ -1230,7 +1531,8 @@ def main(argv: list[str] | None = None):
         nonlocal probe
         rows = evaluate(agent, eval_vec, args.eval_episodes, args.seed + 10_000 + step)
         wall = time.time() - start_time
-        eval_log.write([dict(r, step=step, wallclock_s=round(wall, 2), success="" if np.isnan(r["success"]) else r["success"])
+        eval_log.write([dict(r, step=step, wallclock_s=round(wall, 2),
+                             success=r["success"] if envs.TASKS[r["task"]].has_success else "")
                         for r in rows])  # fmt: skip
         for r in rows:
             writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
@@ -1259,27 +1561,29 @@ def main(argv: list[str] | None = None):
                        ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS])  # fmt: skip
 
     def save(step: int):
-        state = dict(agent=agent.state_dict(), buffer=buffer.state_dict(), global_step=step, tokens=tokens,
-                     wallclock=time.time() - start_time, rng=rng_states(), tasks=tasks, args=dataclasses.asdict(args),
-                     probe=None if probe is None else {k: v.cpu() for k, v in probe.items()})  # fmt: skip
-        atomic_save(state, os.path.join(args.run_dir, "checkpoints", f"step_{step}.pt"))
-        atomic_save(state, os.path.join(args.run_dir, "checkpoints", "latest.pt"))
+        step_state, latest_state = checkpoint_states(
+            agent, buffer, global_step=step, tokens=tokens, wallclock=time.time() - start_time, rng=rng_states(),
+            tasks=tasks, args=dataclasses.asdict(args),
+            probe=None if probe is None else {k: v.cpu() for k, v in probe.items()},
+        )  # fmt: skip
+        atomic_save(step_state, os.path.join(args.run_dir, "checkpoints", f"step_{step}.pt"))
+        atomic_save(latest_state, os.path.join(args.run_dir, "checkpoints", "latest.pt"))
 
     evaluated_at = -1
     if args.eval_every > 0 and global_step == 0:
         last_score, evaluated_at = run_eval(0), 0
     obs, _ = vec.reset(seed=args.seed + global_step)
     task_ids = torch.as_tensor(vec.task_ids, device=device)
-    masks = vec.action_masks[vec.task_ids]
+    masks = vec.action_masks[vec.task_ids][:, :action_dim]
     train_scores: list[float] = []
     bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True)
     last_log_step, last_log_time = global_step, time.time()
     while global_step < args.total_timesteps:
         if global_step < args.learning_starts:
-            action = np.random.uniform(-1, 1, (n_envs, envs.MAX_ACTION_DIM)).astype(np.float32)
+            action = np.random.uniform(-1, 1, (n_envs, action_dim)).astype(np.float32)
         else:
             action = agent.act(torch.as_tensor(obs, device=device), task_ids, explore=True).cpu().numpy()
-        next_obs, reward, term, trunc, infos = vec.step(action)
+        next_obs, reward, term, trunc, infos = vec.step(pad_actions(action))
         buffer.add(obs, action * masks, reward, term, trunc, infos.get("final_obs"))
         if "final_info" in infos:
             fi = infos["final_info"]

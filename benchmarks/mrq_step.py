@@ -51,6 +51,7 @@ def main():
     # the rest are mrq_multitask flags (--preset, --batch-size, --model-size, --compile, ...)
     margs = mrq.parse_args(["--tasks", args.task, *rest])
     margs.num_q = mrq.network_dims(margs)["num_q"]
+    mrq.resolve_shapes(margs, [args.task])  # --preset original on one task: MR.Q's own network shapes
     torch.set_num_threads(args.threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
     torch.set_float32_matmul_precision(margs.matmul_precision)
     device = torch.device(args.device)
@@ -60,11 +61,16 @@ def main():
     spec = envs.TASKS[args.task]
     mask = np.zeros((1, envs.MAX_ACTION_DIM), np.float32)
     mask[0, : spec.action_dim] = 1.0
-    emb = envs.task_embeddings([args.task], margs.embedding)
+    emb = (
+        np.zeros((1, 0), np.float32)
+        if margs.native_shapes
+        else envs.task_embeddings([args.task], margs.embedding)
+    )
     agent = mrq.MRQAgent(margs, emb, mask, np.array([spec.discount], np.float32), spec.obs_dim, device)
     horizon = max(margs.enc_horizon, margs.q_horizon)
     buffer = mrq.ReplayBuffer(1, args.transitions + args.transitions // spec.episode_length + 2, horizon,
-                              np.zeros(1, np.int64), spec.obs_dim, margs.prioritized, device)  # fmt: skip
+                              np.zeros(1, np.int64), spec.obs_dim, spec.action_dim, margs.prioritized,
+                              margs.sampling, device)  # fmt: skip
 
     for t in range(args.transitions):
         obs = np.zeros((1, envs.MAX_OBS_DIM), np.float32)

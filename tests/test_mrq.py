@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import json
 import os
@@ -16,14 +17,16 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import envs  # noqa: E402
 import mrq_multitask as mrq  # noqa: E402
 
 CPU = torch.device("cpu")
 
 
-def make_args(*flags: str) -> mrq.Args:
+def make_args(*flags: str, num_tasks: int = 2) -> mrq.Args:
     args = mrq.parse_args(["--model-size", "small", "--batch-size", "32", *flags])
     args.num_q = mrq.network_dims(args)["num_q"]
+    mrq.resolve_shapes(args, ["task"] * num_tasks)
     return args
 
 
@@ -37,7 +40,7 @@ def two_task_agent(*flags: str):
     emb = rng.standard_normal((2, 24)).astype(np.float32)
     agent = mrq.MRQAgent(args, emb, masks, np.array([0.99, 0.95], np.float32), 20, CPU)
     horizon = max(args.enc_horizon, args.q_horizon)
-    buf = mrq.ReplayBuffer(2, 400, horizon, np.array([0, 1]), 20, args.prioritized, CPU)
+    buf = mrq.ReplayBuffer(2, 400, horizon, np.array([0, 1]), 20, 4, args.prioritized, args.sampling, CPU)
     for t in range(300):
         obs = np.zeros((2, 128), np.float32)
         obs[:, :20] = rng.standard_normal((2, 20))
@@ -95,7 +98,7 @@ def test_multi_step_return_hand_example():
 def test_lap_priorities_and_sampling_probabilities():
     td = torch.tensor([0.1, 1.0, 3.0, 10.0])
     assert torch.allclose(mrq.lap_priority(td, 1.0, 0.4), torch.tensor([1.0, 1.0, 3.0**0.4, 10.0**0.4]))
-    buf = mrq.ReplayBuffer(1, 50, 2, np.zeros(1, np.int64), 128, True, CPU)
+    buf = mrq.ReplayBuffer(1, 50, 2, np.zeros(1, np.int64), 128, 16, True, "windows", CPU)
     for t in range(20):
         buf.add(np.zeros((1, 128), np.float32), np.zeros((1, 16), np.float32), [1.0], [False], [t == 19], None
                 if t < 19 else np.zeros((1, 128), np.float32))  # fmt: skip
@@ -117,7 +120,7 @@ def test_lap_priorities_and_sampling_probabilities():
 
 
 def test_buffer_windows_stay_inside_episodes_and_terminations():
-    buf = mrq.ReplayBuffer(1, 40, 3, np.zeros(1, np.int64), 128, False, CPU)
+    buf = mrq.ReplayBuffer(1, 40, 3, np.zeros(1, np.int64), 128, 16, False, "windows", CPU)
     for t in range(10):  # episode 0 terminates after 6 steps, episode 1 is open
         obs = np.full((1, 128), float(t), np.float32)
         buf.add(
@@ -129,6 +132,198 @@ def test_buffer_windows_stay_inside_episodes_and_terminations():
     assert buf.valid[6:].sum() == 1 and buf.valid[7] == 1  # episode 1: only start 7 has 3 steps + next obs
     b = buf.gather(torch.tensor([4]), 3)
     assert b.not_done[0].tolist() == [1.0, 0.0, 1.0] and b.obs[0, 2, 0] == 99
+    # past the final observation the window repeats it instead of reading episode 1's first step
+    assert b.idx[0].tolist() == [4, 5, 6, 6] and b.obs[0, 3, 0] == 99 and b.action[0, 2].abs().sum() == 0
+
+
+def exact_task0_share(sampling: str, steps: int, lengths: tuple[int, int], horizon: int) -> float:
+    """Task 0's share of sampled windows from first principles: each env has `steps // L` whole episodes of
+    L - horizon + 1 windows and an open one with its complete windows (an episode if it has any)."""
+    per_task = []
+    for length in lengths:
+        whole, open_steps = divmod(steps, length)
+        open_windows = max(open_steps - horizon, 0)
+        per_task.append(whole + (open_windows > 0) if sampling == "episodes" else
+                        whole * (length - horizon + 1) + open_windows)  # fmt: skip
+    return per_task[0] / sum(per_task)
+
+
+@pytest.mark.parametrize("sampling", ["episodes", "windows"])
+def test_task_share_of_20k_windows_matches_the_exact_value(sampling):
+    steps, lengths, h = (
+        430,
+        (100, 25),
+        5,
+    )  # task 0: 4 episodes + 30 open steps; task 1: 17 + 5 (no window yet)
+    buf = mrq.ReplayBuffer(2, 600, h, np.array([0, 1]), 3, 1, False, sampling, CPU)
+    obs = np.zeros((2, 3), np.float32)
+    for t in range(steps):
+        trunc = np.array([(t + 1) % length == 0 for length in lengths])
+        buf.add(obs, np.zeros((2, 1), np.float32), np.zeros(2), np.zeros(2, bool), trunc, obs)
+    torch.manual_seed(0)
+    start = buf.sample_starts(1000, 20).flatten()
+    assert buf.valid[start].all()
+    share = (start // buf.capacity == 0).float().mean().item()
+    exact = exact_task0_share(sampling, steps, lengths, h)
+    assert abs(share - exact) < 0.02, (
+        share,
+        exact,
+    )  # episodes: 5/22 = 0.227 (~ 1/L); windows: 409/766 = 0.534
+
+
+# 30: a ring shorter than env 0's episodes overwrites their first windows; 0.3: many short episodes (the table grows)
+@pytest.mark.parametrize("capacity,p_term", [(150, 0.03), (30, 0.03), (600, 0.3)])
+def test_episode_sampling_is_uniform_over_stored_episodes_then_windows(capacity, p_term):
+    """Ring wrap-around, partly overwritten episodes, terminations and open episodes: every stored episode with a
+    complete window is equally likely, and each of its windows within it (the test reads episode ids from obs)."""
+    rng = np.random.default_rng(0)
+    h, lengths = 3, np.array([40, 25])
+    buf = mrq.ReplayBuffer(2, capacity, h, np.array([0, 1]), 2, 1, False, "episodes", CPU)
+    episode, t = np.array([0.0, 1.0]), np.zeros(2)
+    for _ in range(2 * capacity + 100):
+        obs = np.stack([episode, t], 1).astype(np.float32)
+        t += 1
+        term = rng.random(2) < p_term
+        trunc = ~term & (t >= lengths)
+        final = np.stack([episode, t], 1).astype(np.float32)
+        buf.add(obs, rng.uniform(-1, 1, (2, 1)), rng.random(2), term, trunc, final)
+        done = term | trunc
+        episode[done], t[done] = episode.max() + 1 + np.arange(done.sum()), 0
+    assert buf.terminates == 1 and (buf.count == capacity).all()
+    assert (buf.ep_start.shape[1] > mrq.ReplayBuffer.TABLE_START) == (p_term > 0.1)
+    valid = torch.nonzero(buf.valid).squeeze(1)
+    valid_ids = buf.obs[valid, 0].long()
+    ids, per_episode = valid_ids.unique(return_counts=True)
+    exact = torch.zeros(len(buf.valid), dtype=torch.float64)
+    exact[valid] = 1.0 / (len(ids) * per_episode[torch.searchsorted(ids, valid_ids)].double())
+    torch.manual_seed(1)
+    start = buf.sample_starts(4000, 20).flatten()
+    assert buf.valid[start].all()
+    freq = torch.bincount(start, minlength=len(buf.valid)).double() / len(start)
+    per_id = torch.zeros(int(ids.max()) + 1, dtype=torch.float64).index_add_(0, valid_ids, freq[valid])
+    assert (per_id[ids] - 1 / len(ids)).abs().max() < 0.012, per_id[ids]
+    assert set(start.tolist()) == set(valid.tolist())  # every window of every episode is reachable
+    assert 0.5 * (freq - exact).abs().sum() < 0.05  # total variation to the exact distribution (noise < 0.03)
+
+
+class DriftingPoint:
+    """A tiny terminating task of these tests: x drifts with the action and the episode terminates once |x| > 1
+    (it truncates after 40 steps); obs = [x, step / 40, episode id], reward -|x|; autoreset in the same step."""
+
+    def __init__(self, num_envs: int, seed: int):
+        self.rng = np.random.default_rng(seed)
+        self.x, self.t, self.id = (
+            np.zeros(num_envs),
+            np.zeros(num_envs),
+            np.arange(num_envs, dtype=np.float64),
+        )
+
+    def obs(self) -> np.ndarray:
+        return np.stack([self.x, self.t / 40, self.id], 1).astype(np.float32)
+
+    def step(self, action: np.ndarray):
+        self.x = self.x + 0.3 * action[:, 0] + 0.05 * self.rng.standard_normal(len(self.x))
+        self.t += 1
+        term = np.abs(self.x) > 1
+        trunc = ~term & (self.t >= 40)
+        reward, final, done = -np.abs(self.x), self.obs(), term | trunc
+        self.x[done], self.t[done] = 0.0, 0.0
+        self.id[done] = self.id.max() + 1 + np.arange(done.sum())
+        return self.obs(), reward, term, trunc, final
+
+
+@pytest.mark.parametrize("flags", [(), ("--sampling", "episodes", "--no-prioritized")])
+def test_hard_target_bursts_with_a_terminating_task(flags):
+    """The bug: after a termination, the last windows of the episode reached slots not yet written, so the burst's
+    target-latent cache was indexed past its end (last env) or into the next env's rows."""
+    args = make_args("--preset", "original", "--target-update-freq", "8", *flags)
+    masks = np.zeros((2, 16), np.float32)
+    masks[:, 0] = 1
+    torch.manual_seed(0)
+    agent = mrq.MRQAgent(args, np.ones((2, 4), np.float32), masks, np.full(2, 0.99, np.float32), 3, CPU)
+    buf = mrq.ReplayBuffer(2, 400, 5, np.array([0, 1]), 3, 1, args.prioritized, args.sampling, CPU)
+    env, rng = DriftingPoint(2, seed=0), np.random.default_rng(1)
+    obs = env.obs()
+    for _ in range(2000):
+        action = rng.uniform(-1, 1, (2, 1)).astype(np.float32)
+        next_obs, reward, term, trunc, final = env.step(action)
+        buf.add(obs, action, reward, term, trunc, final)
+        obs = next_obs
+        if buf.count.min() > 150 and term[1]:
+            break  # the last env terminated just now: the writes end right after its final record
+    assert term[1] and buf.terminates == 1
+    start = torch.nonzero(buf.valid).squeeze(1)
+    b = buf.gather(start, 5)
+    env_of = b.idx // buf.capacity
+    assert (env_of == (start // buf.capacity).unsqueeze(1)).all()
+    assert (b.idx % buf.capacity < torch.as_tensor(buf.count)[env_of]).all()  # written records only
+    assert (buf.obs[b.idx, 2] == buf.obs[start, 2].unsqueeze(1)).all()  # of the window's own episode
+    cache = agent._target_latents(buf)
+    direct = agent.encoder_target.zs(b.obs[:, 1:6], b.task.unsqueeze(1).expand(-1, 5), agent.emb)
+    assert torch.allclose(mrq.take(cache, buf.filled_row(b.idx[:, 1:6])), direct, atol=1e-5)
+    for _ in range(
+        9
+    ):  # a period start (copy + burst of 8 encoder updates from the cache), then a whole period
+        agent.train_step(buf)
+    assert agent.updates == 9 and all(torch.isfinite(v).all() for v in agent.metrics.values())
+
+
+def test_buffer_bytes_match_the_sizing_function():
+    for prioritized in (False, True):
+        buf = mrq.ReplayBuffer(3, 50, 5, np.arange(3), 7, 2, prioritized, "windows", CPU)
+        per_record = [
+            t for t in vars(buf).values() if isinstance(t, torch.Tensor) and t.dim() and len(t) == 150
+        ]
+        assert (
+            buf.nbytes
+            == sum(t.nbytes for t in per_record)
+            == 150 * mrq.ReplayBuffer.record_bytes(7, 2, prioritized)
+        )
+
+
+def test_replay_capacity_from_buffer_size_and_budget():
+    args = make_args("--total-timesteps", "10000000", "--buffer-size", "10000000")
+    per_env = 10_000_000 // 21  # dmcontrol: 21 envs, 500-step episodes; + each episode's last observation
+    assert mrq.replay_capacity(args, 21, 500, 500, 5) == per_env + per_env // 500 + 2
+    args.total_timesteps = 21 * 3000  # capped at what the run fills
+    assert mrq.replay_capacity(args, 21, 500, 500, 5) == 3000 + 6 + 2
+    args.total_timesteps = 21 * 100  # but at least one whole episode (an episode never overwrites itself)
+    assert mrq.replay_capacity(args, 21, 500, 500, 5) == 502
+    args.buffer_size = 21 * 499
+    with pytest.raises(ValueError, match="--buffer-size"):
+        mrq.replay_capacity(args, 21, 500, 500, 5)
+
+
+def test_buffer_that_does_not_fit_fails_before_any_env_is_built(monkeypatch, capsys):
+    monkeypatch.setattr(mrq.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
+    with pytest.raises(SystemExit) as e:
+        mrq.main(["--tasks", "walker-walk", "--total-timesteps", str(10**13), "--buffer-size", str(10**13)])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(lines) == 1 and "--buffer-size" in lines[0] and "free" in lines[0], lines
+
+
+def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
+    """At a fill of 21 DMC-sized envs x 20k records (1/24 of the default 10M transitions) the periodic checkpoint,
+    without the buffer, is a small fraction of latest.pt; a tiny run's buffer is smaller than the networks."""
+    torch.manual_seed(0)
+    args = make_args(num_tasks=21)
+    masks = np.zeros((21, 16), np.float32)
+    masks[:, :12] = 1
+    emb = np.random.default_rng(0).standard_normal((21, 512)).astype(np.float32)
+    agent = mrq.MRQAgent(args, emb, masks, np.full(21, 0.99, np.float32), 78, CPU)
+    buf = mrq.ReplayBuffer(21, 20_000, 5, np.arange(21), 78, 12, False, "episodes", CPU)
+    for _ in range(8):
+        buf.add(
+            np.ones((21, 78)), np.zeros((21, 12)), np.ones(21), np.zeros(21, bool), np.zeros(21, bool), None
+        )
+    agent.train_step(buf)  # optimiser states exist, as in any checkpoint after the seeding phase
+    buf.count[:] = buf.capacity  # a full ring (the contents do not change the sizes)
+    step_state, latest_state = mrq.checkpoint_states(agent, buf, global_step=8)
+    torch.save(step_state, tmp_path / "step_8.pt")
+    torch.save(latest_state, tmp_path / "latest.pt")
+    step_bytes, latest_bytes = (os.path.getsize(tmp_path / f) for f in ("step_8.pt", "latest.pt"))
+    assert "buffer" not in step_state and latest_bytes - step_bytes >= buf.nbytes
+    assert step_bytes < 0.2 * latest_bytes, (step_bytes, latest_bytes)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -216,29 +411,35 @@ def test_one_update_reduces_each_loss_on_a_fixed_batch(preset):
     assert val2 < val1 and pol2 < pol1
 
 
-def test_checkpoint_resume_reproduces_actions_and_losses():
-    agent, buf = two_task_agent("--preset", "original", "--target-update-freq", "2", "--prioritized")
+@pytest.mark.parametrize("flags", [("--prioritized",), ("--sampling", "episodes", "--no-prioritized")])
+def test_checkpoint_resume_reproduces_actions_and_losses(flags):
+    agent, buf = two_task_agent("--preset", "original", "--target-update-freq", "2", *flags)
     for _ in range(3):
         agent.train_step(buf)
     obs, task = torch.randn(4, 128), torch.tensor([0, 1, 0, 1])
     state = snapshot(dict(agent=agent.state_dict(), buffer=buf.state_dict(), rng=torch.get_rng_state()))
 
     def continue_run(a, b):
-        out = []
+        rng, out = np.random.default_rng(5), []
         for _ in range(3):
             out.append(a.act(obs, task, explore=True))
+            for t in range(40):  # new steps wrap the rings (capacity 400): the restored bookkeeping is used
+                trunc = np.array([t == 39, t % 20 == 19])
+                b.add(rng.standard_normal((2, 20)), rng.uniform(-1, 1, (2, 4)), rng.random(2), np.zeros(2, bool),
+                      trunc, rng.standard_normal((2, 20)))  # fmt: skip
             a.train_step(b)
             out += [a.metrics[k].clone() for k in ("encoder_loss", "value_loss", "policy_loss")]
         return out
 
     first = continue_run(agent, buf)
-    agent2, buf2 = two_task_agent("--preset", "original", "--target-update-freq", "2", "--prioritized")
+    agent2, buf2 = two_task_agent("--preset", "original", "--target-update-freq", "2", *flags)
     agent2.load_state_dict(state["agent"])
     buf2.load_state_dict(state["buffer"])
     torch.set_rng_state(state["rng"])
     second = continue_run(agent2, buf2)
     for x, y in zip(first, second, strict=True):
         assert torch.equal(x, y)
+    assert (buf2.count == buf2.capacity).all()
 
 
 def test_q_ensemble_is_one_batched_computation():
@@ -253,6 +454,50 @@ def test_q_ensemble_is_one_batched_computation():
         if i < len(v.weights) - 1:
             h = v.act(torch.nn.functional.layer_norm(h, h.shape[-1:]) * v.ln_w[i][k] + v.ln_b[i][k])
     assert torch.allclose(out[k], h, atol=1e-5)
+
+
+def mrq_reference_param_counts(obs_dim: int, action_dim: int) -> dict:
+    """facebookresearch/MRQ models.py at its defaults (hidden 512, zs 512, za 256, 65 reward bins), counted from
+    its layer list: BaseMLP(i, o) = Linear(i, 512), Linear(512, 512), Linear(512, o). Running its constructors for
+    obs 5 / action 1 gives 1,744,450 / 1,576,962 / 525,825."""
+
+    def linear(i, o):
+        return i * o + o
+
+    def base_mlp(i, o):
+        return linear(i, 512) + linear(512, 512) + linear(512, o)
+
+    encoder = (
+        base_mlp(obs_dim, 512)
+        + linear(action_dim, 256)
+        + base_mlp(512 + 256, 512)
+        + linear(512, 1 + 512 + 65)
+    )
+    return dict(
+        encoder=encoder, value=2 * (base_mlp(512, 512) + linear(512, 1)), policy=base_mlp(512, action_dim)
+    )
+
+
+def test_single_task_original_preset_has_mrq_own_networks():
+    args = make_args("--preset", "original", "--model-size", "base", num_tasks=1)
+    assert args.native_shapes
+    mask = np.zeros((1, 16), np.float32)
+    mask[0, :1] = 1  # cartpole-balance: obs 5, action 1
+    agent = mrq.MRQAgent(args, np.zeros((1, 0), np.float32), mask, np.full(1, 0.99, np.float32), 5, CPU)
+    assert agent.io == dict(obs=5, action=1, task=0)
+    assert agent.param_counts() == mrq_reference_param_counts(5, 1)
+    a = agent.act(torch.randn(3, 128), torch.zeros(3, dtype=torch.long), explore=True)
+    assert a.shape == (3, 1) and (a.abs() <= 1).all()
+    # a multitask run under the same preset keeps the padded, task-conditioned networks
+    multi = make_args("--preset", "original", "--model-size", "base", num_tasks=2)
+    assert not multi.native_shapes
+    with pytest.raises(ValueError, match="one task"):
+        mrq.resolve_shapes(make_args("--native-shapes", "True"), ["a", "b"])
+
+
+def test_embedding_choices_are_the_envs_encoders():
+    assert mrq.CHOICES["--embedding"] == envs.EMBEDDING_ENCODERS
+    assert mrq.Args().embedding == "mmbench"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -330,7 +575,7 @@ def test_probe_draw_and_metrics():
     assert torch.equal(rng, torch.get_rng_state())
     assert set(metrics) == set(mrq.REPR_METRICS) and zs.shape == (100, agent.dims["zs_dim"])
     assert 1 <= metrics["srank_zs"] <= 100 and all(0 <= metrics[k] <= 1 for k in metrics if "dormant" in k)
-    empty = mrq.ReplayBuffer(2, 50, 5, np.array([0, 1]), 20, False, CPU)
+    empty = mrq.ReplayBuffer(2, 50, 5, np.array([0, 1]), 20, 4, False, "episodes", CPU)
     assert mrq.draw_probe(empty, 2, 50, seed=0) is None
 
 
@@ -351,8 +596,8 @@ def test_task_linear_equals_linear_on_concatenation():
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def run_script(*flags: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+def run_script(*flags: str, timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="1", **(env or {}))
     return subprocess.run([sys.executable, str(ROOT / "mrq_multitask.py"), *flags], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)  # fmt: skip
 
@@ -366,7 +611,7 @@ SMOKE_TASKS = ["cartpole-balance", "walker-walk", "mw-reach"]
 TINY = ["--model-size", "small", "--batch-size", "32", "--eval-episodes", "1", "--log-every", "600"]
 
 
-def test_smoke_multitask_run_and_resume(tmp_path):
+def test_smoke_multitask_run_and_resume(tmp_path, capsys):
     run = tmp_path / "run"
     flags = ["--tasks", *SMOKE_TASKS, *TINY, "--learning-starts", "1200", "--utd", "0.05", "--run-dir", str(run),
              "--seed", "3"]  # fmt: skip
@@ -376,6 +621,7 @@ def test_smoke_multitask_run_and_resume(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     last = p.stdout.strip().splitlines()[-1]
     assert last.startswith("final: step=2400 avg_score=")
+    assert "task embedding: mmbench (512-d)" in p.stdout and "replay buffer: 3 envs x" in p.stdout
     rows = read_csv(run / "eval.csv")
     assert [r["step"] for r in rows] == ["0"] * 3 + ["1200"] * 3 + ["2400"] * 3
     assert [r["task"] for r in rows[:3]] == SMOKE_TASKS
@@ -401,6 +647,21 @@ def test_smoke_multitask_run_and_resume(tmp_path):
     config = json.loads((run / "config.json").read_text())
     assert config["args"]["preset"] == "mmbench" and config["args"]["target_update"] == "ema"
     assert config["args"]["num_q"] == 3 and config["resolved_tasks"] == SMOKE_TASKS
+    assert config["task_embedding"] == {"encoder": "mmbench", "dim": 512}
+    assert config["network_io"] == {"obs": 128, "action": 16, "task": 512}
+    assert config["replay"]["sampling"] == "episodes" and config["replay"]["device"] == "cpu"
+    # the replay buffer is in latest.pt only; step_N.pt has everything else
+    latest, step = (
+        torch.load(run / "checkpoints" / f, weights_only=False) for f in ("latest.pt", "step_2400.pt")
+    )
+    assert "buffer" not in step and step.keys() == latest.keys() - {"buffer"}
+    buffer_bytes = sum(v.nbytes for v in latest["buffer"].values() if isinstance(v, torch.Tensor))
+    sizes = {f: os.path.getsize(run / "checkpoints" / f) for f in ("latest.pt", "step_2400.pt")}
+    assert sizes["latest.pt"] - sizes["step_2400.pt"] >= buffer_bytes > 0, sizes
+    with pytest.raises(SystemExit) as e:  # a step_N.pt cannot resume (no buffer): one line naming latest.pt
+        mrq.main(["--checkpoint", str(run / "checkpoints" / "step_2400.pt"), *TINY])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(lines) == 1 and "latest.pt" in lines[0], lines
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
     # resume: continues the counter, appends to the same CSVs in the checkpoint's run dir
     p = run_script("--checkpoint", str(run / "checkpoints" / "latest.pt"), *flags[len(SMOKE_TASKS) + 1 :],
@@ -413,8 +674,8 @@ def test_smoke_multitask_run_and_resume(tmp_path):
     first_probe = torch.load(run / "checkpoints" / "step_2400.pt", weights_only=False)["probe"]
     assert torch.equal(ckpt["probe"]["obs"], first_probe["obs"])  # the resumed run kept its probe set
     assert [r["step"] for r in read_csv(run / "train.csv") if r["srank_zs"] != ""] == ["1200", "2400", "3000"]
-    # eval-only and finetune on another task from the same checkpoint
-    p = run_script("--checkpoint", str(run / "checkpoints" / "latest.pt"), "--eval-only", *TINY,
+    # eval-only from a step checkpoint, finetune on another task from latest.pt (either file works for both)
+    p = run_script("--checkpoint", str(run / "checkpoints" / "step_2400.pt"), "--eval-only", *TINY,
                    "--run-dir", str(tmp_path / "ev"))  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     assert len(read_csv(tmp_path / "ev" / "eval.csv")) == 3
@@ -430,13 +691,19 @@ def test_original_preset_values_in_config(tmp_path):
                    "--total-timesteps", "400", "--learning-starts", "300", "--target-update-freq", "10",
                    "--eval-every", "0", "--run-dir", str(tmp_path))  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
-    assert "parameters: encoder" in p.stdout
-    a = json.loads((tmp_path / "config.json").read_text())["args"]
+    assert "task embedding: none (0-d)" in p.stdout
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["network_io"] == {"obs": 5, "action": 1, "task": 0}
+    assert (
+        config["task_embedding"] == {"encoder": "none", "dim": 0}
+        and config["replay"]["sampling"] == "windows"
+    )
+    a = config["args"]
     expected = dict(mrq.PRESETS["original"], batch_size=16, learning_starts=300, target_update_freq=10,
                     total_timesteps=400)  # fmt: skip
     for k, v in expected.items():
         assert a[k] == v, k
-    assert a["num_q"] == 2 and a["arch"] == "mrq" and a["prioritized"] is True
+    assert a["num_q"] == 2 and a["arch"] == "mrq" and a["prioritized"] is True and a["native_shapes"] is True
 
 
 @pytest.mark.parametrize(
@@ -448,6 +715,13 @@ def test_original_preset_values_in_config(tmp_path):
         (["--suite", "nosuchsuite"], "nosuchsuite"),
         (["--tasks", "cartpole-balance", "--total-timesteps", "-5"], "total-timesteps"),
         (["--eval-only"], "--checkpoint"),
+        (["--embedding", "bert"], "mmbench, minilm, clip, onehot"),
+        (["--sampling", "slices"], "episodes, windows"),
+        (
+            ["--tasks", "cartpole-balance", "--prioritized"],
+            "--sampling windows",
+        ),  # LAP goes with windows only
+        (["--tasks", "walker-walk", "--buffer-size", "400"], "less than one episode"),
     ],
 )
 def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
@@ -458,6 +732,30 @@ def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
     assert len(lines) == 1 and needle in lines[0], lines
 
 
+def test_device_cuda_without_cuda_is_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(mrq.torch.cuda, "is_available", lambda: False)  # also on a machine that has CUDA
+    with pytest.raises(SystemExit) as e:
+        mrq.main(["--tasks", "cartpole-balance", "--device", "cuda"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert (
+        e.value.code == 2 and len(lines) == 1 and "--device cuda" in lines[0] and "auto, cpu" in lines[0]
+    ), lines
+
+
+@pytest.mark.skipif(importlib.util.find_spec("transformers") is None, reason="transformers not installed")
+def test_clip_embedding_without_weights_is_one_line(tmp_path):
+    """As a new user without the CLIP weights: an empty Hugging Face cache, no network (offline)."""
+    env = dict(HF_HOME=str(tmp_path / "hf"), HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
+    p = run_script(
+        "--tasks", "cartpole-balance", "--embedding", "clip", "--run-dir", str(tmp_path / "run"), env=env
+    )
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "CLIP" in lines[0] and "minilm" in lines[0], p.stderr[
+        -2000:
+    ]
+    assert not (tmp_path / "run").exists()  # it failed before the run started
+
+
 def test_bad_input_in_a_real_process_has_no_traceback():
     p = run_script("--tasks", "cartpole-balance", "nosuchtask")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "nosuchtask" in p.stderr
@@ -465,14 +763,26 @@ def test_bad_input_in_a_real_process_has_no_traceback():
 
 def test_mismatched_checkpoint_exits_2(tmp_path, capsys):
     ckpt = tmp_path / "fake.pt"
-    args = make_args("--tasks", "cartpole-balance")
-    for saved, needle in [(dict(args=vars(args) | {"model_size": "large"}, tasks=["cartpole-balance"]), "model-size"),
-                          (dict(args=vars(args), tasks=["walker-walk"]), "walker-walk")]:  # fmt: skip
-        torch.save(saved, ckpt)
+    args = vars(make_args("--tasks", "cartpole-balance", num_tasks=1))
+    ok = dict(format=mrq.CHECKPOINT_FORMAT, args=args, tasks=["cartpole-balance"], buffer={"capacity": 600})
+    padded_512 = dict(obs=128, action=16, task=512)
+    cases = [
+        (dict(ok, args=args | {"model_size": "large"}), "model-size"),
+        (dict(ok, tasks=["walker-walk"]), "walker-walk"),
+        (
+            dict(ok, args=args | {"embedding": "minilm"}),
+            "--embedding minilm",
+        ),  # made before mmbench was the default
+        (dict(ok, network_io=dict(padded_512, task=384)), "'task': 384"),  # an encoder of another width
+        ({k: v for k, v in ok.items() if k != "format"}, "older mrq_multitask.py"),
+        ({k: v for k, v in ok.items() if k != "buffer"}, "latest.pt"),  # a step_N.pt cannot resume
+    ]
+    for saved, needle in cases:
+        torch.save(dict({"network_io": padded_512}, **saved), ckpt)
         with pytest.raises(SystemExit) as e:
             mrq.main(["--tasks", "cartpole-balance", "--model-size", "small", "--checkpoint", str(ckpt)])
         lines = capsys.readouterr().err.strip().splitlines()
-        assert e.value.code == 2 and len(lines) == 1 and needle in lines[0], lines
+        assert e.value.code == 2 and len(lines) == 1 and needle in lines[0], (needle, lines)
 
 
 @pytest.mark.slow
