@@ -14,6 +14,7 @@ naming it and the pip command, for that domain only.
 from __future__ import annotations
 
 import importlib
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,23 @@ def require(module: str, pip_name: str):
         raise NotAvailableError(
             f"this task needs the '{module}' package: pip install {pip_name} ({exc})"
         ) from None
+
+
+@contextmanager
+def global_rng_from(rng: np.random.RandomState):
+    """Makes numpy's global legacy RNG draw from `rng` inside the block, then puts the caller's state back.
+
+    MMBench draws some tasks' randomness from numpy's global RNG; a backend keeps its own `RandomState(seed)` and
+    runs the drawing calls inside this block, so that `np.random.seed(s)` plus seed s gives MMBench's numbers,
+    while every env of a vector env has its own reproducible stream and the caller's global RNG is untouched.
+    """
+    outside = np.random.get_state()
+    np.random.set_state(rng.get_state())
+    try:
+        yield
+    finally:
+        rng.set_state(np.random.get_state())
+        np.random.set_state(outside)
 
 
 def heuristic_discount(episode_length: int) -> float:

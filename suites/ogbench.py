@@ -34,7 +34,7 @@ Randomness, kept per env: MMBench draws the maze task, the start/goal noise, og-
 og-antball's placements from numpy's *global* legacy RNG (`np.random.randint/uniform/randn`) and the initial
 joint noise from the env's own generator (`reset(seed)`); its trainer seeds the global RNG once per process,
 so all its envs share one stream. Here each backend owns a `np.random.RandomState` and swaps it in as the
-global state around the calls into ogbench that draw (`_draws_from`), then restores the caller's state. So
+global state around the calls into ogbench that draw (`suites.global_rng_from`), then restores the caller's state. So
   - `make_env(task, seed=s)` and `reset(seed=s)` draw what MMBench draws after `np.random.seed(s)` (a fresh
     `RandomState(s)` is the state `np.random.seed(s)` sets) with the env generator seeded by s: the fixture
     protocol reproduces MMBench's rollouts bit for bit (the 24 fixture rollouts; also checked against
@@ -61,11 +61,11 @@ import functools
 import os
 import tempfile
 import types
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 
 import numpy as np
 
-from suites import TaskSpec, heuristic_discount, require
+from suites import TaskSpec, global_rng_from, heuristic_discount, require
 
 SUITE = "ogbench"
 HELDOUT = "ogbench-heldout"
@@ -217,18 +217,6 @@ def specs() -> list[TaskSpec]:
     return out
 
 
-@contextmanager
-def _draws_from(rng: np.random.RandomState):
-    """Makes numpy's global legacy RNG draw from `rng` inside the block, then puts the caller's state back."""
-    outside = np.random.get_state()
-    np.random.set_state(rng.get_state())
-    try:
-        yield
-    finally:
-        rng.set_state(np.random.get_state())
-        np.random.set_state(outside)
-
-
 @functools.cache
 def _stock_maze_class(loco: str):
     """ogbench's maze env class for `loco` (made inside a factory there: one small instance hands it over)."""
@@ -314,7 +302,7 @@ class Backend:
         self.kind = spec.native_id.split("/")[0]  # online-ant, online-antball, point or ant
         self.repeat, self.seed = spec.action_repeat, seed
         self.rng = np.random.RandomState(seed)
-        with _draws_from(self.rng):  # og-ant and og-antball reset once while being built
+        with global_rng_from(self.rng):  # og-ant and og-antball reset once while being built
             self.env = _build(spec.native_id)
         self.inner = self.env.unwrapped
 
@@ -326,7 +314,7 @@ class Backend:
             if self.kind in ("point", "ant"):
                 self.inner.action_space.seed(seed)
         self.seed = None
-        with _draws_from(self.rng):
+        with global_rng_from(self.rng):
             obs, info = self.env.reset(seed=seed)
             if self.kind == "online-antball":  # MMBench moves the goal nearer the ant after ogbench's reset
                 self.inner.set_goal(np.random.uniform(-ANTBALL_GOAL_RANGE, ANTBALL_GOAL_RANGE, size=2))
@@ -348,7 +336,7 @@ class Backend:
         action, reward = action.astype(np.float32), 0.0
         # only og-ant draws from the global RNG while stepping (a new direction every 100 steps); swapping the
         # RNG state costs more than a point-maze step, so the other tasks skip it
-        with _draws_from(self.rng) if self.kind == "online-ant" else nullcontext():
+        with global_rng_from(self.rng) if self.kind == "online-ant" else nullcontext():
             for _ in range(self.repeat):
                 obs, sub_reward, _, _, info = self.env.step(action)
                 reward += sub_reward

@@ -40,7 +40,7 @@ import sys
 
 import numpy as np
 
-from suites import TaskSpec, heuristic_discount, require
+from suites import TaskSpec, global_rng_from, heuristic_discount, require
 
 SUITE = "robodesk"
 EPISODE_LENGTH, ACTION_REPEAT, OBS_DIM, ACTION_DIM = 100, 10, 73, 5
@@ -104,18 +104,6 @@ def _import_robodesk():
             sys.modules["gym"] = previous
 
 
-def _with_global_rng(rng: np.random.RandomState, call):
-    """Runs `call()` with numpy's global RNG in the state of `rng`, then moves the advanced state back into
-    `rng` and restores the global state the caller had."""
-    outside = np.random.get_state()
-    np.random.set_state(rng.get_state())
-    try:
-        return call()
-    finally:
-        rng.set_state(np.random.get_state())
-        np.random.set_state(outside)
-
-
 class Backend:
     """One RoboDesk task; robodesk's global-RNG draws come from this env's own RandomState."""
 
@@ -143,7 +131,8 @@ class Backend:
     def reset(self, seed: int | None) -> np.ndarray:
         if seed is not None:
             self.rng = np.random.RandomState(seed)
-        return self._observation(_with_global_rng(self.rng, self._reset_and_settle))
+        with global_rng_from(self.rng):
+            return self._observation(self._reset_and_settle())
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, float]:
         # float32 as MMBench's trainer hands it over: robodesk scales it before adding float64 positions
