@@ -2,12 +2,13 @@
 
 Newt (Hansen et al., 2025, "Learning Massively Multitask World Models for Continuous Control") trains one
 TD-MPC2 agent (Hansen et al., 2024, "TD-MPC2: Scalable, Robust World Models for Continuous Control") on many
-tasks at once. Every network is conditioned on a frozen task embedding e (here the embedding of the task's
-instruction from `envs.py`). An encoder maps the padded state to a latent z on a product of simplices
-(SimNorm); a latent dynamics model, a reward head and an ensemble of Q-functions are trained jointly over a
-`horizon`-step latent rollout; a tanh-Gaussian policy prior is trained on the (detached) rollout latents. Actions
-come from MPPI planning in latent space (sequences scored by model rewards plus a terminal Q), warm-started from
-the previous step and, on Newt's schedule, constrained towards the policy prior.
+tasks at once. Every network is conditioned on a frozen task embedding e (by default MMBench's own 512-d CLIP
+text vector of the task, as Newt; `--embedding`). An encoder maps the padded state to a latent z on a product
+of simplices (SimNorm); a latent dynamics model, a reward head and an ensemble of Q-functions are trained
+jointly over a `horizon`-step latent rollout; a tanh-Gaussian policy prior is trained on the (detached)
+rollout latents. Actions come from MPPI planning in latent space (sequences scored by model rewards plus a
+terminal Q), warm-started from the previous step and, on Newt's schedule, constrained towards the policy
+prior.
 
 Losses (rho_t = 0.5^t normalised over t = 0..H, B = batch, all terms masked to the task's real action dims):
 
@@ -17,7 +18,7 @@ Losses (rho_t = 0.5^t normalised over t = 0..H, B = batch, all terms masked to t
               + 0.1 * (1/num_q) sum_q sum_t rho_t CE(Q_q(z_t, a_t), y_t)                  (two-hot, symlog bins)
     L_pi    = mean_B sum_{t<=H} rho_t (-alpha * H_scaled(pi(z_t)) - Q_avg(z_t, a~_t) / S)
               + prior_coef * mean_B sum_{t<H} rho_t ||a~_t - a_t||^2_mask                   (behaviour prior)
-    S <- S + 0.01 * (max(P95 - P5 of Q(z_0), 1) - S);   Q^- <- lerp(Q^-, Q, tau)
+    S <- S + tau * (max(P95 - P5 of Q(z_0), 1) - S);   Q^- <- lerp(Q^-, Q, tau)
 
 Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/__init__.py`; see
 `../shared/reference/newt_tdmpc2.md`):
@@ -25,26 +26,41 @@ Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/
 | group    | setting                                                       | value                      |
 |----------|---------------------------------------------------------------|----------------------------|
 | model    | size (S/B/L/XL table below); ScaleMRL runs end up at B        | base                       |
+| model    | task embedding: MMBench's CLIP text vectors (tasks.json)      | mmbench, 512-d             |
 | model    | num_bins, vmin, vmax (symlog space); simnorm group            | 101, -10, 10; 8            |
 | model    | Q dropout (TD-MPC2: 0.01, Newt: none)                         | 0.0                        |
 | update   | batch, horizon, rho                                           | 1024, 3, 0.5               |
 | update   | lr (Adam), encoder lr scale, pi lr (Adam eps 1e-5)            | 3e-4, 0.3, 3e-4            |
 | update   | consistency / reward / value coefficients                     | 20, 0.1, 0.1               |
 | update   | entropy coef, behaviour-prior coef (online), grad clip, tau   | 1e-4, 1.0, 20, 0.01        |
+| update   | running-scale rate (RunningScale uses cfg.tau)                | tau = 0.01                 |
+| replay   | capacity (transitions over all envs, capped at the budget)    | 10M                        |
+| replay   | sampling (torchrl SliceSampler): episode, then window in it   | episodes                   |
 | schedule | utd (updates per env step over all envs)                      | 0.075                      |
 | schedule | learning starts (random actions)                              | 5 x num_envs x max_T       |
 | schedule | eval every / episodes; checkpoint every                       | 20 x 500 x num_envs / 2; 5 evals |
 | MPPI     | iterations, samples (incl. policy), elites, policy trajs      | 6, 512, 64, 24             |
 | MPPI     | min/max std, temperature                                      | 0.05, 2.0, 0.5             |
-| MPPI     | constrained planning start / final (env steps)                | 2M, 10M                    |
+| MPPI     | constrained planning start / final (env steps); pi std        | 2M, 10M; unbiased          |
 
 Model sizes (`--model-size`): enc_dim / mlp_dim / latent_dim / encoder layers / num_q =
 small 128/256/384/2/3, base 256/512/512/2/5, large 1024/1024/512/3/5, xlarge 2048/2048/704/4/7.
 
-Deviations from Newt, all deliberate: task embeddings come from `envs.py` (`--task-encoder`, MiniLM by
-default, CLIP available) instead of MMBench's stored CLIP vectors; actions are stored masked (seeding actions
-included) so padded dims never enter a network; the replay keeps whole episodes per env in a ring on the
-training device, with capacity `min(buffer_size, total_timesteps)` records.
+Replay (as Newt's torchrl buffer): records of T + 1 per episode (the reset observation first), only finished
+episodes sampled, windows of H + 1 records never crossing episodes; `--sampling episodes` (default) draws a
+stored episode uniformly and then a window inside it, so a task's share of a batch is proportional to 1 / its
+episode length (on `--suite mujoco` reacher, 50 steps, gets 69%); `--sampling windows` is uniform over
+windows. The buffer's size in bytes and its device are printed at start, and a run whose buffer does not fit
+in the device's free memory stops before any env is built. Checkpoints: `latest.pt` holds everything a resume
+needs (replay, RNG states, probe); `step_N.pt` only networks, optimizers, scale and counters (enough for
+--finetune and --eval-only).
+
+Deviations from Newt, all deliberate: the replay keeps whole episodes per env in one ring each (capacity /
+num_envs transitions per env, plus the episode being written) instead of one shared ring, stores observations
+at the mixture's largest native size and actions at its largest native action size (zero padding restored at
+sampling) and keeps task ids and masks per env instead of per record; actions are stored masked (seeding
+actions included) so padded dims never enter a network; `--embedding minilm|clip|onehot` condition on this
+project's instructions (or a one-hot) for tasks MMBench has no vector for.
 
 Compute: MPPI plans every env at once as one (num_envs, num_samples, horizon, 16) batch, with no host syncs in
 the planner or the update; the Q ensemble is one batched matmul per layer. Every first layer applies its
@@ -91,8 +107,10 @@ class Args:
     """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld, ...)"""
     tasks: list[str] | None = None
     """explicit task list; overrides --suite; one task = a single-task run"""
-    task_encoder: Literal["minilm", "clip", "onehot"] = "minilm"
-    """text encoder of the task instructions whose embedding conditions every network"""
+    embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
+    """task vector that conditions every network: mmbench (MMBench's own 512-d CLIP vectors, as Newt), minilm
+    (384-d, of this project's instructions; for tasks MMBench has no vector for), clip (512-d, CLIP text tower on
+    the instructions; needs the weights locally), onehot (the task's index in the registry)"""
     envs_per_task: int = 1
     """parallel environments per task (Newt: 1)"""
     model_size: Literal["small", "base", "large", "xlarge"] = "base"
@@ -153,12 +171,15 @@ class Args:
     constrained_start: int = 2_000_000
     """env step until which the planner starts fully at the policy prior's distribution"""
     constrained_final: int = 10_000_000
-    """blend weight decays as max(0, 1 - (step - start) / final) after the start"""
+    """blend weight decays as max(0, 1 - (step - start) / max(final, 1)) after the start (Newt's divisor)"""
 
     batch_size: int = 1024
     """windows of horizon+1 records per update"""
     buffer_size: int = 10_000_000
-    """replay capacity in records (capped at total_timesteps)"""
+    """replay capacity in transitions over all envs (capped at --total-timesteps); Newt: 10M"""
+    sampling: Literal["episodes", "windows"] = "episodes"
+    """replay sampling: episodes = one stored episode uniformly, then a window inside it (Newt's SliceSampler: a
+    task's share of a batch is proportional to 1 / its episode length); windows = uniform over all windows"""
     lr: float = 3e-4
     """Adam learning rate of the world model and of the policy prior"""
     enc_lr_scale: float = 0.3
@@ -166,7 +187,7 @@ class Args:
     grad_clip_norm: float = 20.0
     """global gradient-norm clip of each optimizer"""
     tau: float = 0.01
-    """Polyak rate of the target Q ensemble"""
+    """Polyak rate of the target Q ensemble and of the running Q scale S"""
     rho: float = 0.5
     """temporal weight decay over the rollout"""
     consistency_coef: float = 20.0
@@ -242,7 +263,7 @@ MODEL_SIZES = {
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 EVAL_SEED_OFFSET = 10_000
 # Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them).
-CHECKPOINT_KEYS = ("model_size", "task_encoder", "horizon", "num_bins", "simnorm_dim")
+CHECKPOINT_KEYS = ("model_size", "embedding", "embedding_dim", "horizon", "num_bins", "simnorm_dim")
 # First-layer input order [x, action, task embedding]; checkpoints of the earlier [x, e, a] order have no tag and
 # would load without a shape error, so they are refused by it.
 NET_LAYOUT = "task-embedding-last"
@@ -511,54 +532,106 @@ class WorldModel(nn.Module):
 # ---------------------------------------------------------------------------------------------------------------
 
 
-class EpisodeReplay:
-    """Whole episodes per env in a ring on the training device, sampled as uniform (horizon+1)-record windows.
+def replay_slots(capacity: int, env_lengths: np.ndarray) -> np.ndarray:
+    """Episode slots per env: whole episodes holding its share (capacity / num_envs) of transitions, plus the one
+    being written."""
+    return -(-capacity // (len(env_lengths) * env_lengths)) + 1
 
-    Env i's stream holds records of T_i + 1 per episode (as Newt): record 0 is the reset observation, record k
-    holds (obs_k, a_{k-1}, r_{k-1}); the final record of an episode holds the true last observation. Only finished
-    episodes are sampled (Newt adds episodes to its buffer when they end); the slot being written is excluded.
-    Every MMBench episode has exactly T_i steps, so all indexing is arithmetic on host counters.
+
+def replay_bytes(capacity: int, env_lengths: np.ndarray, obs_dim: int, action_dim: int) -> int:
+    """Bytes of an EpisodeReplay's storage: float32 observation, action and reward per record."""
+    rows = int((replay_slots(capacity, env_lengths) * (env_lengths + 1)).sum())
+    return rows * (obs_dim + action_dim + 1) * 4
+
+
+def free_memory(device: torch.device) -> int:
+    """Bytes free for new allocations: CUDA's free memory, or the kernel's MemAvailable on the CPU."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    with open("/proc/meminfo") as f:
+        fields = dict(line.split(":", 1) for line in f)
+    return int(fields["MemAvailable"].split()[0]) * 1024
+
+
+class EpisodeReplay:
+    """Whole episodes per env in rings on the training device, sampled as (horizon+1)-record windows.
+
+    Env i owns one contiguous region of the storage: `slots[i]` episode slots of T_i + 1 records (as Newt): record
+    0 is the reset observation, record k holds (obs_k, a_{k-1}, r_{k-1}); the final record of an episode holds the
+    true last observation. Every MMBench episode has exactly T_i steps, so all indexing is arithmetic on per-env
+    counters (kept on the host and mirrored on the device when an episode ends). Observations are stored at the
+    mixture's largest native size and actions at its largest native action size (the padding is zeros and is
+    restored at sampling); task ids and action masks belong to the env, not to the record.
+
+    Sampling follows torchrl's SliceSampler as Newt uses it. Only finished episodes are sampled (Newt adds an
+    episode to its buffer when it ends, so the slot being written is excluded); a window never crosses episodes
+    and an episode has T_i - H + 1 of them. `episodes`: one stored episode uniformly, then a window start
+    uniformly inside it (a task's share of a batch is proportional to its number of stored episodes, i.e. to
+    1 / T_i); `windows`: uniformly over all windows (a share proportional to its stored records).
     """
 
     def __init__(
-        self, capacity: int, task_ids: np.ndarray, episode_lengths: np.ndarray, horizon: int, device
+        self,
+        capacity: int,
+        task_ids: np.ndarray,
+        episode_lengths: np.ndarray,
+        obs_dim: int,
+        action_dim: int,
+        horizon: int,
+        device,
+        sampling: str = "episodes",
     ):
         n = len(task_ids)
         self.T = episode_lengths[task_ids].astype(np.int64)
-        self.slots = np.maximum(-(-capacity // (n * (self.T + 1))), 1) + 1  # + the slot being written
-        rows = int((self.slots * (self.T + 1)).max())
-        self.obs = torch.zeros(n, rows, envs.MAX_OBS_DIM, device=device)
-        self.action = torch.zeros(n, rows, envs.MAX_ACTION_DIM, device=device)
-        self.reward = torch.zeros(n, rows, device=device)
+        self.slots = replay_slots(capacity, self.T)
+        rows = self.slots * (self.T + 1)
+        self.base = np.concatenate([[0], np.cumsum(rows)[:-1]]).astype(np.int64)  # first row of each env
+        self.obs = torch.zeros(int(rows.sum()), obs_dim, device=device)
+        self.action = torch.zeros(int(rows.sum()), action_dim, device=device)
+        self.reward = torch.zeros(int(rows.sum()), device=device)
+        self.obs_dim, self.action_dim = obs_dim, action_dim
         self.pos = np.zeros(n, dtype=np.int64)  # record index inside the current episode
         self.episodes = np.zeros(n, dtype=np.int64)  # finished episodes per env
-        self.horizon, self.device, self.env_ids = horizon, device, np.arange(n)
-        self._T = torch.as_tensor(self.T, device=device)
-        self._slots = torch.as_tensor(self.slots, device=device)
+        self.horizon, self.device, self.sampling, self.env_ids = horizon, device, sampling, np.arange(n)
+        self._T, self._slots, self._base = (
+            torch.as_tensor(x, device=device) for x in (self.T, self.slots, self.base)
+        )
         self.task = torch.as_tensor(task_ids, device=device)
         self._sync_counts()
 
+    @property
+    def nbytes(self) -> int:
+        return sum(x.numel() * x.element_size() for x in (self.obs, self.action, self.reward))
+
+    @property
+    def available(self) -> np.ndarray:
+        """Finished episodes still stored, per env."""
+        return np.minimum(self.episodes, self.slots - 1)
+
     def _sync_counts(self):
+        windows = np.maximum(self.T - self.horizon + 1, 0)
+        per_episode = windows if self.sampling == "windows" else (windows > 0).astype(np.int64)
+        weights = self.available * per_episode
         self._episodes = torch.as_tensor(self.episodes, device=self.device)
-        self._available = torch.as_tensor(np.minimum(self.episodes, self.slots - 1), device=self.device)
-        self._weights = (self._available * (self._T - self.horizon + 1)).float()
-        self.ready = bool((np.minimum(self.episodes, self.slots - 1) > 0).any())
+        self._available = torch.as_tensor(self.available, device=self.device)
+        self._weights = torch.as_tensor(weights, dtype=torch.float32, device=self.device)
+        self.ready = bool(weights.sum() > 0)
 
     def _rows(self, env):
-        return (self.episodes[env] % self.slots[env]) * (self.T[env] + 1) + self.pos[env]
+        return self.base[env] + (self.episodes[env] % self.slots[env]) * (self.T[env] + 1) + self.pos[env]
 
     def start(self, obs: np.ndarray):
         """Begin a new episode in every env (run start or resume) with its reset observation."""
         self.pos[:] = 0
-        self._write(
-            self.env_ids, obs, np.zeros((len(obs), envs.MAX_ACTION_DIM), np.float32), np.zeros(len(obs))
-        )
+        self._write(self.env_ids, obs, np.zeros((len(obs), self.action_dim), np.float32), np.zeros(len(obs)))
 
     def _write(self, env, obs, action, reward):
-        e, r = torch.as_tensor(env, device=self.device), torch.as_tensor(self._rows(env), device=self.device)
-        self.obs[e, r] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        self.action[e, r] = torch.as_tensor(action, dtype=torch.float32, device=self.device)
-        self.reward[e, r] = torch.as_tensor(reward, dtype=torch.float32, device=self.device)
+        rows = torch.as_tensor(self._rows(env), device=self.device)
+        self.obs[rows] = torch.as_tensor(obs[:, : self.obs_dim], dtype=torch.float32, device=self.device)
+        self.action[rows] = torch.as_tensor(
+            action[:, : self.action_dim], dtype=torch.float32, device=self.device
+        )
+        self.reward[rows] = torch.as_tensor(reward, dtype=torch.float32, device=self.device)
 
     def add(self, last_obs, action, reward, done, reset_obs):
         """One vector step: `last_obs` is the true next obs (final obs where done), `reset_obs` the env's obs."""
@@ -571,10 +644,14 @@ class EpisodeReplay:
             self._write(
                 ended,
                 reset_obs[ended],
-                np.zeros((len(ended), envs.MAX_ACTION_DIM), np.float32),
+                np.zeros((len(ended), self.action_dim), np.float32),
                 np.zeros(len(ended)),
             )
             self._sync_counts()
+
+    def padded_obs(self, rows: torch.Tensor) -> torch.Tensor:
+        """Stored observations at `rows`, zero-padded back to MAX_OBS_DIM."""
+        return F.pad(self.obs[rows], (0, envs.MAX_OBS_DIM - self.obs_dim))
 
     def sample(self, batch_size: int):
         """(obs (B, H+1, 128), action (B, H, 16), reward (B, H), task (B,)) without host syncs."""
@@ -582,37 +659,40 @@ class EpisodeReplay:
         back = (torch.rand(batch_size, device=self.device) * self._available[env]).long()
         slot = (self._episodes[env] - 1 - back) % self._slots[env]
         offset = (torch.rand(batch_size, device=self.device) * (self._T[env] - self.horizon + 1)).long()
-        rows = (slot * (self._T[env] + 1) + offset).unsqueeze(1) + torch.arange(
-            self.horizon + 1, device=self.device
-        )
-        env = env.unsqueeze(1)
-        return (
-            self.obs[env, rows],
-            self.action[env, rows[:, 1:]],
-            self.reward[env, rows[:, 1:]],
-            self.task[env[:, 0]],
-        )
+        start = self._base[env] + slot * (self._T[env] + 1) + offset
+        rows = start.unsqueeze(1) + torch.arange(self.horizon + 1, device=self.device)
+        action = F.pad(self.action[rows[:, 1:]], (0, envs.MAX_ACTION_DIM - self.action_dim))
+        return self.padded_obs(rows), action, self.reward[rows[:, 1:]], self.task[env]
+
+    def _layout(self) -> dict:
+        return {"slots": self.slots.tolist(), "T": self.T.tolist(), "dims": [self.obs_dim, self.action_dim]}
 
     def state_dict(self):
-        """Only the rows written so far (finished episodes and the one in progress), on the CPU."""
-        used = int((np.minimum(self.episodes + 1, self.slots) * (self.T + 1)).max())
+        """The layout, the counters and, per env, only the rows written so far (its region's prefix), on the CPU."""
+        used = np.minimum(self.episodes + 1, self.slots) * (self.T + 1)
+        rows = torch.as_tensor(
+            np.concatenate([b + np.arange(u) for b, u in zip(self.base, used, strict=True)])
+        )
+        rows = rows.to(self.device)
         return {
-            "rows": self.obs.shape[1],
-            "obs": self.obs[:, :used].cpu(),
-            "action": self.action[:, :used].cpu(),
-            "reward": self.reward[:, :used].cpu(),
+            "layout": self._layout(),
+            "used": used,
             "episodes": self.episodes.copy(),
+            "obs": self.obs[rows].cpu(),
+            "action": self.action[rows].cpu(),
+            "reward": self.reward[rows].cpu(),
         }
 
     def load_state_dict(self, state):
-        if state["rows"] != self.obs.shape[1] or len(state["episodes"]) != self.obs.shape[0]:
+        if state.get("layout") != self._layout():
             raise ValueError(
-                "checkpoint replay layout differs from this run's (tasks or buffer size changed)"
+                "checkpoint replay layout differs from this run's (tasks, buffer size or version)"
             )
-        used = state["obs"].shape[1]
-        self.obs[:, :used] = state["obs"].to(self.device)
-        self.action[:, :used] = state["action"].to(self.device)
-        self.reward[:, :used] = state["reward"].to(self.device)
+        rows = np.concatenate([b + np.arange(u) for b, u in zip(self.base, state["used"], strict=True)])
+        rows = torch.as_tensor(rows, device=self.device)
+        self.obs[rows] = state["obs"].to(self.device)
+        self.action[rows] = state["action"].to(self.device)
+        self.reward[rows] = state["reward"].to(self.device)
         self.episodes[:] = state["episodes"]
         self._sync_counts()
 
@@ -647,6 +727,22 @@ def estimate_value(wm, z, actions, task):
     return (value + discount * wm.q(z, wm.pi(z, task)[0], task, "avg")).squeeze(-1)
 
 
+def initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg: PlanConfig):
+    """MPPI's starting mean and std (N, H, A). Warm start: the last step's mean shifted one step earlier (zeros
+    appended; envs at an episode start begin from zero), std = max_std. Constrained planning blends both with the
+    policy trajectories' (N, P, H, A) mean and std by `pi_weight`; the std is the unbiased one (torch's default,
+    as Newt), clamped to [min_std, max_std]."""
+    n = prev_mean.shape[0]
+    mean = torch.cat([prev_mean[:, 1:], torch.zeros_like(prev_mean[:, :1])], dim=1)
+    mean = torch.where(is_first.view(n, 1, 1), torch.zeros_like(mean), mean)
+    std = torch.full_like(mean, cfg.max_std)
+    if cfg.constrained and pi_actions.shape[1] > 1:
+        pi_std = pi_actions.std(1).clamp(cfg.min_std, cfg.max_std)
+        mean = torch.lerp(mean, pi_actions.mean(1), pi_weight)
+        std = torch.lerp(std, pi_std, pi_weight)
+    return mean, std
+
+
 @torch.no_grad()
 def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg: PlanConfig):
     """MPPI over all envs at once. obs (N, 128), task (N,), prev_mean (N, H, A), is_first (N,) bool,
@@ -668,14 +764,7 @@ def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg: Plan
             if t < h - 1:
                 zp = wm.next(zp, steps[-1], task_s[:, :p])
         pi_actions = torch.stack(steps, dim=2)
-    # Warm start: last step's mean shifted one step earlier; envs at an episode start begin from zero.
-    mean = torch.cat([prev_mean[:, 1:], torch.zeros_like(prev_mean[:, :1])], dim=1)
-    mean = torch.where(is_first.view(n, 1, 1), torch.zeros_like(mean), mean)
-    std = torch.full_like(mean, cfg.max_std)
-    if cfg.constrained and p > 1:
-        pi_std = pi_actions.std(1, correction=0).clamp(cfg.min_std, cfg.max_std)
-        mean = torch.lerp(mean, pi_actions.mean(1), pi_weight)
-        std = torch.lerp(std, pi_std, pi_weight)
+    mean, std = initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg)
     for _ in range(cfg.iterations):
         noise = torch.randn(n, s - p, h, a_dim, device=obs.device)
         sampled = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
@@ -760,11 +849,10 @@ class Agent:
         a = self.args
         if not a.constrained_planning:
             return 0.0
-        return (
-            1.0
-            if step < a.constrained_start
-            else max(0.0, 1.0 - (step - a.constrained_start) / a.constrained_final)
-        )
+        if step < a.constrained_start:
+            return 1.0
+        # Newt divides by max(1, final) (common/math.py interp_dist): final = 0 switches the prior off at once
+        return max(0.0, 1.0 - (step - a.constrained_start) / max(1, a.constrained_final))
 
     def _model_loss(self, obs, action, reward, task):
         """Joint world-model loss over the latent rollout; returns (total, rollout latents, loss terms)."""
@@ -801,6 +889,10 @@ class Agent:
         loss = ((max_q * rho).sum(1) + a.prior_coef * (prior * rho[:-1]).sum(1)).mean()
         return loss, q[:, 0, 0].detach(), entropy.detach().mean()
 
+    def update_scale(self, q0: torch.Tensor):
+        """S <- lerp(S, max(P95 - P5 of Q(z_0), 1), tau): Newt's RunningScale moves at the target rate `tau`."""
+        self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), self.args.tau)
+
     def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
         a, m = self.args, self.model
         total, zs, (consistency, reward_loss, value_loss) = self.model_loss(obs, action, reward, task)
@@ -815,7 +907,7 @@ class Agent:
         pi_loss.backward()
         pi_grad_norm = nn.utils.clip_grad_norm_(m.pi_net.parameters(), a.grad_clip_norm)
         self.pi_optim.step()
-        self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), 0.01)
+        self.update_scale(q0)
         return {
             "total_loss": total.detach(),
             "consistency_loss": consistency.detach(),
@@ -923,21 +1015,20 @@ def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, num_tasks: int, siz
     """Up to `size` stored states per task, uniform over its finished episodes' records; None until every task has
     one. Uses its own generator, so drawing the probe leaves the training RNG streams untouched."""
     rng, picked = np.random.default_rng(seed), []
-    available = np.minimum(buffer.episodes, buffer.slots - 1)
     for t in range(num_tasks):
-        cand = [
-            np.stack(np.broadcast_arrays(e, (slot * (buffer.T[e] + 1))[:, None] + np.arange(buffer.T[e] + 1)))
-            .reshape(2, -1)
-            for e in np.flatnonzero(env_tasks == t)
-            for slot in [(buffer.episodes[e] - 1 - np.arange(available[e])) % buffer.slots[e]]
-            if available[e] > 0
-        ]  # fmt: skip
-        if not cand:
+        envs_t = [e for e in np.flatnonzero(env_tasks == t) if buffer.available[e] > 0]
+        if not envs_t:
             return None
-        cand = np.concatenate(cand, axis=1)
-        picked.append(cand[:, rng.choice(cand.shape[1], min(size, cand.shape[1]), replace=False)])
-    env, row = (torch.as_tensor(x, device=buffer.device) for x in np.concatenate(picked, axis=1))
-    return buffer.obs[env, row].clone(), buffer.task[env].clone()
+        rows = np.concatenate([
+            buffer.base[e] + (slot[:, None] * (buffer.T[e] + 1) + np.arange(buffer.T[e] + 1)).ravel()
+            for e in envs_t
+            for slot in [(buffer.episodes[e] - 1 - np.arange(buffer.available[e])) % buffer.slots[e]]
+        ])  # fmt: skip
+        picked.append(rng.choice(rows, min(size, len(rows)), replace=False))
+    rows = np.concatenate(picked)
+    env = np.searchsorted(buffer.base, rows, side="right") - 1  # the region each row lies in
+    rows, env = (torch.as_tensor(x, device=buffer.device) for x in (rows, env))
+    return buffer.padded_obs(rows), buffer.task[env]
 
 
 def probe_metrics(
@@ -978,7 +1069,8 @@ def probe_metrics(
 
 
 def evaluate(agent: Agent, vec, episodes: int, seed: int, step: int, use_plan: bool) -> list[dict]:
-    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task (means)."""
+    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task (means; success is
+    None for tasks without a success notion)."""
     device, n, h = agent.device, vec.num_envs, agent.args.horizon
     obs, _ = vec.reset(seed=seed)
     task = torch.as_tensor(vec.task_ids, device=device)
@@ -1002,6 +1094,8 @@ def evaluate(agent: Agent, vec, episodes: int, seed: int, step: int, use_plan: b
     for k, name in enumerate(vec.task_names):
         envs_k = np.flatnonzero(vec.task_ids == k)
         mean = {key: float(np.mean([v for i in envs_k for v in results[key][i]])) for key in results}
+        if not envs.TASKS[name].has_success:  # info["success"] is 0 there; eval.csv leaves the cell empty
+            mean["success"] = None
         rows.append({"task": name, "suite": envs.TASKS[name].suite, **mean})
     return rows
 
@@ -1108,6 +1202,11 @@ def validate(args: Args):
         (0 <= args.num_pi_trajs < args.num_samples, "--num-pi-trajs must be in [0, --num-samples)"),
         (1 <= args.num_elites <= args.num_samples, "--num-elites must be in [1, --num-samples]"),
         (0 < args.min_std <= args.max_std, "need 0 < --min-std <= --max-std"),
+        (
+            args.constrained_start >= 0 and args.constrained_final >= 0,
+            "--constrained-start and --constrained-final must be >= 0",
+        ),
+        (0 <= args.tau <= 1, "--tau must be in [0, 1]"),
         (args.num_bins >= 2, "--num-bins must be >= 2"),
         (
             MODEL_SIZES[args.model_size]["latent_dim"] % args.simnorm_dim == 0,
@@ -1129,6 +1228,39 @@ def validate(args: Args):
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def load_checkpoint(path: str, device, args: Args, tasks: list[str], embedding_dim: int) -> dict:
+    """A checkpoint that fits this run (one-line ValueError otherwise). latest.pt holds the replay buffer and the
+    resume state; step_N.pt only networks, optimizers, scale and counters (enough to finetune or evaluate)."""
+    if not Path(path).is_file():
+        raise ValueError(f"checkpoint '{path}' does not exist")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+        valid = isinstance(ckpt, dict) and {"config", "agent", "global_step"} <= set(ckpt)
+    except Exception:  # unreadable or not a torch file
+        valid = False
+    if not valid:
+        raise ValueError(f"'{path}' is not a newt_multitask checkpoint")
+    if ckpt.get("layout") != NET_LAYOUT:
+        raise ValueError(f"'{path}' was written by an older newt_multitask.py (other layer layout)")
+    config = {"embedding": ckpt["config"].get("task_encoder"), **ckpt["config"]}  # the flag's former name
+    this_run = {**asdict(args), "embedding_dim": embedding_dim}
+    for key in CHECKPOINT_KEYS:
+        if key in config and config[key] != this_run[key]:
+            hint = "" if key == "embedding_dim" else f"; pass --{key.replace('_', '-')} {config[key]}"
+            raise ValueError(f"checkpoint has {key}={config[key]!r}, this run {this_run[key]!r}{hint}")
+    if not args.finetune and config["tasks"] != tasks:
+        raise ValueError(
+            f"checkpoint was trained on tasks {config['tasks']}; resume/eval needs the same tasks (use --finetune "
+            "for new tasks)"
+        )
+    if not (args.finetune or args.eval_only) and "buffer" not in ckpt:
+        raise ValueError(
+            f"'{path}' holds no replay buffer (only latest.pt does); resume from checkpoints/latest.pt, or use it "
+            "with --finetune or --eval-only"
+        )
+    return ckpt
+
+
 def main(args: Args):
     validate(args)
     tasks = envs.resolve_tasks(args.suite, args.tasks)
@@ -1136,40 +1268,35 @@ def main(args: Args):
     device = torch.device(auto if args.device == "auto" else args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but CUDA is not available; valid: auto, cpu")
-    ckpt = None
-    if args.checkpoint:
-        if not Path(args.checkpoint).is_file():
-            raise ValueError(f"checkpoint '{args.checkpoint}' does not exist")
-        try:
-            ckpt = torch.load(args.checkpoint, map_location=device, weights_only=False)
-            valid = isinstance(ckpt, dict) and {"config", "agent", "global_step"} <= set(ckpt)
-        except Exception:  # unreadable or not a torch file
-            valid = False
-        if not valid:
-            raise ValueError(f"'{args.checkpoint}' is not a newt_multitask checkpoint")
-        if ckpt.get("layout") != NET_LAYOUT:
-            raise ValueError(
-                f"'{args.checkpoint}' was written by an older newt_multitask.py (other layer layout)"
-            )
-        for key in CHECKPOINT_KEYS:
-            if ckpt["config"][key] != getattr(args, key):
-                raise ValueError(
-                    f"checkpoint has {key}={ckpt['config'][key]!r}, this run {getattr(args, key)!r}; "
-                    f"pass --{key.replace('_', '-')} {ckpt['config'][key]}"
-                )
-        if not args.finetune and ckpt["config"]["tasks"] != tasks:
-            raise ValueError(
-                f"checkpoint was trained on tasks {ckpt['config']['tasks']}; resume/eval needs the same "
-                "tasks (use --finetune for new tasks)"
-            )
-    resume = ckpt is not None and not args.finetune
+    # The task vectors first: a missing optional model fails here, before anything is built, with one line (what
+    # the libraries print on the way, e.g. download retries, is dropped then; on success it is passed on).
+    captured = io.StringIO()
+    with contextlib.redirect_stderr(captured):
+        task_emb = envs.task_embeddings(tasks, args.embedding)
+    sys.stderr.write(captured.getvalue())
+    embedding_dim = int(task_emb.shape[1])
+    ckpt = load_checkpoint(args.checkpoint, device, args, tasks, embedding_dim) if args.checkpoint else None
+    resume = ckpt is not None and not (args.finetune or args.eval_only)
+
+    # The replay must fit before any env is built or stepped. A resumed run keeps its replay layout even when it
+    # extends the budget (the ring then wraps).
+    specs = [envs.TASKS[t] for t in tasks]
+    env_lengths = np.repeat([sp.episode_length for sp in specs], args.envs_per_task).astype(np.int64)
+    obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
+    capacity = ckpt["buffer_capacity"] if resume else min(args.buffer_size, max(args.total_timesteps, 1))
+    buffer_bytes = replay_bytes(capacity, env_lengths, obs_dim, action_dim)
+    if not args.eval_only and buffer_bytes > free_memory(device):
+        raise ValueError(
+            f"the replay buffer needs {buffer_bytes / 1e9:.2f} GB for {capacity:,} transitions but {device} has "
+            f"{free_memory(device) / 1e9:.2f} GB free; lower --buffer-size"
+        )
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, encoder=args.task_encoder)
+    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, encoder=args.embedding)
     eval_vec = envs.make_multitask_env(
-        tasks, args.seed + EVAL_SEED_OFFSET, args.envs_per_task, encoder=args.task_encoder
+        tasks, args.seed + EVAL_SEED_OFFSET, args.envs_per_task, encoder=args.embedding
     )
     n = vec.num_envs
     max_len = int(vec.episode_lengths.max())
@@ -1201,9 +1328,22 @@ def main(args: Args):
         f"newt: {len(tasks)} tasks, {n} envs, model {args.model_size} ({num_params / 1e6:.2f}M params), "
         f"device {device}, run dir {run_dir}"
     )
+    print(f"task embedding: {args.embedding} ({embedding_dim}-d)")
+    if not args.eval_only:
+        print(
+            f"replay: {capacity:,} transitions, {buffer_bytes:,} bytes ({buffer_bytes / 1e9:.2f} GB) on {device}; "
+            f"observations stored at {obs_dim} of {envs.MAX_OBS_DIM} dims, actions at {action_dim} of "
+            f"{envs.MAX_ACTION_DIM}; sampling {args.sampling}"
+        )
     meta = run_metadata(args, device, tasks)
     meta.update(
-        learning_starts=learning_starts, eval_every=eval_every, save_every=save_every, num_params=num_params
+        learning_starts=learning_starts,
+        eval_every=eval_every,
+        save_every=save_every,
+        num_params=num_params,
+        embedding_dim=embedding_dim,
+        buffer_capacity=capacity,
+        buffer_bytes=buffer_bytes,
     )
     if not args.eval_only:
         (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
@@ -1258,9 +1398,9 @@ def main(args: Args):
         print(f"final: step={ckpt['global_step']} avg_score={avg:.3f}")
         return
 
-    # A resumed run keeps its replay layout even when it extends the budget (the ring then wraps).
-    capacity = ckpt["buffer_capacity"] if resume else min(args.buffer_size, max(args.total_timesteps, 1))
-    buffer = EpisodeReplay(capacity, vec.task_ids, vec.episode_lengths, args.horizon, device)
+    buffer = EpisodeReplay(
+        capacity, vec.task_ids, vec.episode_lengths, obs_dim, action_dim, args.horizon, device, args.sampling
+    )
     train_scores = deque(maxlen=max(n, 10))
     if resume:
         try:
@@ -1293,22 +1433,25 @@ def main(args: Args):
         )
 
     def checkpoint(step: int):
+        """step_N.pt: networks, optimizers, scale and counters; latest.pt adds what a resume needs (the replay)."""
         state = {
-            "config": {**asdict(args), "tasks": tasks},
+            "config": {**asdict(args), "tasks": tasks, "embedding_dim": embedding_dim},
             "layout": NET_LAYOUT,
             "agent": agent.state_dict(),
             "global_step": step,
             "num_updates": num_updates,
             "utd_tokens": utd_tokens,
-            "rng": rng_state(),
             "wallclock_s": wallclock_offset + time.time() - start_time,
+        }
+        save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", state)
+        resume_state = {
+            "rng": rng_state(),
             "buffer": buffer.state_dict(),
             "buffer_capacity": capacity,
             "train_scores": list(train_scores),
             "probe": None if probe is None else tuple(x.cpu() for x in probe),
         }
-        save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", state)
-        save_checkpoint(run_dir / "checkpoints" / "latest.pt", state)
+        save_checkpoint(run_dir / "checkpoints" / "latest.pt", {**state, **resume_state})
 
     last_avg, last_eval_step = (float("nan"), -1) if resume else (run_eval(global_step), global_step)
     obs, _ = vec.reset(seed=args.seed + global_step)

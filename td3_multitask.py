@@ -2,11 +2,12 @@
 
 TD3 (Fujimoto, van Hoof & Meger, 2018, "Addressing Function Approximation Error in Actor-Critic Methods")
 learns a deterministic policy pi(s, e) and an ensemble of critics Q_i(s, e, a) directly on the raw
-zero-padded state s (128 dims) concatenated with the frozen task embedding e of the task's instruction.
-It is multitask MR.Q (Fujimoto et al., 2025; multitask port johanobandoc/ScaleMRL) with the encoder, the
-state-action embedding and the model head removed: the critics see [s, e, a] where MR.Q's see zsa, the actor
-sees [s, e] where MR.Q's sees [zs, e]. Everything else follows MR.Q's `mmbench` preset, so a row of this
-script's eval.csv can be read next to a row of mrq_multitask.py's.
+zero-padded state s (128 dims) concatenated with the frozen task embedding e (MMBench's own 512-d vector of
+the task by default, so the input is the paper's "512 + d_obs"). It is multitask MR.Q (Fujimoto et al., 2025;
+multitask port johanobandoc/ScaleMRL) with the encoder, the state-action embedding and the model head removed:
+the critics see [s, e, a] where MR.Q's see zsa, the actor sees [s, e] where MR.Q's sees [zs, e]. Everything else
+follows MR.Q's `mmbench` preset and mrq_multitask.py (the same ensemble member rule, replay layout, metric code
+and flags), so a row of this script's eval.csv can be read next to a row of mrq_multitask.py's.
 
 Losses, for a replay window s_0, a_0, r_0..r_{H-1}, s_H of one episode of task k (discount g = gamma_k):
     a'  = clip(tanh(pi_targ(s_H, e)) + clip(eps, -c, c), -1, 1) * mask_k,   eps ~ N(0, sigma_targ^2)
@@ -15,7 +16,8 @@ Losses, for a replay window s_0, a_0, r_0..r_{H-1}, s_H of one episode of task k
     L_Q = mean_i CE(Q_i(s_0, e, a_0 * mask_k), twohot(symlog y))   (or mean_i (Q_i - y)^2 with --no-distributional)
     a   = tanh(pre) * mask_k,  pre = pi(s_0, e)
     L_pi = -mean( mean(Q_i, Q_j)(s_0, e, a) / S ) + w_pre * mean_valid(pre^2),  S = RunningScale of Q (P95 - P5, min 1)
-Every `policy_delay` critic updates the actor takes one step and the targets move by Polyak averaging,
+Only the two drawn members are evaluated, for the target and for the actor (both members when num_q = 2), as
+MR.Q does. Every `policy_delay` critic updates the actor takes one step and the targets move by Polyak averaging,
 theta_targ <- theta_targ + tau (theta - theta_targ). Acting: a = clip(tanh(pi(s, e)) + N(0, sigma_expl^2), -1, 1)
 * mask_k while training, tanh(pi(s, e)) * mask_k in evaluation; uniform random (unmasked) actions while seeding.
 
@@ -23,14 +25,16 @@ Defaults and where they come from (ScaleMRL = MR.Q's `mmbench` preset, reference
 
 | hyperparameter | value | source / reason |
 |---|---|---|
+| task embedding | `mmbench`: MMBench's fixed 512-d CLIP text vector of each task | Newt / ScaleMRL (`--embedding minilm` for tasks without one) |
 | batch size | 1024 | ScaleMRL |
 | optimizer, lr, weight decay | AdamW, 3e-4, 1e-4 (actor and critic) | ScaleMRL value/policy optimizers |
 | discount | per task from envs.py (0.99 for 500-step tasks, 0.95 for 100-step) | ScaleMRL / MMBench |
 | multi-step return H | 5 | ScaleMRL Q horizon (README passes horizon=5) |
-| replay | uniform windows of H transitions inside one episode, 1M transitions | ScaleMRL samples uniform windows; it has no encoder horizon here, so windows are Q-horizon long. 1M instead of 10M: storage keeps s and s' per row and must also fit a CPU run |
+| replay sampling | one stored episode uniformly, then a window start uniformly inside it (`--sampling episodes`) | torchrl's SliceSampler in Newt / ScaleMRL: a task's share is proportional to 1/episode length; `--sampling windows` draws every window alike |
+| replay capacity | min(total timesteps, 10M) env steps over all envs, at least one longest episode per env | ScaleMRL (10M) |
 | critic | distributional, 101-bin two-hot on symlog in [-10, 10], soft CE; decode symexp(E[bin]) | ScaleMRL default (`--no-distributional`: scalar critic, MSE as in TD3) |
 | ensemble size | from model size: small 3, base 5, large 5, xlarge 7 | ScaleMRL / Newt size table |
-| target Q / policy Q | min / mean of 2 random members (fresh each update) | ScaleMRL (TD3's clipped double Q for an ensemble) |
+| target Q / policy Q | min / mean of 2 random members (fresh each update; both when num_q = 2) | ScaleMRL and mrq_multitask.py (TD3's clipped double Q for an ensemble) |
 | Q normalisation in pi loss | RunningScale: S <- S + 0.01 (max(P95 - P5, 1) - S), updated before use | ScaleMRL (`newt`) |
 | target noise / clip | 0.2 / 0.3 | TD3 and ScaleMRL |
 | exploration noise | 0.2 | ScaleMRL (TD3 paper: 0.1) |
@@ -41,32 +45,48 @@ Defaults and where they come from (ScaleMRL = MR.Q's `mmbench` preset, reference
 | networks | Newt-style MLPs (Linear -> LayerNorm -> Mish hidden layers, plain Linear output), trunc-normal(0.02) init | ScaleMRL policy / Q nets |
 | UTD | 0.075 updates per env step, summed over envs | ScaleMRL |
 | seeding | 5 x num_envs x max episode length uniform random steps | ScaleMRL / MMBench |
-| evaluation | every 10,000 x num_envs env steps, 2 episodes per env, deterministic | Newt / ScaleMRL trainer |
+| evaluation | every 10,000 x num_envs env steps, 2 episodes per task, deterministic | Newt / ScaleMRL trainer |
+| float32 matmuls | `--matmul-precision highest` (exact fp32; `high` allows TF32) | as mrq_multitask.py |
 
 Model sizes. The actor and every critic member keep the depth of MR.Q's policy and Q networks (two hidden
-layers); one width per size is used for both. It is the multiple of 64 whose total (actor + critic ensemble)
+layers); one width per size is used for both. It is the multiple of 32 whose total (actor + critic ensemble)
 is closest to MR.Q's total (encoder + za + zsa + model head + Q ensemble + policy, Newt's size table) with the
-default 384-d MiniLM embedding. Both counts are printed at start (MR.Q's is computed from its architecture).
+default 512-d MMBench embedding. Both counts are printed at start (MR.Q's is computed from its architecture).
 
-| size | hidden width x layers | members | TD3 params (minilm) | MR.Q params (minilm) |
+| size | hidden width x layers | members | TD3 params (mmbench) | MR.Q params (mmbench) |
 |---|---|---|---|---|
-| small | 384 x 2 | 3 | 1.53M | 1.48M |
-| base | 640 x 2 | 5 | 4.83M | 5.13M |
-| large | 1280 x 2 | 5 | 14.58M | 15.19M |
-| xlarge | 2560 x 2 | 7 | 65.18M | 66.54M |
+| small | 352 x 2 | 3 | 1.53M | 1.53M |
+| base | 640 x 2 | 5 | 5.32M | 5.23M |
+| large | 1280 x 2 | 5 | 15.56M | 15.45M |
+| xlarge | 2560 x 2 | 7 | 67.80M | 67.07M |
 
-Runs. A resume (`--checkpoint`, same tasks, sizes, horizon and buffer size) restores networks, optimizers,
-RunningScale, counters, RNG states and the replay buffer (checkpoints hold it, so a resume continues the same
-run); only the envs restart their episodes (their states are not saved), and the buffer ends the interrupted
-episodes at the last stored step. `--finetune` loads the four networks only (task embeddings are inputs, so
+Replay buffer. One device buffer for all envs, a ring per env, as mrq_multitask.py's: every step is one record
+(s_t, a_t * mask_k, r_t, terminated_t) and the last observation of an episode gets a record of its own, so no
+observation is stored twice. Observations are kept at the mixture's widest native observation and actions at
+its widest action (zero-padded to 128 / 16 when sampled); flags are bytes. A window start is valid when its H
+steps and the next observation lie in one episode (after a termination also the last H - 1 starts: the alive
+mask covers the rest). For episode sampling each stored episode (the one still being collected included, with
+the windows it has so far) keeps the number of its valid starts at its first one; an int32 cumulative sum over
+these marks (computed once per env step, for all of that step's updates) draws the episode, a uniform offset
+the start. The buffer's size in bytes (21 DMControl envs at 10M steps: 3.71e9 bytes; 370 per record) and its
+device are printed at start, and a buffer that does not fit in 90% of the device's free memory is refused before
+any env is built.
+
+Runs. A resume (`--checkpoint .../latest.pt`, same tasks, sizes, horizon, envs per task and buffer) restores
+networks, optimizers, RunningScale, counters, RNG states and the replay buffer, so it continues the same run;
+only the envs restart their episodes (their states are not saved) and the interrupted episodes end at their last
+stored step. Only `latest.pt` carries the buffer; the periodic `step_N.pt` hold networks, optimizers, scale,
+counters, RNG states and the probe set. `--finetune` loads the four networks only (task embeddings are inputs, so
 new tasks need no new weights) and starts a fresh run with fresh optimizers, buffer and seeding phase.
-`--eval-only` evaluates the checkpoint's policy on the given tasks (any tasks) in a new run dir.
+`--eval-only` evaluates the checkpoint's policy on the given tasks (any tasks) in a new run dir. Both work from
+either file. A checkpoint made with another encoder or embedding size is refused.
 
-Representation metrics. At the first evaluation after seeding, `--probe-size` stored states per task are drawn
-from the buffer once and kept (checkpoints hold them). Each evaluation then adds one train.csv row (and
-TensorBoard `repr/*`) with srank / pca95 of `input` = [s, e] and `critic_hidden` (member 0's last hidden layer on
-[s, e, pi(s, e)]), and the dormant fractions (tau 0 and 0.025) of the actor's and the critic's hidden units.
-`--save-features` writes those features with their task ids to features.npz at the end.
+Representation metrics (the functions of mrq_multitask.py). At the first evaluation after seeding,
+`--probe-size` stored states per task are drawn from the buffer once and kept (checkpoints hold them). Each
+evaluation then adds one train.csv row (and TensorBoard `repr/*`) with srank / pca95 of `input` = [s, e] and
+`critic_hidden` (member 0's last hidden layer on [s, e, pi(s, e)]), and the dormant fractions (tau 0 and 0.025)
+of the actor's and the critic's hidden units. `--save-features` writes those features with their task ids to
+features.npz at the end.
 
 UTD is counted over all envs, so a single-task run gets only 0.075 updates per env step (1,312 updates in
 20k steps; cartpole-balance scored 0.38 there). The learning check (tests/test_td3.py, marker slow) therefore
@@ -118,20 +138,26 @@ class Args:
     """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld)"""
     tasks: list[str] | None = None
     """explicit task list; overrides --suite (one task = a single-task run)"""
-    embedding: Literal["minilm", "clip", "onehot"] = "minilm"
-    """text encoder of the task instructions whose embedding conditions actor and critics"""
+    embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
+    """task conditioning: MMBench's 512-d vectors, MiniLM / CLIP vectors of the instructions, or one-hot"""
     model_size: Literal["small", "base", "large", "xlarge"] = "base"
     """network widths and ensemble size (table in the module docstring)"""
+    envs_per_task: int = 1
+    """parallel training envs per task"""
     utd: float = 0.075
     """gradient updates per environment step, counted over all parallel envs; fractions accumulate"""
     total_timesteps: int = 10_000_000
     """environment steps over all envs"""
     learning_starts: int | None = None
-    """env steps (over all envs) of uniform random actions before the first update (default: 5 x num_envs x max episode length)"""
+    """env steps (over all envs) of uniform random actions before the first update (default: 5 x num_envs x
+    longest episode; at least num_envs x (q_horizon + 2), so that every ring holds a full window)"""
     batch_size: int = 1024
     """replay windows per gradient update"""
-    buffer_size: int = 1_000_000
-    """replay capacity in transitions over all envs"""
+    buffer_size: int | None = None
+    """replay capacity in env steps over all envs (default: min(total timesteps, 10M), at least one longest
+    episode per env)"""
+    sampling: Literal["episodes", "windows"] = "episodes"
+    """replay windows: an episode uniformly, then a start in it (Newt / ScaleMRL); or all windows alike"""
     lr: float = 3e-4
     """AdamW learning rate of actor and critic"""
     weight_decay: float = 1e-4
@@ -163,7 +189,7 @@ class Args:
     eval_every: int | None = None
     """env steps between evaluations (0 = only at the end; default 10,000 x num_envs)"""
     eval_episodes: int = 2
-    """evaluation episodes per env (one env per task)"""
+    """evaluation episodes per task (one eval env per task)"""
     log_every: int = 5_000
     """env steps between train.csv rows (metrics are read from the device only then)"""
     save_every: int | None = None
@@ -171,7 +197,7 @@ class Args:
     run_dir: str | None = None
     """output folder (default runs/{exp_name}__{suite or task}__{seed}__{unix time})"""
     checkpoint: str | None = None
-    """checkpoint to resume (same tasks and sizes), finetune or evaluate"""
+    """checkpoint to resume (latest.pt: same tasks, sizes), or to finetune / evaluate (latest.pt or step_N.pt)"""
     finetune: bool = False
     """with --checkpoint: load the network weights only and start a fresh run on --tasks"""
     eval_only: bool = False
@@ -182,6 +208,8 @@ class Args:
     """Weights & Biases project"""
     compile: bool = False
     """torch.compile the loss and act functions"""
+    matmul_precision: Literal["highest", "high", "medium"] = "highest"
+    """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 on CPU"""
     probe_size: int = 256
     """probe states per task (drawn once from the replay buffer) for the representation metrics"""
     save_features: bool = False
@@ -207,8 +235,9 @@ def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
         sys.exit(2)
 
 
-def parse_args() -> Args:
+def parse_args(argv: list[str] | None = None) -> Args:
     """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
+    argv = sys.argv[1:] if argv is None else argv
     pre = argparse.ArgumentParser(add_help=False)
     choices = {
         f"--{name.replace('_', '-')}": [str(c) for c in typing.get_args(hint)]
@@ -217,18 +246,22 @@ def parse_args() -> Args:
     }
     for flag in choices:
         pre.add_argument(flag)
-    known, _ = pre.parse_known_args()
+    known, _ = pre.parse_known_args(argv)
     for flag, valid in choices.items():
         value = getattr(known, flag[2:].replace("-", "_"))
         if value is not None and value not in valid:
-            print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
-            sys.exit(2)
-    return tyro_cli()
+            fail(f"invalid {flag} '{value}'; valid: {', '.join(valid)}")
+    return tyro_cli(argv)
+
+
+def fail(message: str) -> typing.NoReturn:
+    print(f"{Path(__file__).name}: error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 # Encoder-free widths matched to MR.Q's parameter count (module docstring); num_q is MR.Q's ensemble size.
 MODEL_SIZES = {
-    "small": dict(hidden_dim=384, num_layers=2, num_q=3),
+    "small": dict(hidden_dim=352, num_layers=2, num_q=3),
     "base": dict(hidden_dim=640, num_layers=2, num_q=5),
     "large": dict(hidden_dim=1280, num_layers=2, num_q=5),
     "xlarge": dict(hidden_dim=2560, num_layers=2, num_q=7),
@@ -244,7 +277,9 @@ MRQ_ZA_DIM = 256
 NUM_BINS, VMIN, VMAX = 101, -10.0, 10.0
 SEEDING_ROUNDS = 5
 SCALE_TAU = 0.01  # RunningScale's own rate (Newt), independent of the target tau
-EVAL_SEED_OFFSET = 10_000
+EVAL_SEED_OFFSET = 10_000  # evaluation at step N resets its envs with seed + 10,000 + N (as mrq_multitask.py)
+DEFAULT_BUFFER_STEPS = 10_000_000
+FREE_MEMORY_SHARE = 0.9  # of the device's free memory the buffer may take (the rest: networks, batches)
 
 
 def mrq_param_count(size: str, task_dim: int, num_bins: int = NUM_BINS) -> int:
@@ -297,48 +332,22 @@ def two_hot(x: torch.Tensor) -> torch.Tensor:
 
 def init_weights(module: nn.Module) -> None:
     """Truncated-normal(0.02) weights and zero biases, as Newt/ScaleMRL initialise every linear layer."""
-    if isinstance(module, nn.Linear | EnsembleLinear):
+    if isinstance(module, nn.Linear):
         nn.init.trunc_normal_(module.weight, std=0.02)
         nn.init.zeros_(module.bias)
+    elif isinstance(module, CriticEnsemble):
+        for w in module.weights:
+            nn.init.trunc_normal_(w, std=0.02)
+        for b in module.biases:
+            nn.init.zeros_(b)
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers applied as one batched matmul: (E, B, in) -> (E, B, out)."""
-
-    def __init__(self, members: int, in_dim: int, out_dim: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim))
-        self.bias = nn.Parameter(torch.zeros(members, 1, out_dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
-
-
-class EnsembleLayerNorm(nn.Module):
-    """LayerNorm with a separate scale and shift per ensemble member."""
-
-    def __init__(self, members: int, dim: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(members, 1, dim))
-        self.bias = nn.Parameter(torch.zeros(members, 1, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
-
-
-def mlp(
-    in_dim: int, hidden_dim: int, num_layers: int, out_dim: int, members: int | None = None
-) -> nn.Sequential:
-    """Newt's mlp: `num_layers` x (Linear -> LayerNorm -> Mish), then a plain Linear; batched over `members`."""
+def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> nn.Sequential:
+    """Newt's mlp: `num_layers` x (Linear -> LayerNorm -> Mish), then a plain Linear."""
     layers, dims = [], [in_dim] + [hidden_dim] * num_layers
     for a, b in zip(dims[:-1], dims[1:], strict=True):
-        if members is None:
-            layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.Mish()]
-        else:
-            layers += [EnsembleLinear(members, a, b), EnsembleLayerNorm(members, b), nn.Mish()]
-    layers.append(
-        nn.Linear(hidden_dim, out_dim) if members is None else EnsembleLinear(members, hidden_dim, out_dim)
-    )
+        layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.Mish()]
+    layers.append(nn.Linear(hidden_dim, out_dim))
     return nn.Sequential(*layers)
 
 
@@ -354,20 +363,49 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """Q_i([s, e, a]) for every member i at once -> (E, B, NUM_BINS) logits (or (E, B, 1) for a scalar critic)."""
+    """num_q Newt mlps on [s, e, a] with stacked weights (E, in, out): one batched matmul per layer.
+
+    `members` evaluates only those members (the target and the actor loss need two), as MR.Q's QEnsemble does.
+    Output (E, B, NUM_BINS) logits, or (E, B, 1) for a scalar critic.
+    """
 
     def __init__(self, task_dim: int, hidden_dim: int, num_layers: int, num_q: int, out_dim: int):
         super().__init__()
         self.num_q = num_q
-        in_dim = envs.MAX_OBS_DIM + task_dim + envs.MAX_ACTION_DIM
-        self.net = mlp(in_dim, hidden_dim, num_layers, out_dim, members=num_q)
+        dims = [envs.MAX_OBS_DIM + task_dim + envs.MAX_ACTION_DIM] + [hidden_dim] * num_layers + [out_dim]
+        self.weights = nn.ParameterList(
+            nn.Parameter(torch.empty(num_q, a, b)) for a, b in zip(dims[:-1], dims[1:], strict=True)
+        )
+        self.biases = nn.ParameterList(nn.Parameter(torch.zeros(num_q, 1, b)) for b in dims[1:])
+        self.ln_weights = nn.ParameterList(
+            nn.Parameter(torch.ones(num_q, 1, hidden_dim)) for _ in range(num_layers)
+        )
+        self.ln_biases = nn.ParameterList(
+            nn.Parameter(torch.zeros(num_q, 1, hidden_dim)) for _ in range(num_layers)
+        )
+        self.act = (
+            nn.Mish()
+        )  # one module for every hidden layer: the dormant-unit hook sees one call per layer
 
-    def forward(self, obs_task_action: torch.Tensor) -> torch.Tensor:
-        return self.net(obs_task_action.expand(self.num_q, *obs_task_action.shape))
+    def hidden(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, in) -> (E, B, hidden): the last hidden layer of the chosen members (all when None)."""
+        pick = (lambda p: p) if members is None else (lambda p: p[members])
+        h = x.expand(self.num_q if members is None else len(members), *x.shape)
+        for w, b, ln_w, ln_b in zip(
+            self.weights[:-1], self.biases[:-1], self.ln_weights, self.ln_biases, strict=True
+        ):
+            h = torch.baddbmm(pick(b), h, pick(w))
+            h = self.act(torch.addcmul(pick(ln_b), F.layer_norm(h, h.shape[-1:]), pick(ln_w)))
+        return h
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        pick = (lambda p: p) if members is None else (lambda p: p[members])
+        return torch.baddbmm(pick(self.biases[-1]), self.hidden(x, members), pick(self.weights[-1]))
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Representation and training-dynamics metrics (only at evaluation, on a fixed probe set of replay states)
+# Representation and training-dynamics metrics (the code of mrq_multitask.py; only at evaluation, on a fixed
+# probe set of replay states)
 # ----------------------------------------------------------------------------------------------------------
 
 
@@ -375,41 +413,51 @@ def srank(features: torch.Tensor, delta: float = 0.01) -> int:
     """Effective rank (Kumar et al., 2021): the fewest singular values whose sum reaches 1 - delta of the total."""
     s = torch.linalg.svdvals(features.double())
     cum = torch.cumsum(s, 0) / s.sum().clamp_min(1e-12)
-    return min(int((cum < 1 - delta).sum()) + 1, s.numel())
+    return min(int((cum < 1 - delta - 1e-12).sum()) + 1, len(s))
 
 
 def pca_dim(features: torch.Tensor, share: float = 0.95) -> int:
-    """The fewest principal components of the centred features that explain `share` of the variance."""
-    var = torch.linalg.svdvals((features - features.mean(0)).double()) ** 2
+    """Fewest principal components of the centred features that explain `share` of the variance."""
+    s = torch.linalg.svdvals((features - features.mean(0)).double())
+    var = s**2
     cum = torch.cumsum(var, 0) / var.sum().clamp_min(1e-12)
-    return min(int((cum < share).sum()) + 1, var.numel())
+    return min(int((cum < share - 1e-12).sum()) + 1, len(s))
 
 
-@torch.no_grad()
-def dormant_fractions(net: nn.Module, forward, taus=(0.0, 0.025)) -> dict[float, float]:
-    """Fraction of `net`'s hidden units whose normalised score is <= tau (Sokar et al., 2023).
+DORMANT_TAUS = (0.0, 0.025)
 
-    Hidden units are the outputs of the activation modules (Mish here) inside `net`; `forward()` runs the
-    network. A unit's score is its mean |activation| over the batch divided by the mean of that over its
-    layer; for a batched ensemble (E, B, H) every (member, unit) is a unit normalised within its member's layer.
+
+def dormant_fractions(acts, forward, taus=DORMANT_TAUS) -> dict[float, float]:
+    """Fraction of hidden units with normalised score s_i = mean_x |h_i| / mean_j mean_x |h_j| <= tau (Sokar et al.).
+
+    `acts` are the activation modules of a network's hidden layers (or a module: all its ReLU/ELU/Mish); a module
+    used by several layers reports each call as one layer. `forward()` runs the network. A batched-ensemble
+    activation (E, B, H) counts each (member, unit) as a unit, normalised within its member's layer.
     """
-    acts: list[torch.Tensor] = []
-    hooks = [m.register_forward_hook(lambda _m, _i, out: acts.append(out.abs().mean(-2)))
-             for m in net.modules() if isinstance(m, (nn.ReLU, nn.ELU, nn.Mish))]  # fmt: skip
+    if isinstance(acts, nn.Module):
+        acts = [m for m in acts.modules() if isinstance(m, (nn.ReLU, nn.ELU, nn.Mish))]
+    scores: list[torch.Tensor] = []
+
+    def hook(_m, _i, out):
+        a = out.detach().abs()
+        a = a.mean(-2) if a.dim() == 3 else a.flatten(0, -2).mean(0, keepdim=True)  # (members, units)
+        scores.append(a / a.mean(-1, keepdim=True).clamp_min(1e-12))
+
+    hooks = [m.register_forward_hook(hook) for m in acts]
     try:
-        forward()
+        with torch.no_grad():
+            forward()
     finally:
         for h in hooks:
             h.remove()
-    scores = torch.cat([(a / a.mean(-1, keepdim=True).clamp_min(1e-12)).flatten() for a in acts])
-    return {tau: (scores <= tau).float().mean().item() for tau in taus}
+    total = sum(s.numel() for s in scores)
+    return {tau: sum(int((s <= tau).sum()) for s in scores) / max(total, 1) for tau in taus}
 
 
 FEATURES = ("input", "critic_hidden")
 NETWORKS = ("actor", "critic")
-TAUS = (0.0, 0.025)
 METRIC_COLUMNS = [f"{m}_{f}" for f in FEATURES for m in ("srank", "pca95")] + [
-    f"dormant_tau{t:g}_{n}" for n in NETWORKS for t in TAUS
+    f"dormant_tau{t:g}_{n}" for n in NETWORKS for t in DORMANT_TAUS
 ]
 
 
@@ -418,87 +466,197 @@ METRIC_COLUMNS = [f"{m}_{f}" for f in FEATURES for m in ("srank", "pca95")] + [
 # ----------------------------------------------------------------------------------------------------------
 
 
-class ReplayBuffer:
-    """Per-env ring buffers on the training device; samples uniform windows of `horizon` transitions.
+def take(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """t[idx] for an index tensor of any shape, via index_select: 1.5-3.5x faster than advanced indexing on CPU."""
+    return t.index_select(0, idx.flatten()).view(*idx.shape, *t.shape[1:])
 
-    Row t of env j holds (s_t, a_t, r_t, s'_t, terminated_t, truncated_t); s'_t is stored because with
-    same-step autoreset the next row starts the next episode. A window start is valid once its `horizon` rows
-    are written and no episode was truncated before its last row (it ends inside one episode, as MR.Q's
-    windows do). A termination inside a window is handled by the alive mask of the target.
+
+class ReplayBuffer:
+    """All envs in one device buffer: a ring of `capacity` records per env; flat index env * capacity + slot.
+
+    A record is one step (obs_t, a_t, r_t, terminated_t); an episode's last observation gets a record of its
+    own (action and reward 0), so every observation is stored once. `valid` marks window starts whose
+    `horizon` steps and following observation belong to one episode (after a termination the last starts stay
+    valid: the alive mask drops what follows). `episode_starts` holds, at the first valid start of every
+    stored episode, the number of its valid starts (0 elsewhere); the open episode of each env counts the
+    windows it has so far. Overwriting the oldest record of a ring removes at most that start, and the count
+    moves one slot on.
     """
 
-    def __init__(
-        self, capacity: int, num_envs: int, horizon: int, task_ids: np.ndarray, device: torch.device
-    ):
-        self.cap = max(capacity // num_envs, horizon)  # rows per env
-        self.num_envs, self.horizon, self.device = num_envs, horizon, device
-        shape = (self.cap, num_envs)
-        self.data = {
-            "obs": torch.zeros(*shape, envs.MAX_OBS_DIM, device=device),
-            "action": torch.zeros(*shape, envs.MAX_ACTION_DIM, device=device),
-            "reward": torch.zeros(*shape, device=device),
-            "next_obs": torch.zeros(*shape, envs.MAX_OBS_DIM, device=device),
-            "terminated": torch.zeros(*shape, device=device),
-            "truncated": torch.zeros(*shape, dtype=torch.bool, device=device),
-        }
-        self.valid = torch.zeros(self.cap * num_envs, device=device)  # sampling weights of window starts
-        self.task_ids = torch.as_tensor(task_ids, device=device)
-        self.ptr, self.size = 0, 0
+    # (width, dtype) of every per-record tensor; None = one value per record. `obs` / `action` widths are set
+    # per buffer (the mixture's widest observation and action).
+    FIELDS = {"obs": (0, torch.float32), "action": (0, torch.float32), "reward": (None, torch.float32),
+              "terminated": (None, torch.bool), "valid": (None, torch.bool),
+              "episode_starts": (None, torch.int32)}  # fmt: skip
+    SAMPLING_BYTES = 4  # per record: the int32 cumulative sum of a draw
 
-    def add(self, obs, action, reward, next_obs, terminated, truncated) -> None:
-        row = {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs, "terminated": terminated}
-        for k, v in row.items():
-            self.data[k][self.ptr] = torch.as_tensor(np.asarray(v, dtype=np.float32), device=self.device)
-        self.data["truncated"][self.ptr] = torch.as_tensor(truncated, device=self.device)
-        self.size = min(self.size + 1, self.cap)
-        # rows start..ptr form the window that just completed; later starts now reach into stale rows
-        rows = [(self.ptr - k) % self.cap for k in range(self.horizon - 1, -1, -1)]
-        valid = self.valid.view(self.cap, self.num_envs)
-        valid[rows[1:]] = 0.0
-        if self.size >= self.horizon:
-            valid[rows[0]] = (~self.data["truncated"][rows[:-1]].any(0)).float()
-        self.ptr = (self.ptr + 1) % self.cap
+    def __init__(self, num_envs: int, capacity: int, horizon: int, env_tasks, obs_dim: int, action_dim: int,
+                 sampling: str, device: torch.device | str):  # fmt: skip
+        if sampling not in ("episodes", "windows"):
+            raise ValueError(f"unknown sampling '{sampling}'; valid: episodes, windows")
+        self.num_envs, self.capacity, self.horizon, self.sampling = num_envs, capacity, horizon, sampling
+        self.obs_dim, self.action_dim, self.device = obs_dim, action_dim, torch.device(device)
+        n = num_envs * capacity
+        for name, (width, dtype) in self.FIELDS.items():
+            width = {"obs": obs_dim, "action": action_dim}.get(name, width)
+            shape = (n,) if width is None else (n, width)
+            setattr(self, name, torch.zeros(shape, dtype=dtype, device=self.device))
+        self.env_tasks = torch.as_tensor(np.asarray(env_tasks), dtype=torch.long, device=self.device)
+        self.base = np.arange(num_envs) * capacity
+        self.pos = np.zeros(num_envs, dtype=np.int64)  # next slot to write, per env
+        self.ep_len = np.zeros(num_envs, dtype=np.int64)  # steps of the open episode, per env
+        self.ep_first = np.zeros(num_envs, dtype=np.int64)  # slot of the open episode's first step
+        self.count = np.zeros(num_envs, dtype=np.int64)  # records written per env, up to the capacity
+        self.marks_csum = None  # cumulative count of the sampled marks, kept until the buffer changes
+
+    @classmethod
+    def nbytes(cls, num_envs: int, capacity: int, obs_dim: int, action_dim: int) -> int:
+        """Bytes of the buffer's tensors (what __init__ allocates)."""
+        per_record = 0
+        for name, (width, dtype) in cls.FIELDS.items():
+            width = {"obs": obs_dim, "action": action_dim}.get(name, width)
+            per_record += (width or 1) * torch.empty((), dtype=dtype).element_size()
+        return num_envs * capacity * per_record
+
+    @staticmethod
+    def records_per_env(steps_per_env: int, shortest_episode: int) -> int:
+        """Ring size that holds `steps_per_env` steps and the final records of the episodes among them."""
+        return steps_per_env + -(-steps_per_env // shortest_episode) + 1
+
+    def _t(self, x, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
+
+    def _overwrite(self, slot: torch.Tensor) -> None:
+        """The records at `slot` (one per env) are about to be replaced: their window starts leave the buffer.
+
+        Only the oldest record of a ring is overwritten, so an old episode loses its first valid start and its
+        count moves to the next slot (its next start). Runs on the device, without reading the counts back.
+        """
+        env_base = slot - slot % self.capacity
+        nxt = env_base + (slot % self.capacity + 1) % self.capacity
+        left = self.episode_starts[slot] - 1
+        self.episode_starts[nxt] = torch.where(left > 0, left, self.episode_starts[nxt])
+        self.episode_starts[slot] = 0
+        self.valid[slot] = False
+
+    def add(self, obs, action, reward, terminated, truncated, final_obs) -> None:
+        """One vector-env step: obs[j] is the observation a_j was taken in; final_obs[j] ends an episode."""
+        terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+        self.marks_csum = None
+        slot = self._t(self.base + self.pos, torch.long)
+        self._overwrite(slot)
+        self.obs[slot] = self._t(np.asarray(obs)[:, : self.obs_dim])
+        self.action[slot] = self._t(np.asarray(action)[:, : self.action_dim])
+        self.reward[slot], self.terminated[slot] = self._t(reward), self._t(terminated, torch.bool)
+        self.ep_len += 1
+        ready = np.flatnonzero(self.ep_len > self.horizon)  # the window ending at this record is complete
+        if len(ready):
+            start = self.base[ready] + (self.pos[ready] - self.horizon) % self.capacity
+            self.valid[self._t(start, torch.long)] = True
+            first = self._t(self.base[ready] + self.ep_first[ready], torch.long)
+            self.episode_starts[first] = self._t(self.ep_len[ready] - self.horizon, torch.int32)
+        last = self.pos.copy()
+        self.pos = (self.pos + 1) % self.capacity
+        self.count = np.minimum(self.count + 1, self.capacity)
+        done = np.flatnonzero(terminated | truncated)
+        if len(done):
+            final = self._t(self.base[done] + self.pos[done], torch.long)
+            self._overwrite(final)
+            self.obs[final] = self._t(np.asarray(final_obs)[done, : self.obs_dim])
+            self.action[final], self.reward[final], self.terminated[final] = 0.0, 0.0, False
+            # the final observation completes the window of start last - (horizon - 1); after a termination
+            # the later starts count too (their steps past the end are masked)
+            ep_len, term = self.ep_len[done], terminated[done]
+            for k in range(self.horizon):
+                ok = (ep_len > k) & (term | (k == self.horizon - 1))
+                start = self.base[done] + (last[done] - k) % self.capacity
+                self.valid[self._t(start[ok], torch.long)] = True
+            valid_starts = np.where(term, ep_len, np.maximum(ep_len - self.horizon + 1, 0))
+            has = valid_starts > 0
+            first = self._t(self.base[done][has] + self.ep_first[done][has], torch.long)
+            self.episode_starts[first] = self._t(valid_starts[has], torch.int32)
+            self.pos[done] = (self.pos[done] + 1) % self.capacity
+            self.count[done] = np.minimum(self.count[done] + 1, self.capacity)
+            self.ep_len[done] = 0
+            self.ep_first[done] = self.pos[done]
+
+    def close_episodes(self) -> None:
+        """After a resume the envs start new episodes; the open ones just stop with the windows they have."""
+        self.ep_len[:] = 0
+        self.ep_first[:] = self.pos
+
+    def sample_starts(self, batch_size: int) -> torch.Tensor:
+        """(B,) flat indices of window starts: a stored episode, then a start in it; or any valid start."""
+        if self.marks_csum is None:  # O(records): done once per env step, shared by that step's updates
+            marks = self.episode_starts > 0 if self.sampling == "episodes" else self.valid
+            self.marks_csum = marks.cumsum(0, dtype=torch.int32)
+        csum = self.marks_csum
+        total = csum[-1].long()
+        k = (torch.rand(batch_size, dtype=torch.float64, device=self.device) * total).long()
+        k = torch.minimum(k, total - 1)  # rand * total can round up to total
+        idx = torch.searchsorted(csum, k.int(), right=True)  # the (k+1)-th marked record
+        if self.sampling == "windows":
+            return idx
+        n = self.episode_starts[idx].long()
+        offset = (torch.rand(batch_size, dtype=torch.float64, device=self.device) * n).long()
+        slot = (idx % self.capacity + torch.minimum(offset, n - 1)) % self.capacity
+        return idx - idx % self.capacity + slot
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-        flat = torch.multinomial(self.valid, batch_size, replacement=True)
-        start, env = flat // self.num_envs, flat % self.num_envs
-        rows = (start[:, None] + torch.arange(self.horizon, device=self.device)) % self.cap
-        d = self.data
+        """Windows at the networks' widths: obs, next_obs (B, 128); action (B, 16); reward, terminated (B, H)"""
+        start = self.sample_starts(batch_size)
+        env, slot = start // self.capacity, start % self.capacity
+        steps = (slot[:, None] + torch.arange(self.horizon + 1, device=self.device)) % self.capacity
+        rows = env[:, None] * self.capacity + steps
+        obs = take(self.obs, torch.stack([rows[:, 0], rows[:, -1]]))
+        obs = F.pad(obs, (0, envs.MAX_OBS_DIM - self.obs_dim))
         return {
-            "obs": d["obs"][start, env],
-            "action": d["action"][start, env],
-            "reward": d["reward"][rows, env[:, None]],
-            "terminated": d["terminated"][rows, env[:, None]],
-            "next_obs": d["next_obs"][rows[:, -1], env],
-            "task": self.task_ids[env],
+            "obs": obs[0],
+            "action": F.pad(take(self.action, start), (0, envs.MAX_ACTION_DIM - self.action_dim)),
+            "reward": take(self.reward, rows[:, :-1]),
+            "terminated": take(self.terminated, rows[:, :-1]).float(),
+            "next_obs": obs[1],
+            "task": self.env_tasks[env],
         }
 
     def probe(self, per_task: int, seed: int) -> dict[str, torch.Tensor]:
-        """Up to `per_task` stored states of each task, uniformly without replacement (own RNG)."""
+        """Up to `per_task` stored states per task, uniformly over its written records (own RNG), padded."""
         gen = torch.Generator().manual_seed(seed)
+        written = (torch.arange(self.capacity) < torch.as_tensor(self.count)[:, None]).flatten()
+        env_task = self.env_tasks.cpu().repeat_interleave(self.capacity)
         obs, task = [], []
-        env_tasks = self.task_ids.cpu()
-        for k in env_tasks.unique().tolist():
-            states = self.data["obs"][: self.size, (env_tasks == k).nonzero()[:, 0].to(self.device)]
-            states = states.reshape(-1, states.shape[-1])
-            pick = torch.randperm(len(states), generator=gen)[:per_task].to(self.device)
-            obs.append(states[pick])
+        for k in env_task.unique().tolist():
+            idx = torch.nonzero(written & (env_task == k)).squeeze(1)
+            pick = idx[torch.randperm(len(idx), generator=gen)[:per_task]].to(self.device)
+            obs.append(F.pad(self.obs[pick], (0, envs.MAX_OBS_DIM - self.obs_dim)))
             task.append(torch.full((len(pick),), k, dtype=torch.long, device=self.device))
         return {"obs": torch.cat(obs), "task": torch.cat(task)}
 
     def state_dict(self) -> dict:
-        data = {k: v[: self.size].cpu() for k, v in self.data.items()}
-        valid = self.valid.view(self.cap, self.num_envs)[: self.size].cpu()
-        return {"data": data, "valid": valid, "ptr": self.ptr, "size": self.size}
+        filled = int(self.count.max())
+
+        def rows(t: torch.Tensor) -> torch.Tensor:  # only the written part of every env's ring
+            return t.view(self.num_envs, self.capacity, *t.shape[1:])[:, :filled].cpu().clone()
+
+        host = {k: getattr(self, k).copy() for k in ("pos", "ep_len", "ep_first", "count")}
+        return dict({k: rows(getattr(self, k)) for k in self.FIELDS}, capacity=self.capacity, **host)
 
     def load_state_dict(self, state: dict) -> None:
-        self.ptr, self.size = state["ptr"], state["size"]
-        for k, v in state["data"].items():
-            self.data[k][: self.size] = v.to(self.device)
-        self.valid.view(self.cap, self.num_envs)[: self.size] = state["valid"].to(self.device)
-        # the envs restart their episodes on resume, so the interrupted ones end at the last written row
-        if self.size:
-            self.data["truncated"][(self.ptr - 1) % self.cap] = True
+        shape = (self.num_envs, self.capacity, self.obs_dim, self.action_dim)
+        saved = (*state["obs"].shape[:1], state["capacity"], state["obs"].shape[2], state["action"].shape[2])
+        if saved != shape:
+            raise ValueError(
+                f"checkpoint buffer has envs x records x obs x action = {saved}, this run {shape}; resume "
+                "with the same --tasks, --envs-per-task and --buffer-size"
+            )
+        for k in self.FIELDS:
+            t = getattr(self, k)
+            t.view(self.num_envs, self.capacity, *t.shape[1:])[:, : state[k].shape[1]] = state[k].to(
+                self.device
+            )
+        for k in ("pos", "ep_len", "ep_first", "count"):
+            setattr(self, k, state[k].copy())
+        self.marks_csum = None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -513,18 +671,19 @@ def smoothed_action(mean_action: torch.Tensor, mask: torch.Tensor, std: float, c
 
 
 def nstep_target(
-    reward: torch.Tensor,
-    terminated: torch.Tensor,
-    discount: torch.Tensor,
-    next_q: torch.Tensor,
-    members: torch.Tensor,
+    reward: torch.Tensor, terminated: torch.Tensor, discount: torch.Tensor, next_q: torch.Tensor
 ) -> torch.Tensor:
-    """y = sum_t g^t alive_t r_t + alive_H g^H min_{i in members} next_q_i; reward/terminated (B, H), next_q (E, B)."""
+    """y = sum_t g^t alive_t r_t + alive_H g^H min_i next_q_i; reward, terminated (B, H), next_q (E, B)."""
     horizon = reward.shape[1]
     powers = discount[:, None] ** torch.arange(horizon + 1, device=reward.device)
     alive = torch.cumprod(torch.cat([torch.ones_like(terminated[:, :1]), 1 - terminated], 1), 1)
     ret = (powers[:, :-1] * alive[:, :-1] * reward).sum(1)
-    return ret + alive[:, -1] * powers[:, -1] * next_q[members].min(0).values
+    return ret + alive[:, -1] * powers[:, -1] * next_q.min(0).values
+
+
+def two_members(num_q: int, device) -> torch.Tensor | None:
+    """Two distinct random ensemble members (Newt's Q reduction); None (= both) for a twin critic, as MR.Q."""
+    return None if num_q == 2 else torch.randperm(num_q, device=device)[:2]
 
 
 @torch.no_grad()
@@ -580,9 +739,6 @@ class TD3Agent(nn.Module):
             return symexp(torch.softmax(out, -1) @ self.bins)
         return out[..., 0]
 
-    def random_members(self) -> torch.Tensor:
-        return torch.randperm(self.critic.num_q, device=self.bins.device)[:2]
-
     def _act(self, obs: torch.Tensor, task: torch.Tensor, explore: bool) -> torch.Tensor:
         action = torch.tanh(self.actor(torch.cat([obs, self.task_emb[task]], -1)))
         if explore:
@@ -600,9 +756,9 @@ class TD3Agent(nn.Module):
             next_state = torch.cat([batch["next_obs"], emb], -1)
             mean_action = torch.tanh(self.actor_target(next_state))
             next_action = smoothed_action(mean_action, mask, a.target_policy_noise, a.noise_clip)
-            next_q = self.q_values(self.critic_target(torch.cat([next_state, next_action], -1)))
-            members = self.random_members()
-            target = nstep_target(batch["reward"], batch["terminated"], self.discount[task], next_q, members)
+            members = two_members(self.critic.num_q, self.bins.device)
+            next_q = self.q_values(self.critic_target(torch.cat([next_state, next_action], -1), members))
+            target = nstep_target(batch["reward"], batch["terminated"], self.discount[task], next_q)
         out = self.critic(torch.cat([batch["obs"], emb, batch["action"] * mask], -1))
         if a.distributional:
             loss = -(two_hot(target) * F.log_softmax(out, -1)).sum(-1).mean()
@@ -614,8 +770,8 @@ class TD3Agent(nn.Module):
         emb, mask = self.task_emb[batch["task"]], self.action_mask[batch["task"]]
         state = torch.cat([batch["obs"], emb], -1)
         pre = self.actor(state)
-        q = self.q_values(self.critic(torch.cat([state, torch.tanh(pre) * mask], -1)))
-        q = q[self.random_members()].mean(0)
+        members = two_members(self.critic.num_q, self.bins.device)
+        q = self.q_values(self.critic(torch.cat([state, torch.tanh(pre) * mask], -1), members)).mean(0)
         with torch.no_grad():
             low, high = torch.quantile(q, self.quantiles)
             q_scale = torch.lerp(self.q_scale, (high - low).clamp(min=1.0), SCALE_TAU)
@@ -651,14 +807,13 @@ class TD3Agent(nn.Module):
         self.eval()
         inp = torch.cat([obs, self.task_emb[task]], -1)
         critic_in = torch.cat([inp, torch.tanh(self.actor(inp)) * self.action_mask[task]], -1)
-        hidden = self.critic.net[:-1](critic_in.expand(self.critic.num_q, *critic_in.shape))[0]
-        feats = {"input": inp, "critic_hidden": hidden}
+        feats = {"input": inp, "critic_hidden": self.critic.hidden(critic_in)[0]}
         metrics = {}
         for name, f in feats.items():
             metrics[f"srank_{name}"], metrics[f"pca95_{name}"] = srank(f), pca_dim(f)
         for name, net, fwd in (("actor", self.actor, lambda: self.actor(inp)),
                                ("critic", self.critic, lambda: self.critic(critic_in))):  # fmt: skip
-            for tau, frac in dormant_fractions(net, fwd, TAUS).items():
+            for tau, frac in dormant_fractions(net, fwd).items():
                 metrics[f"dormant_tau{tau:g}_{name}"] = frac
         self.train(was_training)
         return metrics, feats
@@ -679,7 +834,10 @@ class TD3Agent(nn.Module):
 
 
 def evaluate(agent: TD3Agent, env, episodes: int, seed: int) -> list[dict]:
-    """Deterministic episodes until every env has finished `episodes`; one row per task (means over its episodes)."""
+    """Deterministic episodes until every env has finished `episodes`; one row per task (means over its episodes).
+
+    `success` is NaN (an empty eval.csv cell) for tasks without a success notion.
+    """
     device = agent.bins.device
     obs, _ = env.reset(seed=seed)
     task = torch.as_tensor(env.task_ids, device=device)
@@ -697,9 +855,9 @@ def evaluate(agent: TD3Agent, env, episodes: int, seed: int) -> list[dict]:
         ret, score, success = np.mean(
             [e for j in np.flatnonzero(env.task_ids == i) for e in finished[j]], axis=0
         )
-        rows.append(
-            dict(task=name, suite=envs.TASKS[name].suite, episode_return=ret, score=score, success=success)
-        )
+        spec = envs.TASKS[name]
+        rows.append(dict(task=name, suite=spec.suite, episode_return=ret, score=score,
+                         success=success if spec.has_success else float("nan")))  # fmt: skip
     return rows
 
 
@@ -723,8 +881,8 @@ LOG_COLUMNS = ["step", "wallclock_s", "sps", "avg_score", "updates", "value_loss
                "policy_scale", "target_mean", "critic_grad_norm"]  # fmt: skip
 TRAIN_COLUMNS = LOG_COLUMNS + METRIC_COLUMNS  # metric columns are filled on the one row per evaluation
 EVAL_COLUMNS = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-CONFIG_KEYS = ("model_size", "distributional", "embedding")  # must match to load networks
-RESUME_KEYS = ("tasks", "q_horizon", "buffer_size")  # must also match to resume
+CONFIG_KEYS = ("model_size", "distributional", "embedding", "task_dim")  # must match to load networks
+RESUME_KEYS = ("tasks", "q_horizon", "envs_per_task", "buffer_size")  # must also match to resume
 
 
 def rng_state() -> dict:
@@ -742,10 +900,8 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def checkpoint_state(
-    config: dict, agent: TD3Agent, buffer: ReplayBuffer, counters: dict, probe: dict | None = None
-) -> dict:
-    """Everything a resume needs to continue the same run (the envs restart their episodes)."""
+def checkpoint_state(config: dict, agent: TD3Agent, counters: dict, probe: dict | None = None) -> dict:
+    """What step_N.pt holds: networks, optimizers, scale, counters, RNG states, probe (no replay buffer)."""
     return {
         "config": config,
         "networks": agent.networks_state(),
@@ -754,54 +910,69 @@ def checkpoint_state(
         "num_updates": agent.num_updates,
         "counters": dict(counters),
         "rng": rng_state(),
-        "buffer": buffer.state_dict(),
         "probe": None if probe is None else {k: v.cpu() for k, v in probe.items()},
     }
 
 
 def restore_checkpoint(state: dict, agent: TD3Agent, buffer: ReplayBuffer) -> dict:
-    """Inverse of checkpoint_state (networks included); returns the step counters."""
+    """Inverse of checkpoint_state plus the buffer of latest.pt; returns the step counters."""
     agent.load_networks(state["networks"])
     agent.actor_opt.load_state_dict(state["optimizers"]["actor"])
     agent.critic_opt.load_state_dict(state["optimizers"]["critic"])
     agent.q_scale.copy_(state["q_scale"])
     agent.num_updates = state["num_updates"]
     buffer.load_state_dict(state["buffer"])
+    buffer.close_episodes()  # the envs restart their episodes
     set_rng_state(state["rng"])
     return dict(state["counters"])
 
 
-def save_checkpoint(folder: Path, state: dict) -> Path:
-    """Atomic write of step_{N}.pt, then latest.pt as a hard link (or copy) of it, also atomic."""
+def atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(folder: Path, state: dict, buffer: ReplayBuffer) -> Path:
+    """step_{N}.pt without the replay buffer, then latest.pt with it; each written atomically."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"step_{state['counters']['global_step']}.pt"
-    torch.save(state, folder / ".step.tmp")
-    os.replace(folder / ".step.tmp", path)
-    tmp = folder / ".latest.tmp"
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(path, tmp)
-    except OSError:
-        tmp.write_bytes(path.read_bytes())
-    os.replace(tmp, folder / "latest.pt")
+    atomic_save(state, path)
+    atomic_save({**state, "buffer": buffer.state_dict()}, folder / "latest.pt")
     return path
 
 
-def load_checkpoint(path: str, config: dict, resume: bool) -> dict:
-    """Load and check that the checkpoint fits this run's networks (and tasks, when resuming)."""
+def load_checkpoint(path: str) -> dict:
+    """The checkpoint's contents; a missing, truncated or foreign file is a ValueError."""
     if not Path(path).is_file():
         raise ValueError(f"checkpoint '{path}' does not exist")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        saved = state["config"]
+        # memory-mapped: evaluating or finetuning never reads latest.pt's replay buffer
+        state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+        state["config"], state["networks"]
     except Exception as e:  # a truncated or foreign file
-        raise ValueError(f"cannot read checkpoint '{path}': {type(e).__name__}") from None
+        raise ValueError(
+            f"cannot read checkpoint '{path}' as a td3_multitask.py checkpoint: {type(e).__name__}"
+        ) from None
+    return state
+
+
+def check_checkpoint(state: dict, path: str, config: dict, resume: bool) -> None:
+    """The checkpoint must fit this run's networks (and tasks, envs and buffer, when resuming)."""
+    saved = state["config"]
     for key in CONFIG_KEYS + (RESUME_KEYS if resume else ()):
         if saved.get(key) != config[key]:
+            flag = "--embedding" if key == "task_dim" else f"--{key.replace('_', '-')}"
+            hint = "resume with the same --tasks, or use --finetune" if key == "tasks" else f"pass its {flag}"
             raise ValueError(
-                f"checkpoint '{path}' was made with {key}={saved.get(key)}; this run has {key}={config[key]}"
+                f"checkpoint '{path}' was made with {key}={saved.get(key)}; this run has {key}={config[key]} "
+                f"({hint})"
             )
-    return state
+    if resume and "buffer" not in state:
+        raise ValueError(
+            f"checkpoint '{path}' holds no replay buffer (only latest.pt does): resume from latest.pt, "
+            "or use --finetune / --eval-only"
+        )
 
 
 def package_versions() -> dict:
@@ -828,6 +999,23 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
+def free_memory(device: torch.device) -> int | None:
+    """Bytes the device can still allocate (CUDA: free device memory; CPU: MemAvailable); None if unknown."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Training
 # ----------------------------------------------------------------------------------------------------------
@@ -838,19 +1026,10 @@ def validate(args: Args) -> list[str]:
     for name in ("total_timesteps", "learning_starts", "utd", "eval_every", "save_every", "seed"):
         if (getattr(args, name) or 0) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in (
-        "batch_size",
-        "buffer_size",
-        "q_horizon",
-        "eval_episodes",
-        "log_every",
-        "policy_delay",
-        "probe_size",
-    ):
+    for name in ("batch_size", "buffer_size", "q_horizon", "eval_episodes", "log_every", "policy_delay",
+                 "probe_size", "envs_per_task"):  # fmt: skip
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.buffer_size > 2**24:  # torch.multinomial's limit on categories
-        raise ValueError(f"--buffer-size must be <= {2**24}, got {args.buffer_size}")
     if not 0.0 < args.tau <= 1.0:
         raise ValueError(f"--tau must be in (0, 1], got {args.tau}")
     if (args.finetune or args.eval_only) and not args.checkpoint:
@@ -859,7 +1038,35 @@ def validate(args: Args) -> list[str]:
         raise ValueError("choose one of --finetune and --eval-only")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda but CUDA is not available; valid here: auto, cpu")
-    return envs.resolve_tasks(None if args.tasks else args.suite, args.tasks)
+    tasks = envs.resolve_tasks(None if args.tasks else args.suite, args.tasks)
+    shortest = min(envs.TASKS[t].episode_length for t in tasks)
+    if args.q_horizon > shortest:
+        raise ValueError(
+            f"--q-horizon must be <= the shortest episode of the tasks ({shortest}), got {args.q_horizon}"
+        )
+    return tasks
+
+
+def buffer_plan(args: Args, tasks: list[str], num_envs: int, saved_steps: int | None) -> tuple[int, int]:
+    """(capacity in env steps over all envs, ring records per env) of the replay buffer."""
+    lengths = [envs.TASKS[t].episode_length for t in tasks]
+    one_episode_each = num_envs * max(lengths)  # a ring never overwrites the episode it is collecting
+    if args.buffer_size is not None:
+        steps = args.buffer_size
+        if steps < one_episode_each:
+            raise ValueError(
+                f"--buffer-size must hold one longest episode per env: >= {one_episode_each:,}, got {steps:,}"
+            )
+    elif saved_steps is not None:  # a resume keeps its buffer
+        steps = saved_steps
+    else:
+        steps = max(min(args.total_timesteps, DEFAULT_BUFFER_STEPS), one_episode_each)
+    records = ReplayBuffer.records_per_env(-(-steps // num_envs), min(lengths))
+    if num_envs * records >= 2**31:  # int32 cumulative sums index the records
+        raise ValueError(
+            f"--buffer-size must be below {2**31 - 2 * num_envs:,} steps over all envs, got {steps:,}"
+        )
+    return steps, records
 
 
 def next_multiple(step: int, every: int) -> float:
@@ -867,46 +1074,72 @@ def next_multiple(step: int, every: int) -> float:
     return (step // every + 1) * every if every > 0 else math.inf
 
 
-def main() -> None:
-    args = parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     try:
         tasks = validate(args)
-        config = {"tasks": tasks, "model_size": args.model_size, "distributional": args.distributional,
-                  "embedding": args.embedding, "q_horizon": args.q_horizon, "buffer_size": args.buffer_size}  # fmt: skip
         resume = bool(args.checkpoint) and not (args.finetune or args.eval_only)
-        ckpt = load_checkpoint(args.checkpoint, config, resume) if args.checkpoint else None
-        random.seed(args.seed)
-        np.random.seed(args.seed)
-        torch.manual_seed(args.seed)
-        train_env = (
-            None if args.eval_only else envs.make_multitask_env(tasks, args.seed, encoder=args.embedding)
-        )
-        eval_env = envs.make_multitask_env(tasks, args.seed + EVAL_SEED_OFFSET, encoder=args.embedding)
+        ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
+        device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                              args.device.replace("auto", "cpu"))  # fmt: skip
+        num_envs = len(tasks) * args.envs_per_task
+        obs_dim = max(envs.TASKS[t].obs_dim for t in tasks)  # the buffer stores the mixture's widest task
+        action_dim = max(envs.TASKS[t].action_dim for t in tasks)
+        buffer_steps, buffer_records, buffer_bytes = None, None, 0
+        if not args.eval_only:  # sized and checked before any env is built or stepped
+            saved = ckpt["config"].get("buffer_size") if resume else None
+            buffer_steps, buffer_records = buffer_plan(args, tasks, num_envs, saved)
+            buffer_bytes = ReplayBuffer.nbytes(num_envs, buffer_records, obs_dim, action_dim)
+            print(f"replay buffer: {buffer_steps:,} steps ({num_envs} envs x {buffer_records:,} records, "
+                  f"obs {obs_dim}, action {action_dim}) = {buffer_bytes:,} bytes "
+                  f"({buffer_bytes / 2**30:.2f} GiB) on {device}")  # fmt: skip
+            need = buffer_bytes + num_envs * buffer_records * ReplayBuffer.SAMPLING_BYTES
+            free = free_memory(device)
+            if free is not None and need > FREE_MEMORY_SHARE * free:
+                raise ValueError(
+                    f"the replay buffer needs {need:,} bytes on {device} (with its sampling workspace) but "
+                    f"{device} has {free:,} free (at most {FREE_MEMORY_SHARE:.0%} go to the buffer): lower "
+                    f"--buffer-size (now {buffer_steps:,} steps)"
+                )
+        # computed once (CLIP runs a model); a missing vector or model is envs.NotAvailableError, a ValueError
+        task_embeddings = envs.task_embeddings(tasks, args.embedding)
+        task_dim = int(task_embeddings.shape[1])
+        config = {"tasks": tasks, "model_size": args.model_size, "distributional": args.distributional,
+                  "embedding": args.embedding, "task_dim": task_dim, "q_horizon": args.q_horizon,
+                  "envs_per_task": args.envs_per_task, "buffer_size": buffer_steps}  # fmt: skip
+        if ckpt is not None:
+            check_checkpoint(ckpt, args.checkpoint, config, resume)
         if args.track:
             try:
                 import wandb
             except ImportError:
                 raise ValueError("--track needs Weights & Biases: pip install wandb") from None
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        # the envs' own embeddings are never read: onehot costs nothing
+        train_env = None
+        if not args.eval_only:
+            train_env = envs.make_multitask_env(tasks, args.seed, envs_per_task=args.envs_per_task,
+                                                encoder="onehot")  # fmt: skip
+        eval_env = envs.make_multitask_env(tasks, args.seed + EVAL_SEED_OFFSET, encoder="onehot")
     except ValueError as e:
-        print(f"{Path(__file__).name}: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        fail(str(e))
 
-    device = torch.device(
-        "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device.replace("auto", "cpu")
-    )
+    torch.set_float32_matmul_precision(args.matmul_precision)
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    num_envs = eval_env.num_envs
-    max_len = int(eval_env.episode_lengths.max())
+    print(f"task embedding: {args.embedding} ({task_dim}-d)")
+    max_len = max(envs.TASKS[t].episode_length for t in tasks)
     learning_starts = (
         SEEDING_ROUNDS * num_envs * max_len if args.learning_starts is None else args.learning_starts
     )
+    learning_starts = max(learning_starts, num_envs * (args.q_horizon + 2))  # every ring holds a full window
     eval_every = 10_000 * num_envs if args.eval_every is None else args.eval_every
     save_every = 5 * (eval_every or 10_000 * num_envs) if args.save_every is None else args.save_every
     size = MODEL_SIZES[args.model_size]
-    env_tables = (eval_env.task_embeddings, eval_env.action_masks, eval_env.discounts)
+    env_tables = (task_embeddings, eval_env.action_masks, eval_env.discounts)
     agent = TD3Agent(*env_tables, args, **size, device=device)
-    task_dim = eval_env.task_embeddings.shape[1]
     actor_params = sum(p.numel() for p in agent.actor.parameters())
     critic_params = sum(p.numel() for p in agent.critic.parameters())
     mrq_params = mrq_param_count(args.model_size, task_dim)
@@ -915,11 +1148,10 @@ def main() -> None:
         f"(actor {actor_params:,} + {size['num_q']} critics {critic_params:,}) | mrq {mrq_params:,}"
     )
 
-    buffer = (
-        None
-        if args.eval_only
-        else ReplayBuffer(args.buffer_size, num_envs, args.q_horizon, eval_env.task_ids, device)
-    )
+    buffer = None
+    if not args.eval_only:
+        buffer = ReplayBuffer(num_envs, buffer_records, args.q_horizon, train_env.task_ids, obs_dim,
+                              action_dim, args.sampling, device)  # fmt: skip
     counters = dict(global_step=0, update_tokens=0.0, next_eval=0, next_save=next_multiple(0, save_every),
                     next_log=args.log_every, elapsed=0.0)  # fmt: skip
     probe = None  # fixed probe states {"obs", "task"} for the representation metrics, drawn after seeding
@@ -940,13 +1172,13 @@ def main() -> None:
         run_dir = Path("runs") / f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
     run_dir.mkdir(parents=True, exist_ok=True)
     resolved = dict(tasks=tasks, num_envs=num_envs, learning_starts=learning_starts, eval_every=eval_every,
-                    save_every=save_every, device=str(device), task_dim=task_dim, **size,
-                    td3_params=actor_params + critic_params, mrq_params=mrq_params, run_dir=str(run_dir),
+                    save_every=save_every, device=str(device), embedding=args.embedding, task_dim=task_dim,
+                    **size, td3_params=actor_params + critic_params, mrq_params=mrq_params,
+                    buffer_size=buffer_steps, buffer_records_per_env=buffer_records, buffer_bytes=buffer_bytes,
+                    buffer_obs_dim=obs_dim, buffer_action_dim=action_dim, run_dir=str(run_dir),
                     resumed_from=args.checkpoint if resume else None)  # fmt: skip
     meta = dict(args=asdict(args), resolved=resolved, versions=package_versions(), git_commit=git_commit())
     (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
-    if args.compile:
-        torch.set_float32_matmul_precision("high")
 
     from torch.utils.tensorboard import SummaryWriter  # slow import, after input checks
 
@@ -966,7 +1198,7 @@ def main() -> None:
     train_log = None if args.eval_only else CSVLog(run_dir / "train.csv", TRAIN_COLUMNS)
 
     def run_evaluation(step: int) -> float:
-        rows = evaluate(agent, eval_env, args.eval_episodes, args.seed + EVAL_SEED_OFFSET)
+        rows = evaluate(agent, eval_env, args.eval_episodes, args.seed + EVAL_SEED_OFFSET + step)
         wall = round(elapsed0 + time.time() - start_time, 2)
         for row in rows:
             eval_log.write(dict(step=step, wallclock_s=wall, **row))
@@ -979,7 +1211,7 @@ def main() -> None:
         score = float(np.mean([r["score"] for r in rows]))
         writer.add_scalar("eval/avg_score", score, step)
         nonlocal probe, features
-        if probe is None and buffer is not None and step >= learning_starts and buffer.size > 0:
+        if probe is None and buffer is not None and step >= learning_starts:
             probe = buffer.probe(args.probe_size, args.seed)
         if probe is not None and not args.eval_only:
             metrics, features = agent.probe_metrics(probe["obs"], probe["task"])
@@ -991,10 +1223,12 @@ def main() -> None:
     if args.eval_only:
         avg_score = run_evaluation(counters["global_step"])
         writer.close()
+        eval_env.close()
         print(f"final: step={counters['global_step']} avg_score={avg_score:.3f}")
         return
 
     task_t = torch.as_tensor(train_env.task_ids, device=device)
+    masks = train_env.action_masks[train_env.task_ids]
     global_step = counters["global_step"]
     if global_step == 0:  # a resumed run has evaluated this step already
         avg_score = run_evaluation(0)
@@ -1018,17 +1252,15 @@ def main() -> None:
         else:
             action = agent.act(torch.as_tensor(obs, device=device), task_t, explore=True).cpu().numpy()
         next_obs, reward, terminated, truncated, infos = train_env.step(action)
-        real_next_obs = next_obs
-        if "final_obs" in infos:
-            real_next_obs = np.where(infos["_final_obs"][:, None], infos["final_obs"], next_obs)
+        if "final_info" in infos:
             info = infos["final_info"]
             train_scores += [float(info["score"][j]) for j in np.flatnonzero(info["_score"])]
-        buffer.add(obs, action, reward, real_next_obs, terminated, truncated)
+        buffer.add(obs, action * masks, reward, terminated, truncated, infos.get("final_obs"))
         obs = next_obs
         global_step += num_envs
         bar.update(num_envs)
 
-        if global_step >= learning_starts and buffer.size >= args.q_horizon:
+        if global_step >= learning_starts:
             counters["update_tokens"] += num_envs * args.utd
             while counters["update_tokens"] >= 1.0:
                 counters["update_tokens"] -= 1.0
@@ -1061,13 +1293,13 @@ def main() -> None:
         if global_step >= counters["next_save"] and global_step < args.total_timesteps:
             counters["next_save"] = next_multiple(global_step, save_every)
             counters.update(global_step=global_step, elapsed=elapsed0 + time.time() - start_time)
-            save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, buffer, counters, probe))
+            save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, counters, probe), buffer)
     bar.close()
 
     if last_eval_step != global_step:
         avg_score = run_evaluation(global_step)
     counters.update(global_step=global_step, elapsed=elapsed0 + time.time() - start_time)
-    save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, buffer, counters, probe))
+    save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, counters, probe), buffer)
     if args.save_features:
         if features is None:
             print("--save-features: no probe set yet (the run ended in the seeding phase); nothing written")

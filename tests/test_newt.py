@@ -1,8 +1,10 @@
 """Tests of newt_multitask.py: building blocks, MPPI on a hand-made model, update, checkpoints, CLI smoke runs."""
 
 import csv
+import io
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -182,6 +184,45 @@ def test_constrained_planning_schedule():
     )
     assert agent.pi_weight(0) == 1.0 and agent.pi_weight(99) == 1.0
     assert agent.pi_weight(600) == pytest.approx(0.5) and agent.pi_weight(5000) == 0.0
+    # --constrained-final 0: Newt divides by max(1, final), so the prior's weight drops to 0 right after the start
+    agent = nm.Agent(small_args(constrained_start=100, constrained_final=0), fake_vec(), torch.device("cpu"))
+    assert agent.pi_weight(99) == 1.0 and agent.pi_weight(100) == 1.0 and agent.pi_weight(101) == 0.0
+    agent = nm.Agent(small_args(constrained_start=100, constrained_final=1), fake_vec(), torch.device("cpu"))
+    assert agent.pi_weight(100) == 1.0 and agent.pi_weight(101) == 0.0
+
+
+def test_constrained_initial_std_is_unbiased():
+    """Newt's pi_actions.std(2): the unbiased (n - 1) std of the policy trajectories, clamped, blended by pi_weight."""
+    cfg = plan_cfg(constrained=True, min_std=0.01, max_std=2.0)
+    n, p, h = 2, 2, 3
+    pi_actions = torch.zeros(n, p, h, A)
+    pi_actions[:, 0, :, 0], pi_actions[:, 1, :, 0] = 0.2, 0.6  # two trajectories: |a - b| = 0.4 on dim 0
+    prev, first = torch.zeros(n, h, A), torch.ones(n, dtype=torch.bool)
+    mean, std = nm.initial_distribution(prev, first, pi_actions, torch.tensor(1.0), cfg)
+    assert torch.allclose(std[..., 0], torch.full((n, h), 0.4 / 2**0.5))  # the biased std would be 0.2
+    assert torch.allclose(std[..., 1:], torch.full((n, h, A - 1), 0.01))  # zero spread -> min_std
+    assert torch.allclose(mean[..., 0], torch.full((n, h), 0.4))
+    mean, std = nm.initial_distribution(prev, first, pi_actions, torch.tensor(0.25), cfg)
+    assert torch.allclose(std[..., 0], torch.full((n, h), 0.75 * 2.0 + 0.25 * 0.4 / 2**0.5))
+    _, std = nm.initial_distribution(prev, first, pi_actions, torch.tensor(1.0), plan_cfg(constrained=False))
+    assert (std == 2.0).all()
+
+
+def test_running_scale_moves_at_tau():
+    q0 = torch.arange(101, dtype=torch.float32)  # P5 = 5, P95 = 95: range 90
+    for tau in (0.01, 0.25):
+        agent = nm.Agent(small_args(tau=tau), fake_vec(), torch.device("cpu"))
+        agent.update_scale(q0)
+        assert agent.scale.item() == pytest.approx(1 + tau * (90 - 1))
+    # through a whole update: tau = 0 keeps the scale (and the target ensemble) where they are
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(tau=0.0), fake_vec(), torch.device("cpu"))
+    target_before = [p.clone() for p in agent.model.target_qs.parameters()]
+    agent.update(*fixed_batch())
+    assert agent.scale.item() == 1.0
+    assert all(
+        torch.equal(a, b) for a, b in zip(target_before, agent.model.target_qs.parameters(), strict=True)
+    )
 
 
 def fixed_batch(batch=32, h=3, num_tasks=2, seed=0):
@@ -320,38 +361,46 @@ def test_probe_metrics_on_replay():
     torch.manual_seed(0)
     agent = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
     task_ids, lengths = np.array([0, 1]), np.array([10, 10])
-    buffer = nm.EpisodeReplay(100, task_ids, lengths, 3, torch.device("cpu"))
-    buffer.start(np.random.randn(2, nm.envs.MAX_OBS_DIM).astype(np.float32))
+    buffer = nm.EpisodeReplay(100, task_ids, lengths, 20, 4, 3, torch.device("cpu"))
+    buffer.start(np.array([[0.0], [1.0]], np.float32) * np.eye(1, nm.envs.MAX_OBS_DIM, dtype=np.float32))
     assert nm.draw_probe(buffer, task_ids, 2, 8, 0) is None
     for t in range(10):
-        obs = np.random.randn(2, nm.envs.MAX_OBS_DIM).astype(np.float32)
+        obs = np.zeros((2, nm.envs.MAX_OBS_DIM), np.float32)
+        obs[:, :20] = np.random.randn(2, 20)
+        obs[:, 0] = [0, 1]  # which env wrote it
         buffer.add(obs, np.zeros((2, A), np.float32), np.zeros(2), np.full(2, t == 9), obs)
     obs, task = nm.draw_probe(buffer, task_ids, 2, 8, 0)
     assert obs.shape == (16, nm.envs.MAX_OBS_DIM) and task.tolist() == [0] * 8 + [1] * 8
+    assert torch.equal(obs[:, 0], task.float())  # each state comes from its task's env
     values, z = nm.probe_metrics(agent.model, obs, task)
     assert set(values) == set(nm.REPR_METRICS) and z.shape[0] == 16
     assert all(np.isfinite(v) for v in values.values()) and agent.model.training
 
 
-def test_replay_windows_stay_inside_episodes():
-    task_ids = np.array([0, 1])
-    lengths = np.array([5, 8])
-    buf = nm.EpisodeReplay(40, task_ids, lengths, horizon=3, device=torch.device("cpu"))
-    obs = np.zeros((2, 128), np.float32)
-    buf.start(obs)
-    assert not buf.ready
-    t = np.zeros(2, dtype=np.int64)
-    episode = np.zeros(2, dtype=np.int64)
-    for _ in range(40):
+def fill_replay(buf, lengths, steps, num_envs=2):
+    """Steps `num_envs` envs of the given episode lengths; obs[0] = step in episode, obs[1] = episode id."""
+    t = np.zeros(num_envs, dtype=np.int64)
+    episode = np.zeros(num_envs, dtype=np.int64)
+    for _ in range(steps):
         t += 1
-        last = np.zeros((2, 128), np.float32)
-        last[:, 0], last[:, 1] = t, episode  # obs encodes (step in episode, episode id)
+        last = np.zeros((num_envs, 128), np.float32)
+        last[:, 0], last[:, 1] = t, episode
         done = t == lengths
         episode_next = episode + done
-        reset = np.zeros((2, 128), np.float32)
+        reset = np.zeros((num_envs, 128), np.float32)
         reset[:, 1] = episode_next
         buf.add(last, np.tile(t[:, None], (1, A)).astype(np.float32), t.astype(np.float32), done, reset)
         t[done], episode = 0, episode_next
+
+
+@pytest.mark.parametrize("sampling", ["episodes", "windows"])
+def test_replay_windows_stay_inside_episodes(sampling):
+    task_ids = np.array([0, 1])
+    lengths = np.array([5, 8])
+    buf = nm.EpisodeReplay(40, task_ids, lengths, 128, A, 3, torch.device("cpu"), sampling)
+    buf.start(np.zeros((2, 128), np.float32))
+    assert not buf.ready
+    fill_replay(buf, lengths, 40)
     obs_b, act_b, rew_b, task_b = buf.sample(512)
     assert obs_b.shape == (512, 4, 128) and act_b.shape == (512, 3, A) and rew_b.shape == (512, 3)
     assert (obs_b[:, :, 1] == obs_b[:, :1, 1]).all()  # one episode per window
@@ -362,6 +411,105 @@ def test_replay_windows_stay_inside_episodes():
     length = torch.as_tensor(lengths)[task_b]
     assert (obs_b[:, -1, 0] <= length).all() and (obs_b[:, -1, 0] == length).any()  # final records are used
     assert set(task_b.tolist()) == {0, 1}
+
+
+@pytest.mark.parametrize("capacity", [10_000, 200])  # nothing overwritten / both rings wrapped
+def test_replay_task_shares_follow_the_sampling_rule(capacity):
+    """SliceSampler's rule (episode uniformly, then a window in it) vs uniform windows, on episodes of 10 and 30
+    steps: the measured task share of 20k windows is within 2 points of the exact value."""
+    lengths, horizon = np.array([10, 30]), 3
+    for sampling in ("episodes", "windows"):
+        torch.manual_seed(0)
+        buf = nm.EpisodeReplay(
+            capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"), sampling
+        )
+        buf.start(np.zeros((2, 128), np.float32))
+        fill_replay(buf, lengths, 305)  # 30 and 10 finished episodes, and 5 steps of the ones in progress
+        finished = np.array([30, 10])
+        stored = np.minimum(finished, buf.slots - 1)
+        assert capacity > 1000 or (stored < finished).all()
+        weights = stored * (1 if sampling == "episodes" else lengths - horizon + 1)
+        expected = weights[0] / weights.sum()  # 0.75 / 0.714 (episodes), 0.462 / 0.417 (windows)
+        obs, _, _, task = buf.sample(20_000)
+        assert abs((task == 0).float().mean().item() - expected) < 0.02, (sampling, capacity, expected)
+        episode = obs[:, 0, 1].long()
+        finished_t, stored_t = torch.as_tensor(finished)[task], torch.as_tensor(stored)[task]
+        assert (episode < finished_t).all()  # never the episode still being collected (Newt adds at its end)
+        assert (episode >= finished_t - stored_t).all()  # only the episodes the ring still holds
+
+
+def test_replay_stores_native_dims_pads_at_sampling_and_round_trips():
+    lengths, obs_dim, action_dim = np.array([6, 9]), 5, 2
+    buf = nm.EpisodeReplay(100, np.array([0, 1]), lengths, obs_dim, action_dim, 3, torch.device("cpu"))
+    assert buf.obs.shape[1] == obs_dim and buf.action.shape[1] == action_dim
+    assert buf.nbytes == nm.replay_bytes(100, lengths, obs_dim, action_dim)
+    rng = np.random.default_rng(0)
+
+    def padded_obs():
+        obs = np.zeros((2, 128), np.float32)
+        obs[:, :obs_dim] = rng.normal(size=(2, obs_dim))
+        obs[:, 4] = obs[:, 0] + 100.0  # a relation the sampled (padded) record must keep
+        return obs
+
+    buf.start(padded_obs())
+    t = np.zeros(2, dtype=np.int64)
+    for _ in range(50):
+        t += 1
+        done = t == lengths
+        action = np.zeros((2, A), np.float32)
+        action[:, 0], action[:, 1] = t, -t
+        buf.add(padded_obs(), action, t.astype(np.float32), done, padded_obs())
+        t[done] = 0
+    obs, action, reward, _ = buf.sample(256)
+    assert obs.shape == (256, 4, 128) and action.shape == (256, 3, A)
+    assert (obs[..., obs_dim:] == 0).all() and (action[..., action_dim:] == 0).all()
+    assert torch.allclose(obs[..., 4], obs[..., 0] + 100.0)
+    assert (action[..., 1] == -action[..., 0]).all() and (action[..., 0] == reward).all()
+
+    state = buf.state_dict()
+    restored = nm.EpisodeReplay(100, np.array([0, 1]), lengths, obs_dim, action_dim, 3, torch.device("cpu"))
+    restored.load_state_dict(state)
+    torch.manual_seed(3)
+    a = buf.sample(64)
+    torch.manual_seed(3)
+    b = restored.sample(64)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    other = nm.EpisodeReplay(400, np.array([0, 1]), lengths, obs_dim, action_dim, 3, torch.device("cpu"))
+    with pytest.raises(ValueError, match="layout"):
+        other.load_state_dict(state)
+
+
+def test_replay_bytes_of_a_suite():
+    """The sizing function in closed form: per env ceil(C / (n T)) + 1 episode slots of T + 1 float32 records."""
+    lengths = np.array([500] * 20 + [1000])
+    slots = -(-10_000_000 // (21 * lengths)) + 1
+    assert (
+        nm.replay_bytes(10_000_000, lengths, 78, 12) == int((slots * (lengths + 1)).sum()) * (78 + 12 + 1) * 4
+    )
+    assert nm.free_memory(torch.device("cpu")) > 0
+
+
+class OneStepVec:
+    """Two sub-envs whose episodes end after one step with fixed final infos (success 1 for both)."""
+
+    task_names, task_ids, num_envs = ["cartpole-balance", "mw-reach"], np.array([0, 1]), 2
+
+    def reset(self, seed=None):
+        return np.zeros((2, 128), np.float32), {}
+
+    def step(self, actions):
+        final = {"episode_return": np.array([3.0, 4.0]), "score": np.array([0.3, 1.0]), "success": np.ones(2)}
+        done = np.ones(2, dtype=bool)
+        return np.zeros((2, 128), np.float32), np.zeros(2), done, ~done, {"final_info": final}
+
+
+def test_evaluate_leaves_success_empty_without_a_success_notion():
+    """info["success"] is a number for every task; eval rows keep it only where the task defines success."""
+    agent = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
+    rows = nm.evaluate(agent, OneStepVec(), 1, 0, 0, False)
+    assert [r["task"] for r in rows] == OneStepVec.task_names
+    assert rows[0]["success"] is None and nm.fmt(rows[0]["success"]) == ""  # dm_control: no success notion
+    assert rows[1]["success"] == 1.0 and rows[1]["score"] == 1.0 and rows[1]["suite"] == "metaworld"
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -393,12 +541,12 @@ def test_checkpoint_round_trip(tmp_path):
 
 TINY = [
     "--model-size", "small", "--num-samples", "16", "--num-elites", "2", "--num-pi-trajs", "2", "--iterations", "1",
-    "--batch-size", "32", "--eval-episodes", "1", "--log-every", "500", "--task-encoder", "onehot",
+    "--batch-size", "32", "--eval-episodes", "1", "--log-every", "500",
 ]  # fmt: skip
 
 
-def run_script(*argv, timeout=600, threads=1):
-    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": str(threads)}
+def run_script(*argv, timeout=600, threads=1, **env_vars):
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": str(threads), **env_vars}
     return subprocess.run(
         [sys.executable, "newt_multitask.py", *argv],
         cwd=ROOT,
@@ -453,15 +601,35 @@ def test_smoke_two_tasks_with_planning(smoke_run):
     assert torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)["probe"][0].shape[0] == 128
     config = json.loads((run_dir / "config.json").read_text())
     assert config["mpc"] and config["num_samples"] == 16 and config["horizon"] == 3 and "versions" in config
-    assert (run_dir / "checkpoints" / "latest.pt").exists() and (
-        run_dir / "checkpoints" / "step_2000.pt"
-    ).exists()
+    # MMBench's own task vectors by default, announced at start and recorded
+    assert "task embedding: mmbench (512-d)" in res.stdout
+    assert config["embedding"] == "mmbench" and config["embedding_dim"] == 512
+    # the replay's size and device are printed; observations stored at the mixture's native size (cartpole 5,
+    # pendulum 3), and episode-uniform sampling is the default
+    buffer_bytes = nm.replay_bytes(2000, np.array([500, 500]), 5, 1)
+    assert f"replay: 2,000 transitions, {buffer_bytes:,} bytes" in res.stdout and "on cpu" in res.stdout
+    assert config["buffer_bytes"] == buffer_bytes and config["sampling"] == "episodes"
+    # step_N.pt: networks, optimizers, scale and counters; latest.pt adds the replay and the resume state
+    latest, step = run_dir / "checkpoints" / "latest.pt", run_dir / "checkpoints" / "step_2000.pt"
+    assert latest.exists() and step.exists()
+    step_state, latest_state = (torch.load(f, weights_only=False) for f in (step, latest))
+    assert {"buffer", "rng", "probe"}.isdisjoint(step_state) and {"agent", "global_step"} <= set(step_state)
+    print(f"checkpoint sizes: step_2000.pt {step.stat().st_size:,} B, latest.pt {latest.stat().st_size:,} B")
+    # a tiny run's replay is small next to the networks (2,000 records of 7 floats), so the sizes are checked by
+    # what each file holds: step_N.pt is the agent's state and a few counters, latest.pt adds the whole replay
+    agent_bytes = io.BytesIO()
+    torch.save(step_state["agent"], agent_bytes)
+    assert step.stat().st_size < agent_bytes.tell() + 50_000
+    replay_bytes = sum(x.nbytes for x in latest_state["buffer"].values() if isinstance(x, torch.Tensor))
+    assert replay_bytes >= 4 * 7 * 2 * 1002 and latest.stat().st_size - step.stat().st_size >= replay_bytes
     assert list(run_dir.glob("events.out.tfevents*"))
 
 
 def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
     run_dir, tasks, _ = smoke_run
     ckpt = str(run_dir / "checkpoints" / "latest.pt")
+    step_ckpt = str(run_dir / "checkpoints" / "step_2000.pt")
+    probe_before = torch.load(ckpt, weights_only=False)["probe"]
     res = run_script(
         "--tasks", *tasks, "--checkpoint", ckpt, "--total-timesteps", "2500", "--utd", "0.05", *TINY
     )
@@ -470,20 +638,24 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
     steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
     assert steps[-2:] == [2500, 2500] and steps.count(0) == 2  # appended to the same CSV
     assert (run_dir / "checkpoints" / "step_2500.pt").exists()
-    probes = [
-        torch.load(run_dir / "checkpoints" / f"step_{s}.pt", weights_only=False)["probe"]
-        for s in (2000, 2500)
-    ]
-    assert all(torch.equal(a, b) for a, b in zip(*probes, strict=True))  # the resumed run keeps its probe
+    probe_after = torch.load(ckpt, weights_only=False)["probe"]
+    assert all(torch.equal(a, b) for a, b in zip(probe_before, probe_after, strict=True))  # the probe is kept
     assert [int(r["step"]) for r in read_csv(run_dir / "train.csv") if r["srank_z"]][-1] == 2500
 
     res = run_script("--tasks", *tasks, "--checkpoint", ckpt, "--eval-only", "--no-mpc", *TINY)
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=2500")
+    eval_dir = tmp_path / "eval"  # from a step_N.pt (no replay) as well
+    res = run_script(
+        "--tasks", *tasks, "--checkpoint", step_ckpt, "--eval-only", "--no-mpc", "--run-dir", str(eval_dir), *TINY
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=2000")
+    assert [r["task"] for r in read_csv(eval_dir / "eval.csv")] == tasks
 
     ft_dir = tmp_path / "ft"
     res = run_script(
-        "--tasks", "cartpole-swingup", "--checkpoint", ckpt, "--finetune", "--total-timesteps", "500",
+        "--tasks", "cartpole-swingup", "--checkpoint", step_ckpt, "--finetune", "--total-timesteps", "500",
         "--learning-starts", "500", "--no-mpc", "--run-dir", str(ft_dir), *TINY,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
@@ -495,7 +667,14 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
     state = torch.load(ckpt, weights_only=False)
     del state["layout"]
     torch.save(state, untagged)
+    other_dim = tmp_path / "other_dim.pt"  # same encoder name, vectors of another size
+    state = torch.load(ckpt, weights_only=False)
+    state["config"]["embedding_dim"] = 384
+    torch.save(state, other_dim)
     bad_resumes = [
+        (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--embedding", "onehot"], "embedding='mmbench'"),
+        (["--tasks", *tasks, "--checkpoint", str(other_dim), *TINY], "embedding_dim=384"),
+        (["--tasks", *tasks, "--checkpoint", step_ckpt, *TINY], "latest.pt"),  # resume needs the replay
         (["--tasks", "walker-walk", "--checkpoint", ckpt, *TINY], "tasks"),  # other tasks
         (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--model-size", "base"], "model_size"),
         (["--tasks", *tasks, "--checkpoint", str(junk), *TINY], "not a newt_multitask checkpoint"),
@@ -524,6 +703,62 @@ def test_bad_inputs_exit_2(argv, needle):
     if argv[0] != "--model-size":  # tyro prints its own multi-line usage box for invalid choices
         assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
     assert needle in res.stderr
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--embedding", "clap"], "mmbench, minilm, clip, onehot"),
+        (["--sampling", "uniform"], "episodes, windows"),
+    ],
+)
+def test_bad_choices_one_line_in_process(argv, needle, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["newt_multitask.py", *argv])
+    with pytest.raises(SystemExit) as exit_info:
+        nm.parse_args()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and needle in err[0]
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--constrained-final", "-1"], "--constrained-final must be >= 0"),
+        (["--tau", "1.5"], "--tau must be in [0, 1]"),
+        # 10^12 transitions (~364 TB) cannot fit: refused before any env is built
+        (["--tasks", "cartpole-balance", "--total-timesteps", "1" + "0" * 12, "--buffer-size", "1" + "0" * 12],
+         "lower --buffer-size"),
+    ],
+)  # fmt: skip
+def test_bad_values_raise_before_any_env(argv, needle, monkeypatch):
+    """main() raises ValueError (the script's entry point prints it as one line and exits 2) before building envs."""
+    monkeypatch.setattr(nm.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        nm.main(nm.tyro_cli(argv))
+
+
+def one_line_error(res, needle):
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and needle in lines[0] and "Traceback" not in res.stderr, (
+        res.stderr[-3000:]
+    )
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_device_cuda_without_cuda_is_one_line():
+    one_line_error(
+        run_script("--tasks", "cartpole-balance", "--device", "cuda", timeout=120), "valid: auto, cpu"
+    )
+
+
+def test_clip_without_weights_is_one_line():
+    """As a new user without the CLIP weights would try it. HF_HUB_OFFLINE only spares the test the minute of
+    download retries huggingface_hub makes when there is no network (their messages are dropped either way)."""
+    hub = pytest.importorskip("huggingface_hub")
+    if isinstance(hub.try_to_load_from_cache(nm.envs.CLIP_MODEL, "config.json"), str):
+        pytest.skip("the CLIP weights are in the local Hugging Face cache")
+    res = run_script("--tasks", "cartpole-balance", "--embedding", "clip", timeout=300, HF_HUB_OFFLINE="1")
+    one_line_error(res, "--embedding minilm")
 
 
 @pytest.mark.slow

@@ -40,12 +40,37 @@ def make_batch(batch: int = 64, horizon: int = 3, seed: int = 0) -> dict[str, to
     obs[:, :5], next_obs[:, :5] = torch.randn(batch, 5, generator=g), torch.randn(batch, 5, generator=g)
     return {
         "obs": obs,
-        "action": torch.rand(batch, 16, generator=g) * 2 - 1,  # padded dims non-zero, as seeding actions are
+        "action": torch.rand(batch, 16, generator=g) * 2
+        - 1,  # padded dims non-zero: the agent must mask them
         "reward": torch.rand(batch, horizon, generator=g),
         "terminated": torch.zeros(batch, horizon),
         "next_obs": next_obs,
         "task": torch.randint(0, len(ACTION_DIMS), (batch,), generator=g),
     }
+
+
+def make_buffer(
+    lengths, horizon=3, capacity=40, sampling="episodes", obs_dim=4, terminate_p=0.0, steps=0, seed=0
+):
+    """A buffer with one env per entry of `lengths` (env j = task j), filled for `steps` steps with
+    obs[0] = episode id, obs[1] = step in episode, action[0] = step in episode, reward = step in episode."""
+    n = len(lengths)
+    buf = td3.ReplayBuffer(n, capacity, horizon, np.arange(n), obs_dim, 2, sampling, "cpu")
+    rng = np.random.default_rng(seed)
+    episode, step = np.arange(n) * 100_000, np.zeros(n, int)
+    for _ in range(steps):
+        obs = np.zeros((n, 128), np.float32)
+        obs[:, 0], obs[:, 1] = episode, step
+        final = obs.copy()
+        final[:, 1] = step + 1
+        action = np.zeros((n, 16), np.float32)
+        action[:, 0] = step
+        terminated = rng.random(n) < terminate_p
+        truncated = (step + 1 >= np.asarray(lengths)) & ~terminated
+        buf.add(obs, action, step.astype(np.float32), terminated, truncated, final)
+        done = terminated | truncated
+        episode, step = np.where(done, episode + 1, episode), np.where(done, 0, step + 1)
+    return buf
 
 
 def params(module: nn.Module) -> list[torch.Tensor]:
@@ -57,7 +82,7 @@ def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Unit tests
+# Unit tests: the TD3 pieces
 # ------------------------------------------------------------------------------------------------------------
 
 
@@ -65,20 +90,39 @@ def test_nstep_clipped_double_q_target_hand_computed():
     reward = torch.tensor([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])
     terminated = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     discount = torch.tensor([0.5, 0.5, 0.5])
-    next_q = torch.tensor([[3.0, 3.0, 3.0], [5.0, 5.0, 5.0], [4.0, -7.0, 4.0]])  # (E=3, B=3)
-    y = td3.nstep_target(reward, terminated, discount, next_q, torch.tensor([1, 2]))
+    next_q = torch.tensor([[5.0, 5.0, 5.0], [4.0, -7.0, 4.0]])  # the two chosen members (2, B=3)
+    y = td3.nstep_target(reward, terminated, discount, next_q)
     # row 0: 1 + 0.5*2 + 0.25*min(5, 4); row 1: terminal at t=0 -> 1; row 2: terminal at t=1 -> 1 + 0.5*2
     torch.testing.assert_close(y, torch.tensor([3.0, 1.0, 2.0]))
-    # member 0 (q=3) is not among the chosen ones; choosing {0, 1} takes min(3, 5)
-    y01 = td3.nstep_target(reward[:1], terminated[:1], discount[:1], next_q[:, :1], torch.tensor([0, 1]))
-    torch.testing.assert_close(y01, torch.tensor([1 + 1 + 0.25 * 3]))
 
 
-def test_random_members_are_two_distinct():
-    agent = make_agent(num_q=5)
+def test_two_members_are_distinct_or_both_for_a_twin_critic():
     for _ in range(20):
-        m = agent.random_members()
+        m = td3.two_members(5, "cpu")
         assert m.shape == (2,) and m[0] != m[1] and 0 <= m.min() and m.max() < 5
+    assert td3.two_members(2, "cpu") is None  # as mrq_multitask.py: a twin critic uses both
+
+
+def test_critic_members_are_the_full_ensembles_rows():
+    torch.manual_seed(0)
+    critic = td3.CriticEnsemble(8, 32, 2, 5, td3.NUM_BINS)
+    critic.apply(td3.init_weights)
+    x = torch.randn(16, 128 + 8 + 16)
+    members = torch.tensor([3, 1])
+    torch.testing.assert_close(critic(x, members), critic(x)[members])
+    torch.testing.assert_close(critic.hidden(x, members), critic.hidden(x)[members])
+
+
+def test_target_and_actor_loss_evaluate_two_sampled_members():
+    agent = make_agent(num_q=5)
+    seen = {"critic": [], "critic_target": []}
+    for name in seen:
+        getattr(agent, name).register_forward_hook(
+            lambda m, i, out, name=name: seen[name].append(out.shape[0])
+        )
+    agent.update(make_batch())
+    # online critic: the critic loss (all 5 members) and the actor loss (2); the target critic: 2
+    assert seen == {"critic": [5, 2], "critic_target": [2]}
 
 
 def test_policy_delay_updates_actor_and_targets_every_d_critic_updates():
@@ -165,81 +209,151 @@ def test_two_hot_round_trip():
     assert edge[0, -1] == 1.0
 
 
-def test_replay_windows_stay_inside_episodes_and_wrap():
-    horizon, episode, num_envs = 3, 4, 2
-    buf = td3.ReplayBuffer(
-        2 * 10, num_envs, horizon, np.array([0, 1]), torch.device("cpu")
-    )  # 10 rows per env
-    for t in range(23):  # wraps the ring twice
-        obs = np.zeros((num_envs, 128), np.float32)
-        obs[:, 0], obs[:, 1] = t, [0, 1]
-        nxt = obs.copy()
-        nxt[:, 0] = t + 1
-        reward = np.full(num_envs, float(t))
-        trunc = np.full(num_envs, (t + 1) % episode == 0)
-        buf.add(obs, np.zeros((num_envs, 16)), reward, nxt, np.zeros(num_envs), trunc)
-    batch = buf.sample(2000)
-    start = batch["obs"][:, 0]
-    torch.testing.assert_close(batch["reward"], start[:, None] + torch.arange(horizon).float())
-    torch.testing.assert_close(batch["next_obs"][:, 0], start + horizon)
-    assert torch.all(batch["obs"][:, 1] == batch["task"])
-    # valid starts: inside the last 10 steps (13..22), a full window written, no episode boundary inside
-    allowed = {t for t in range(13, 23 - horizon + 1) if t // episode == (t + horizon - 1) // episode}
-    assert set(start.long().tolist()) == allowed
-
-
-def test_parameter_counts_match_mrq_within_ten_percent():
-    # the totals mrq_multitask.py prints at small / base with the 384-d MiniLM embedding
-    assert td3.mrq_param_count("small", 384) == 1_479_077
-    assert td3.mrq_param_count("base", 384) == 5_132_911
+def test_parameter_counts_match_mrq_within_two_percent():
+    # the totals of mrq_multitask.py's architecture at small / base with the 512-d MMBench embedding
+    assert td3.mrq_param_count("small", 512) == 1_528_229
+    assert td3.mrq_param_count("base", 512) == 5_231_215
     for size, cfg in td3.MODEL_SIZES.items():
         with torch.device("meta"):
-            actor = td3.Actor(384, cfg["hidden_dim"], cfg["num_layers"])
-            critic = td3.CriticEnsemble(384, cfg["hidden_dim"], cfg["num_layers"], cfg["num_q"], td3.NUM_BINS)
+            actor = td3.Actor(512, cfg["hidden_dim"], cfg["num_layers"])
+            critic = td3.CriticEnsemble(512, cfg["hidden_dim"], cfg["num_layers"], cfg["num_q"], td3.NUM_BINS)
         ours = sum(p.numel() for m in (actor, critic) for p in m.parameters())
-        assert abs(ours / td3.mrq_param_count(size, 384) - 1) < 0.1, size
+        assert abs(ours / td3.mrq_param_count(size, 512) - 1) < 0.02, size
 
 
-def test_checkpoint_round_trip(tmp_path):
+# ------------------------------------------------------------------------------------------------------------
+# Unit tests: the replay buffer
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_replay_windows_stay_inside_episodes_and_wrap():
+    horizon = 3
+    buf = make_buffer([4, 7], horizon=horizon, capacity=13, steps=60)  # both rings wrap several times
+    batch = buf.sample(4000)
+    episode, start = batch["obs"][:, 0], batch["obs"][:, 1]
+    assert torch.all(batch["next_obs"][:, 0] == episode) and torch.all(
+        batch["next_obs"][:, 1] == start + horizon
+    )
+    torch.testing.assert_close(batch["reward"], start[:, None] + torch.arange(horizon).float())
+    assert torch.all(batch["action"][:, 0] == start) and torch.all(
+        batch["action"][:, 2:] == 0
+    )  # padded to 16
+    assert batch["obs"].shape == (4000, 128) and torch.all(batch["obs"][:, 4:] == 0)  # stored 4 wide, padded
+    assert torch.all(batch["task"] == (episode >= 100_000).long())
+    # every complete window of the episodes still (wholly) in the rings is drawn, and nothing else
+    stored = buf.obs.view(2, 13, -1)[:, :, :2]
+    expected = set()
+    for j, length in enumerate([4, 7]):
+        records = {tuple(r) for r in stored[j].tolist()}
+        for e, s in records:
+            if s + horizon <= length and all((e, s + k) in records for k in range(horizon + 1)):
+                expected.add((e, s))
+    assert {tuple(r) for r in batch["obs"][:, :2].tolist()} == expected
+
+
+def test_replay_episode_counts_survive_overwrites_and_terminations():
+    horizon, capacity = 3, 40
+    buf = make_buffer([7, 11, 5], horizon=horizon, capacity=capacity, terminate_p=0.05, steps=500, seed=1)
+    obs, valid = buf.obs.view(3, capacity, -1), buf.valid.view(3, capacity)
+    terminated, counts = buf.terminated.view(3, capacity), buf.episode_starts.view(3, capacity)
+    for j in range(3):
+        order = [(buf.pos[j] + i) % capacity for i in range(capacity)]  # oldest to newest
+        rec = [(int(obs[j, s, 0]), int(obs[j, s, 1])) for s in order]
+
+        def run(i, n, rec=rec):  # records i..i+n-1 are consecutive steps of one episode
+            return i + n <= len(rec) and all(rec[i + u] == (rec[i][0], rec[i][1] + u) for u in range(n))
+
+        expected = {}
+        for i, s in enumerate(order):
+            # a full window and its next observation; or a window cut by a termination (and its final record)
+            ok = run(i, horizon + 1) or any(
+                run(i, m + 2) and bool(terminated[j, order[i + m]]) for m in range(horizon)
+            )
+            assert bool(valid[j, s]) == ok, (j, s)
+            if ok:
+                expected.setdefault(rec[i][0], []).append(s)
+        # the first valid start of every stored episode holds its number of valid starts, no other slot does
+        marks = {s: int(counts[j, s]) for s in range(capacity) if counts[j, s] > 0}
+        assert marks == {starts[0]: len(starts) for starts in expected.values()}
+
+
+@pytest.mark.parametrize("sampling", ["episodes", "windows"])
+def test_replay_sampling_sees_every_new_step(sampling):
+    buf = td3.ReplayBuffer(1, 20, 2, np.zeros(1), 4, 1, sampling, "cpu")
+    no_end = np.zeros(1, bool)
+    for t in range(4):
+        obs = np.zeros((1, 128), np.float32)
+        obs[0, 1] = t
+        buf.add(obs, np.zeros((1, 16)), np.zeros(1), no_end, no_end, None)
+        if t >= 2:  # the cached cumulative count of the marks must follow every add
+            starts = set(buf.sample(256)["obs"][:, 1].tolist())
+            assert starts == set(range(t - 1)), (t, starts)
+
+
+@pytest.mark.parametrize("sampling", ["episodes", "windows"])
+def test_replay_task_shares_follow_the_sampling_rule(sampling):
+    # task 0: episodes of 10 steps, task 1: of 50; 1008 steps each, so both have an open episode of 8 steps
+    # (3 windows) that counts as one more episode
+    horizon = 5
+    buf = make_buffer([10, 50], horizon=horizon, capacity=1200, sampling=sampling, steps=1008)  # no wrap
+    episodes = {0: 100 + 1, 1: 20 + 1}
+    windows = {0: 100 * (10 - horizon + 1) + 3, 1: 20 * (50 - horizon + 1) + 3}
+    per_task = episodes if sampling == "episodes" else windows
+    exact = per_task[0] / (
+        per_task[0] + per_task[1]
+    )  # episodes: 101 / 122 = 0.828; windows: 603 / 1526 = 0.395
     torch.manual_seed(0)
-    agent = make_agent(batch_size=32)
-    buf = td3.ReplayBuffer(200, 2, 3, np.array([0, 1]), torch.device("cpu"))
-    rng = np.random.default_rng(0)
-    for t in range(40):
-        buf.add(rng.normal(size=(2, 128)), rng.uniform(-1, 1, (2, 16)), rng.normal(size=2), rng.normal(size=(2, 128)),
-                np.zeros(2), np.full(2, (t + 1) % 10 == 0))  # fmt: skip
+    measured = (buf.sample(20_000)["task"] == 0).float().mean().item()
+    assert abs(measured - exact) < 0.02, (measured, exact)
+
+
+def test_replay_bytes_are_what_is_allocated():
+    buf = td3.ReplayBuffer(3, 50, 5, np.arange(3), 78, 12, "episodes", "cpu")
+    allocated = sum(getattr(buf, k).nbytes for k in td3.ReplayBuffer.FIELDS)
+    assert td3.ReplayBuffer.nbytes(3, 50, 78, 12) == allocated == 3 * 50 * (78 * 4 + 12 * 4 + 4 + 1 + 1 + 4)
+
+
+def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
+    torch.manual_seed(0)
+    agent = make_agent(hidden=8, batch_size=32)
+    buf = make_buffer([10, 50], horizon=3, capacity=4500, obs_dim=128, steps=5000)  # wraps: 5,000 > 4,500
     for _ in range(3):
         agent.update(buf.sample(32))
-    config = {"tasks": ["a", "b"], "model_size": "base", "distributional": True, "embedding": "minilm",
-              "q_horizon": 3, "buffer_size": 200}  # fmt: skip
-    counters = {
-        "global_step": 80,
-        "update_tokens": 0.5,
-        "next_eval": 100,
-        "next_save": 100,
-        "next_log": 90,
-        "elapsed": 1.0,
-    }
-    path = td3.save_checkpoint(tmp_path, td3.checkpoint_state(config, agent, buf, counters))
-    assert path.name == "step_80.pt" and (tmp_path / "latest.pt").is_file()
-    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*tmp"))
+    config = {"tasks": ["a", "b"], "model_size": "base", "distributional": True, "embedding": "mmbench",
+              "task_dim": 8, "q_horizon": 3, "envs_per_task": 1, "buffer_size": 9000}  # fmt: skip
+    counters = dict(global_step=80, update_tokens=0.5, next_eval=100, next_save=100, next_log=90, elapsed=1.0)
+    path = td3.save_checkpoint(tmp_path, td3.checkpoint_state(config, agent, counters), buf)
+    latest = tmp_path / "latest.pt"
+    assert path.name == "step_80.pt" and latest.is_file() and not list(tmp_path.glob(".*tmp"))
+    assert path.stat().st_size < 0.05 * latest.stat().st_size  # the networks are tiny, the buffer is not
+    step_state, state = td3.load_checkpoint(str(path)), td3.load_checkpoint(str(latest))
+    assert "buffer" not in step_state and "buffer" in state
     agent.update(buf.sample(32))  # the original run goes on from the saved RNG state
     expected = params(agent.actor) + params(agent.critic) + params(agent.critic_target)
 
-    state = td3.load_checkpoint(str(tmp_path / "latest.pt"), config, resume=True)
-    torch.manual_seed(123)  # scrambled RNG, fresh weights: everything must come from the file
-    fresh, fresh_buf = (
-        make_agent(batch_size=32),
-        td3.ReplayBuffer(200, 2, 3, np.array([0, 1]), torch.device("cpu")),
-    )
+    td3.check_checkpoint(state, "latest.pt", config, resume=True)
+    torch.manual_seed(123)  # scrambled RNG, fresh weights and buffer: everything must come from the file
+    fresh = make_agent(hidden=8, batch_size=32)
+    fresh_buf = td3.ReplayBuffer(2, 4500, 3, np.arange(2), 128, 2, "episodes", "cpu")
     assert td3.restore_checkpoint(state, fresh, fresh_buf) == counters
-    assert fresh.num_updates == 3 and fresh_buf.ptr == buf.ptr
+    assert fresh.num_updates == 3 and np.array_equal(fresh_buf.pos, buf.pos)
+    for k in td3.ReplayBuffer.FIELDS:
+        assert torch.equal(getattr(fresh_buf, k), getattr(buf, k)), k
     fresh.update(fresh_buf.sample(32))
     assert same(expected, params(fresh.actor) + params(fresh.critic) + params(fresh.critic_target))
-    with pytest.raises(ValueError, match="model_size"):
-        td3.load_checkpoint(str(tmp_path / "latest.pt"), {**config, "model_size": "small"}, resume=False)
-    with pytest.raises(ValueError, match="tasks"):
-        td3.load_checkpoint(str(tmp_path / "latest.pt"), {**config, "tasks": ["a"]}, resume=True)
+
+    td3.check_checkpoint(step_state, "step_80.pt", config, resume=False)  # finetune / eval-only: fine
+    with pytest.raises(ValueError, match="no replay buffer.*latest.pt"):
+        td3.check_checkpoint(step_state, "step_80.pt", config, resume=True)
+    for key, value in (("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384)):
+        with pytest.raises(ValueError, match=key):
+            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resume=False)
+    for key, value in (("tasks", ["a"]), ("envs_per_task", 2), ("buffer_size", 1000)):
+        with pytest.raises(ValueError, match=key):
+            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resume=True)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read"):
+        td3.load_checkpoint(str(tmp_path / "junk.pt"))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -267,25 +381,43 @@ def test_pca_dim_on_known_variances():
     assert td3.pca_dim(x, share=0.995) == 3
 
 
-@pytest.mark.parametrize("members", [None, 3])
-def test_dormant_fraction_counts_planted_dead_units(members):
+def test_metrics_agree_with_mrq_on_threshold_ties():
+    import mrq_multitask as mrq
+
+    # spectra whose cumulative share lands exactly on the threshold: 99 / 100 for srank, 95 / 100 for pca95
+    eye = torch.eye(6)
+    on_srank_edge = eye[:, :2] @ torch.diag(torch.tensor([99.0, 1.0])) @ eye[:2]
+    assert td3.srank(on_srank_edge) == mrq.srank(on_srank_edge) == 1
+    centred = (
+        torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]) * torch.tensor([95.0, 5.0]).sqrt()
+    )
+    assert td3.pca_dim(centred) == mrq.pca_dim(centred) == 1
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(300, 40, generator=g) @ torch.randn(40, 40, generator=g).tril()
+    assert (td3.srank(x), td3.pca_dim(x)) == (mrq.srank(x), mrq.pca_dim(x))
+
+
+@pytest.mark.parametrize("network", ["actor", "critic"])
+def test_dormant_fraction_counts_planted_dead_units(network):
     torch.manual_seed(0)
-    net = td3.mlp(10, 32, 2, 4, members=members)
+    if network == "actor":
+        net = td3.mlp(10, 32, 2, 4)
+        x = torch.randn(256, 10)
+    else:
+        net = td3.CriticEnsemble(8, 32, 2, 3, 4)  # in 128 + 8 + 16
+        x = torch.randn(256, 152)
     net.apply(td3.init_weights)
-    x = torch.randn(256, 10) if members is None else torch.randn(members, 256, 10)
     fracs = td3.dormant_fractions(net, lambda: net(x))
     assert fracs[0.025] < 1e-3
-    dead = {0: [1, 5, 7], 3: [0, 31]}  # layer index in the Sequential -> planted units
+    dead = {0: [1, 5, 7], 1: [0, 31]}  # hidden layer -> planted units (in member 0 only for the critic)
     with torch.no_grad():
-        for i, units in dead.items():
-            linear, norm = net[i], net[i + 1]  # Linear -> LayerNorm -> Mish: the norm is what Mish sees
-            if members is None:
-                linear.weight[units], linear.bias[units] = 0.0, 0.0
+        for layer, units in dead.items():
+            if network == "actor":  # Linear -> LayerNorm -> Mish: the norm is what Mish sees
+                norm = net[3 * layer + 1]
                 norm.weight[units], norm.bias[units] = 0.0, -30.0
-            else:  # plant them in member 0 only: the other members' units stay alive
-                linear.weight[0][:, units], linear.bias[0][..., units] = 0.0, 0.0
-                norm.weight[0][..., units], norm.bias[0][..., units] = 0.0, -30.0
-    total = 2 * 32 * (members or 1)
+            else:
+                net.ln_weights[layer][0][..., units], net.ln_biases[layer][0][..., units] = 0.0, -30.0
+    total = 2 * 32 * (3 if network == "critic" else 1)
     fracs = td3.dormant_fractions(net, lambda: net(x))
     assert fracs[0.025] == pytest.approx(5 / total)
     assert fracs[0.0] <= fracs[0.025]
@@ -300,8 +432,8 @@ TINY = ["--model-size", "small", "--batch-size", "64", "--eval-episodes", "1", "
         "--learning-starts", "900", "--eval-every", "1500", "--log-every", "300"]  # fmt: skip
 
 
-def run_script(*argv: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+def run_script(*argv: str, timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", **(env or {})}
     cmd = [sys.executable, str(ROOT / "td3_multitask.py"), *argv]
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -311,6 +443,14 @@ def final_line(proc: subprocess.CompletedProcess) -> tuple[int, float]:
     match = re.fullmatch(r"final: step=(\d+) avg_score=(\d\.\d{3})", proc.stdout.strip().splitlines()[-1])
     assert match, proc.stdout[-1000:]
     return int(match[1]), float(match[2])
+
+
+def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert all(n in lines[0] for n in needles), lines[0]
+    return lines[0]
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -330,18 +470,24 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     run_dir, proc = smoke_run
     step, score = final_line(proc)
     assert step == 3000 and 0.0 <= score <= 1.0
-    assert re.search(r"params \(small, task_dim 384\): td3 [\d,]+ .*\| mrq [\d,]+", proc.stdout)
+    assert "task embedding: mmbench (512-d)" in proc.stdout
+    assert re.search(r"params \(small, task_dim 512\): td3 1,534,687 .*\| mrq 1,528,229", proc.stdout)
+    # cartpole 5 / reacher 6 / mujoco-reacher 11 obs dims, 1 / 2 / 2 action dims; 10,000 steps per env
+    records = 10_000 + 10_000 // 50 + 1  # mujoco-reacher's 50-step episodes are the shortest
+    nbytes = td3.ReplayBuffer.nbytes(3, records, 11, 2)
+    assert (
+        f"replay buffer: 30,000 steps (3 envs x {records:,} records, obs 11, action 2) = {nbytes:,} bytes"
+        in proc.stdout
+    )
+    assert "on cpu" in proc.stdout
     rows = read_csv(run_dir / "eval.csv")
     assert list(rows[0]) == td3.EVAL_COLUMNS
     assert sorted({(int(r["step"]), r["task"]) for r in rows}) == sorted(
         (s, t) for s in (0, 1500, 3000) for t in SMOKE_TASKS
     )
-    assert {r["task"]: r["suite"] for r in rows} == {
-        "cartpole-balance": "dmcontrol",
-        "reacher-easy": "dmcontrol",
-        "mujoco-reacher": "mujoco",
-    }
-    assert all(r["success"] == "" for r in rows if r["suite"] == "dmcontrol")
+    suites = {"cartpole-balance": "dmcontrol", "reacher-easy": "dmcontrol", "mujoco-reacher": "mujoco"}
+    assert {r["task"]: r["suite"] for r in rows} == suites
+    assert all(r["success"] == "" for r in rows)  # none of the three tasks has a success notion
     assert np.mean([float(r["score"]) for r in rows if r["step"] == "3000"]) == pytest.approx(score, abs=1e-3)
     all_rows = read_csv(run_dir / "train.csv")
     assert list(all_rows[0]) == td3.TRAIN_COLUMNS
@@ -358,11 +504,11 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     for r in probe_rows:
         assert r["wallclock_s"] and all(r[k] == "" for k in td3.LOG_COLUMNS[2:])
         assert all(math.isfinite(float(r[k])) for k in td3.METRIC_COLUMNS)
-        assert 1 <= int(r["srank_input"]) <= 128 + 384 and int(r["srank_critic_hidden"]) >= 1
+        assert 1 <= int(r["srank_input"]) <= 150 and int(r["srank_critic_hidden"]) >= 1
         assert all(0.0 <= float(r[k]) <= 1.0 for k in td3.METRIC_COLUMNS if k.startswith("dormant"))
     feats = np.load(run_dir / "features.npz")
     n = len(SMOKE_TASKS) * 50
-    assert feats["input"].shape == (n, 128 + 384) and feats["critic_hidden"].shape == (n, 384)
+    assert feats["input"].shape == (n, 128 + 512) and feats["critic_hidden"].shape == (n, 352)
     assert feats["input"].dtype == np.float32 and feats["task_ids"].dtype == np.int64
     assert sorted(np.bincount(feats["task_ids"])) == [50, 50, 50]
     assert list(feats["task_names"]) == SMOKE_TASKS
@@ -372,14 +518,17 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     assert trained and all(math.isfinite(float(r["value_loss"])) and r["policy_loss"] for r in trained)
     assert int(train[-1]["updates"]) == int((3000 - 900) * 0.075)
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["resolved"]["tasks"] == SMOKE_TASKS and config["args"]["model_size"] == "small"
-    assert config["versions"]["torch"] and config["resolved"]["learning_starts"] == 900
-    assert config["resolved"]["td3_params"] == 1_526_719 and config["resolved"]["mrq_params"] == 1_479_077
-    assert {p.name for p in (run_dir / "checkpoints").iterdir()} == {
-        "step_1500.pt",
-        "step_3000.pt",
-        "latest.pt",
-    }
+    resolved = config["resolved"]
+    assert resolved["tasks"] == SMOKE_TASKS and config["args"]["model_size"] == "small"
+    assert config["versions"]["torch"] and resolved["learning_starts"] == 900
+    assert (resolved["embedding"], resolved["task_dim"]) == ("mmbench", 512)
+    assert resolved["buffer_size"] == 30_000 and resolved["buffer_bytes"] == nbytes
+    assert resolved["td3_params"] == 1_534_687 and resolved["mrq_params"] == 1_528_229
+    files = {p.name: p.stat().st_size for p in (run_dir / "checkpoints").iterdir()}
+    assert set(files) == {"step_1500.pt", "step_3000.pt", "latest.pt"}
+    step_ckpt = torch.load(run_dir / "checkpoints" / "step_3000.pt", map_location="cpu", weights_only=False)
+    assert "buffer" not in step_ckpt and ckpt["buffer"]["obs"].shape == (3, 1020, 11)
+    assert files["latest.pt"] > files["step_3000.pt"] + 3 * 1020 * 11 * 4  # at least the stored observations
     assert list(run_dir.glob("events.out.tfevents.*"))
 
 
@@ -399,23 +548,50 @@ def test_smoke_resume_continues_the_run(smoke_run, tmp_path):
     ckpt = torch.load(resumed / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
     first = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
     assert torch.equal(ckpt["probe"]["obs"], first["probe"]["obs"])
+    # the resumed buffer starts with the first run's records
+    for j, written in enumerate(first["buffer"]["count"]):
+        assert torch.equal(ckpt["buffer"]["obs"][j, :written], first["buffer"]["obs"][j, :written])
     assert int(train[-1]["updates"]) == int((4500 - 900) * 0.075)
     assert (resumed / "checkpoints" / "step_4500.pt").is_file()
 
 
-def test_smoke_eval_only_and_finetune(smoke_run, tmp_path):
+def test_smoke_eval_only_and_finetune_from_either_checkpoint(smoke_run, tmp_path):
+    # eval-only from a periodic checkpoint (no buffer), finetune from latest.pt (with the buffer, which it ignores)
     run_dir, _ = smoke_run
-    ckpt = str(run_dir / "checkpoints" / "step_1500.pt")
-    proc = run_script(
-        "--tasks", *SMOKE_TASKS, *TINY, "--checkpoint", ckpt, "--eval-only", "--run-dir", str(tmp_path / "ev")
-    )
+    ckpt = run_dir / "checkpoints"
+    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--checkpoint", str(ckpt / "step_1500.pt"), "--eval-only",
+                      "--run-dir", str(tmp_path / "ev"))  # fmt: skip
     assert final_line(proc)[0] == 1500
     assert [r["task"] for r in read_csv(tmp_path / "ev" / "eval.csv")] == SMOKE_TASKS
-    proc = run_script("--tasks", "pendulum-swingup", *TINY, "--checkpoint", ckpt, "--finetune", "--total-timesteps",
-                      "600", "--learning-starts", "500", "--eval-every", "0", "--run-dir", str(tmp_path / "ft"))  # fmt: skip
+    proc = run_script("--tasks", "pendulum-swingup", *TINY, "--checkpoint", str(ckpt / "latest.pt"), "--finetune",
+                      "--total-timesteps", "600", "--learning-starts", "500", "--eval-every", "0",
+                      "--run-dir", str(tmp_path / "ft"))  # fmt: skip
     assert final_line(proc)[0] == 600
     rows = read_csv(tmp_path / "ft" / "eval.csv")
     assert [(r["step"], r["task"]) for r in rows] == [("0", "pendulum-swingup"), ("600", "pendulum-swingup")]
+    assert int([r for r in read_csv(tmp_path / "ft" / "train.csv") if r["sps"]][-1]["updates"]) == int(
+        100 * 0.075
+    )
+
+
+def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = run_script("--tasks", "mujoco-reacher", "mw-reach", "--model-size", "small", "--batch-size", "32",
+                      "--envs-per-task", "2", "--sampling", "windows", "--matmul-precision", "high",
+                      "--embedding", "onehot", "--eval-episodes", "1", "--learning-starts", "200",
+                      "--total-timesteps", "400", "--eval-every", "0", "--log-every", "200",
+                      "--run-dir", str(run_dir))  # fmt: skip
+    assert final_line(proc)[0] == 400
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["args"]["sampling"] == "windows" and config["args"]["matmul_precision"] == "high"
+    assert config["resolved"]["num_envs"] == 4 and config["resolved"]["embedding"] == "onehot"
+    assert (
+        config["resolved"]["buffer_size"] == 400
+    )  # the default capacity: the run's budget (>= 4 x 100 steps)
+    train = [r for r in read_csv(run_dir / "train.csv") if r["sps"]]
+    assert int(train[-1]["updates"]) == int((400 - 200) * 0.075)
+    rows = read_csv(run_dir / "eval.csv")
+    assert {r["task"]: r["success"] != "" for r in rows} == {"mujoco-reacher": False, "mw-reach": True}
 
 
 @pytest.mark.parametrize(
@@ -426,22 +602,44 @@ def test_smoke_eval_only_and_finetune(smoke_run, tmp_path):
         (["--total-timesteps", "-5"], "total-timesteps"),
         (["--tasks", "cartpole-balance", "--finetune"], "checkpoint"),
         (["--tasks", "cartpole-balance", "--checkpoint", "/nonexistent/latest.pt"], "does not exist"),
+        (["--embedding", "bert"], "mmbench, minilm, clip, onehot"),
+        (["--tasks", "cartpole-balance", "--buffer-size", "100"], "--buffer-size"),
     ],
 )
 def test_bad_inputs_exit_2_with_one_line(argv, message):
-    proc = run_script(*argv, timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+    one_line_error(run_script(*argv, timeout=120), message)
 
 
-def test_bad_model_size_and_foreign_checkpoint_exit_2(smoke_run):
-    assert run_script("--model-size", "huge", timeout=120).returncode == 2  # tyro's own choice error
-    ckpt = str(smoke_run[0] / "checkpoints" / "latest.pt")
-    proc = run_script("--tasks", "cartpole-balance", *TINY, "--checkpoint", ckpt, timeout=120)
-    assert proc.returncode == 2 and "tasks" in proc.stderr and "Traceback" not in proc.stderr
-    proc = run_script("--tasks", *SMOKE_TASKS, "--model-size", "base", "--checkpoint", ckpt, timeout=120)
-    assert proc.returncode == 2 and "model_size" in proc.stderr
+def test_cuda_without_cuda_and_clip_without_weights_exit_2(tmp_path):
+    proc = run_script("--tasks", "cartpole-balance", "--device", "cuda", env={"CUDA_VISIBLE_DEVICES": ""})
+    one_line_error(proc, "--device cuda", "cpu")
+    proc = run_script("--tasks", "cartpole-balance", "--embedding", "clip", "--total-timesteps", "1000",
+                      "--run-dir", str(tmp_path / "run"), env={"HF_HOME": str(tmp_path / "hf"), "HF_HUB_OFFLINE": "1"})  # fmt: skip
+    one_line_error(proc, "CLIP", "minilm")
+    assert not (tmp_path / "run").exists()
+
+
+def test_buffer_that_does_not_fit_fails_before_any_env_is_stepped(tmp_path):
+    # 2e9 steps of quadruped (78 obs, 12 action dims) are about 0.7 TB
+    proc = run_script(
+        "--tasks", "quadruped-walk", "--buffer-size", "2000000000", "--run-dir", str(tmp_path / "run")
+    )
+    one_line_error(proc, "--buffer-size", "free")
+    assert re.search(
+        r"replay buffer: 2,000,000,000 steps .* = [\d,]+ bytes \([\d.]+ GiB\) on cpu", proc.stdout
+    )
+    assert not (tmp_path / "run").exists()
+
+
+def test_foreign_checkpoints_exit_2(smoke_run):
+    # the other mismatches (tasks, sizes, envs, buffer) are checked by test_checkpoint_round_trip_...
+    ckpt = smoke_run[0] / "checkpoints"
+    proc = run_script(
+        "--tasks", *SMOKE_TASKS, *TINY, "--embedding", "minilm", "--checkpoint", str(ckpt / "latest.pt")
+    )
+    one_line_error(proc, "embedding=mmbench", "--embedding")
+    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--checkpoint", str(ckpt / "step_1500.pt"))
+    one_line_error(proc, "no replay buffer", "latest.pt")
 
 
 @pytest.mark.gpu
@@ -451,6 +649,7 @@ def test_smoke_cuda(tmp_path, compile_flag):
     proc = run_script("--tasks", "cartpole-balance", "mujoco-reacher", *TINY, "--device", "cuda", *compile_flag,
                       "--total-timesteps", "2000", "--learning-starts", "500", "--run-dir", str(tmp_path / "run"))  # fmt: skip
     assert final_line(proc)[0] == 2000
+    assert re.search(r"replay buffer: .* on cuda", proc.stdout)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["resolved"]["device"].startswith("cuda")
 
