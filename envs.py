@@ -208,6 +208,12 @@ class MMBenchEnv(gym.Env):
         obs = self.backend.reset(seed)
         return obs, self._info(0.0)
 
+    def close(self):
+        close = getattr(self.backend, "close", None)
+        if close is not None:  # simulators that hold native resources (ManiSkill's scene) release them here
+            close()
+        super().close()
+
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         obs, reward, success = self.backend.step(action)

@@ -20,8 +20,7 @@ Losses (rho_t = 0.5^t normalised over t = 0..H, B = batch, all terms masked to t
               + prior_coef * mean_B sum_{t<H} rho_t ||a~_t - a_t||^2_mask                   (behaviour prior)
     S <- S + tau * (max(P95 - P5 of Q(z_0), 1) - S);   Q^- <- lerp(Q^-, Q, tau)
 
-Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/__init__.py`; see
-`../shared/reference/newt_tdmpc2.md`):
+Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/__init__.py`):
 
 | group    | setting                                                       | value                      |
 |----------|---------------------------------------------------------------|----------------------------|

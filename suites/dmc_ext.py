@@ -43,7 +43,7 @@ limited joint uniformly in its range and settle for 200 physics steps; walker, h
 joints in their range and free hinges in [-pi, pi); the reacher target sits at angle U(0, 2 pi), radius
 U(.05, .2); the pendulum starts at an angle U(-pi, pi); the cup-spin ball starts contact-free inside the cup,
 except in one episode in ten (one coin flip per episode) where it may start anywhere.
-Facts from nicklashansen/newt (`tdmpc2/envs/tasks/`), summarised in `reference/mmbench.md` section 7.
+Facts from nicklashansen/newt (`tdmpc2/envs/tasks/*.py` and `*.xml`, MIT License).
 """
 
 import os

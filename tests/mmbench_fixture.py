@@ -1,5 +1,6 @@
-"""Replays MMBench's reference rollouts (`tests/data/mmbench_<domain>_reference_rollouts.npz`, protocol in
-shared/data/README.md) through `envs.make_env` and compares them step by step.
+"""Replays MMBench's reference rollouts (`tests/data/mmbench_<domain>_reference_rollouts.npz` + `.json`, recorded
+from MMBench's own code; the .json gives the protocol and per-task facts) through `envs.make_env` and compares
+them step by step.
 
 The protocol, as MMBench's trainer seeds a run plus one reset seed: `random.seed(s); np.random.seed(s);
 torch.manual_seed(s)`, build the env, the same three calls again, one `reset(seed=s)`, then the fixture's actions

@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from suites import dmc_ext  # noqa: E402
 
-# (obs dim, action dim) from reference/mmbench.md section 2
+# (obs dim, action dim) as MMBench's tasks produce them (the reference rollouts' observation keys)
 SIZES = {
     "walker-walk-backward": (24, 6),
     "walker-run-backward": (24, 6),

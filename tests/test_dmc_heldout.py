@@ -1,6 +1,6 @@
 """Tests of suites/dmc_heldout.py: MMBench's 12 held-out DMControl tasks reproduce the reference rollouts of
-MMBench's own task definitions (tests/data/dmc_heldout_reference_rollouts.npz, protocol in
-shared/data/README.md), have the right sizes and episode length, and their bodies and pose rewards are what
+MMBench's own task definitions (tests/data/dmc_heldout_reference_rollouts.npz: seeds 0 and 3, 300 control steps
+of uniform random actions), have the right sizes and episode length, and their bodies and pose rewards are what
 the module docstring says."""
 
 import os

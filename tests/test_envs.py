@@ -273,7 +273,10 @@ def test_mujoco_gl_is_picked_when_unset():
 
 @pytest.mark.parametrize("task", list(envs.TASKS))
 def test_gymnasium_env_checker(task):
-    envs.check_task(task)
+    try:
+        envs.check_task(task)
+    except envs.NotAvailableError as exc:  # e.g. ManiSkill's downloadable assets: a fact of this machine
+        pytest.skip(str(exc))
 
 
 def test_missing_package_names_pip_package(monkeypatch):
