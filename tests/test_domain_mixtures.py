@@ -2,7 +2,8 @@
 padded multitask env, the task vectors, masks and replay of the scripts work across all domains at once.
 
 RoboDesk steps at a few agent steps per second on a CPU and an evaluation steps every env until the longest
-episode ends (1000 Atari steps), so only MR.Q's run carries it; the fixture tests cover its backend."""
+episode ends (1000 Atari steps), so the mixture with RoboDesk is a `slow` test; the default one has the other
+domains (RoboDesk's backend is covered by its reference-rollout and env-checker tests)."""
 
 import csv
 import os
@@ -14,7 +15,7 @@ import pytest
 import envs
 from conftest import ROOT
 
-# one task per domain: dmcontrol, atari, ogbench, box2d, pygame, maniskill (an offline one), robodesk
+# one task per domain: dmcontrol, atari, ogbench, box2d, pygame, maniskill (an offline one); + robodesk
 FAST = [
     "cartpole-balance",
     "atari-pong",
@@ -24,17 +25,18 @@ FAST = [
     "ms-push-cube",
 ]
 EVERY_DOMAIN = FAST + ["rd-open-slide"]
-TINY_PLANNER = ["--num-samples", "32", "--num-elites", "4", "--num-pi-trajs", "4", "--iterations", "2"]
-RUNS = {
-    "mrq_multitask.py": (EVERY_DOMAIN, []),
-    "newt_multitask.py": (FAST, TINY_PLANNER),
-    "td3_multitask.py": (FAST, []),
-}
+# Newt acts from its policy prior here: planning is exercised by its own smoke tests, and planned evaluation
+# steps of every env until the 1000-step Atari episode ends would dominate this test
+SCRIPTS = {"mrq_multitask.py": [], "newt_multitask.py": ["--no-mpc"], "td3_multitask.py": []}
+RUNS = [pytest.param(script, FAST, id=f"{script}-fast") for script in SCRIPTS] + [
+    pytest.param(script, EVERY_DOMAIN, id=f"{script}-every-domain", marks=pytest.mark.slow)
+    for script in SCRIPTS
+]
 
 
-@pytest.mark.parametrize("script", list(RUNS))
-def test_agent_trains_on_every_domain_at_once(script, tmp_path):
-    tasks, extra = RUNS[script]
+@pytest.mark.parametrize(("script", "tasks"), RUNS)
+def test_agent_trains_on_every_domain_at_once(script, tasks, tmp_path):
+    extra = SCRIPTS[script]
     missing = [t for t in tasks if t not in envs.TASKS]
     assert not missing, f"tasks not registered: {missing}"
     steps = 60 * len(tasks)  # 60 vector steps, the first 40 of them random

@@ -41,6 +41,42 @@ def test_every_task_has_mmbench_action_dim_and_episode_length():
         assert (spec.action_dim, spec.episode_length) == tuple(int(v) for v in table[name]), name
 
 
+# Where MMBench's mixture order (tdmpc2/common/__init__.py TASK_SET) differs from the order of its tasks.json
+TASK_SET_ORDER = {
+    "maniskill": [f"ms-{t}" for t in (
+        "ant-walk", "ant-run", "cartpole-balance", "cartpole-swingup", "hopper-stand", "hopper-hop", "pick-cube",
+        "pick-cube-eepose", "pick-cube-so", "poke-cube", "push-cube", "pull-cube", "pull-cube-tool", "stack-cube",
+        "place-sphere", "lift-peg", "pick-apple", "pick-banana", "pick-can", "pick-hammer", "pick-fork",
+        "pick-knife", "pick-mug", "pick-orange", "pick-screwdriver", "pick-spoon", "pick-tennis-ball",
+        "pick-baseball", "pick-cube-xarm6", "pick-sponge", "anymal-reach", "reach", "reach-eepose", "reach-xarm6",
+        "cartpole-balance-sparse", "cartpole-swingup-sparse")],
+    "mujoco": [f"mujoco-{t}" for t in ("ant", "halfcheetah", "hopper", "inverted-pendulum", "reacher", "walker")],
+    "robodesk": [f"rd-{t}" for t in ("push-red", "push-green", "push-blue", "open-slide", "open-drawer",
+                                      "flat-block-in-bin")],
+    "pygame": [f"pygame-{t}" for t in (
+        "cowboy", "coinrun", "spaceship", "pong", "bird-attack", "highway", "landing", "air-hockey",
+        "rocket-collect", "chase-evade", "coconut-dodge", "cartpole-balance", "cartpole-swingup",
+        "cartpole-balance-sparse", "cartpole-swingup-sparse", "cartpole-tremor", "point-maze-var1",
+        "point-maze-var2", "point-maze-var3")],
+}  # fmt: skip
+
+
+def test_soup_is_mmbenchs_200_tasks_in_its_order():
+    """--suite soup: MMBench's ten domains in its order, each in TASK_SET order, with tasks.json's dims."""
+    soup = envs.resolve_tasks("soup")
+    names = MMBENCH["names"].tolist()[:200]  # tasks.json lists the 200 training tasks first
+    expected = []
+    for domain in envs.SOUP_DOMAINS:
+        in_json_order = [t for t in names if envs.TASKS[t].suite == domain]
+        assert sorted(TASK_SET_ORDER.get(domain, in_json_order)) == sorted(in_json_order), domain
+        expected += TASK_SET_ORDER.get(domain, in_json_order)
+    assert soup == expected and len(set(soup)) == 200
+    dims = dict(zip(names, zip(MMBENCH["action_dim"][:200], MMBENCH["max_episode_steps"][:200], strict=True),
+                    strict=True))  # fmt: skip
+    assert all((envs.TASKS[t].action_dim, envs.TASKS[t].episode_length) == tuple(dims[t]) for t in soup)
+    assert envs.resolve_tasks("heldout") == MMBENCH["names"].tolist()[200:]
+
+
 def test_soup_and_heldout_are_mmbench_mixtures():
     names = MMBENCH["names"].tolist()
     assert len(names) == 234
@@ -129,7 +165,9 @@ def test_discounts_follow_mmbench():
         "mujoco-inverted-pendulum",
         "mujoco-walker",
     }
-    for name, spec in envs.TASKS.items():
+    # the other domains' explicit tasks.json values are checked in their own test files
+    heuristic_suites = ("dmcontrol", "dmcontrol-ext", "dmcontrol-heldout", "metaworld", "mujoco")
+    for name, spec in ((n, s) for n, s in envs.TASKS.items() if s.suite in heuristic_suites):
         expected = 0.99 if name in explicit else envs.heuristic_discount(spec.episode_length)
         assert spec.discount == pytest.approx(expected), name
     assert envs.TASKS["mujoco-halfcheetah"].discount == pytest.approx(0.99)
@@ -204,7 +242,7 @@ def test_mmbench_vectors_are_the_benchmarks():
     table = dict(zip(MMBENCH["names"].tolist(), MMBENCH["embeddings"], strict=True))
     np.testing.assert_array_equal(emb, np.stack([table[n] for n in names]))
     norms = np.linalg.norm(emb, axis=1)
-    assert norms.min() > 14.5 and norms.max() < 17.5
+    assert norms.min() > 14.4 and norms.max() < 17.6  # "norms 14.5-17.5", rounded
     for a, b in [("cartpole-balance", "cartpole-balance-sparse"), ("finger-turn-easy", "finger-turn-hard")]:
         np.testing.assert_array_equal(*envs.task_embeddings([a, b]))
     assert not np.array_equal(*envs.task_embeddings(["walker-walk", "walker-run"]))
