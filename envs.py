@@ -18,10 +18,10 @@ backend is a module of `suites/` (task table, how to build and step one task), r
 | ogbench           | 12+2  | suites/ogbench.py     | OGBench point/ant mazes, arena, ant, antball; dense goal reward |
 | box2d             | 8     | suites/box2d.py       | 5 BipedalWalker terrains, 3 LunarLander variants, 250 steps     |
 | pygame            | 19+9  | suites/pygame/        | MMBench's own 2-D games, 200-500 steps                          |
-| maniskill         | 36+11 | suites/maniskill.py   | ManiSkill3 on the CPU simulator (16 tasks need asset downloads) |
+| maniskill         | 36+11 | suites/maniskill/     | ManiSkill3 on the CPU simulator (16 tasks need asset downloads) |
 
 `--suite soup` is MMBench's 200-task training mixture (its ten domains in MMBench's order) and `--suite heldout`
-its held-out tasks; both need every domain built (`python envs.py list --suite soup` says which are).
+its 34 held-out tasks (`python envs.py list --suite soup`).
 
 No task ever terminates; every episode truncates after exactly its task's length. Multitask envs pad
 observations with zeros to 128 dims and take 16-dim actions in [-1, 1] whose padded entries never reach the
@@ -76,7 +76,7 @@ MAX_ACTION_DIM = 16
 EMBEDDING_ENCODERS = ("mmbench", "minilm", "clip", "onehot")
 ASSETS_DIR = Path(__file__).resolve().parent / "assets"
 EMBEDDING_FILE = ASSETS_DIR / "task_embeddings_minilm.npz"
-# MMBench's own task vectors (tasks.json of nicklashansen/newt, MIT License; see README "Task embeddings")
+# MMBench's own task vectors (tasks.json of nicklashansen/newt, MIT License; README "Suites", task conditioning)
 MMBENCH_EMBEDDING_FILE = ASSETS_DIR / "mmbench_clip_text_embeddings.npz"
 CLIP_MODEL = "openai/clip-vit-base-patch32"
 
@@ -92,7 +92,7 @@ SOUP_DOMAINS = (
 )  # fmt: skip
 # MMBench's held-out groups, in the order of its tasks.json
 HELDOUT_DOMAINS = ("dmcontrol-heldout", "maniskill-heldout", "ogbench-heldout", "pygame-heldout")
-# suites/ modules; a module that does not exist yet is a domain not built yet
+# the suites/ modules that register tasks (each imports its simulator only when a task is built)
 SUITE_MODULES = (
     "dmcontrol",
     "metaworld",
@@ -106,21 +106,10 @@ SUITE_MODULES = (
 )
 
 
-def _suite_modules() -> list:
-    modules = []
-    for name in SUITE_MODULES:
-        try:
-            modules.append(importlib.import_module(f"suites.{name}"))
-        except ModuleNotFoundError as exc:
-            if exc.name != f"suites.{name}":
-                raise
-    return modules
-
-
 def _build_registry() -> tuple[dict[str, TaskSpec], dict[str, tuple[str, ...]], dict[str, object]]:
     tasks: dict[str, TaskSpec] = {}
     backends: dict[str, object] = {}
-    for module in _suite_modules():
+    for module in (importlib.import_module(f"suites.{name}") for name in SUITE_MODULES):
         for spec in module.specs():
             assert spec.name not in tasks, f"task {spec.name} registered twice"
             tasks[spec.name] = spec
@@ -147,8 +136,7 @@ def _unknown(kind: str, name: str, valid: list[str]) -> ValueError:
 def resolve_tasks(suite: str | None = None, tasks: list[str] | None = None) -> list[str]:
     """The task list of a run: `tasks` if given (in the given order), else the suite's tasks in MMBench order.
 
-    `soup` and `heldout` are MMBench's mixtures of whole domains; a domain that is not built yet stops them with
-    one line naming it.
+    `soup` and `heldout` are MMBench's mixtures of whole domains (its 200 training and 34 held-out tasks).
     """
     if tasks:
         for name in tasks:
@@ -158,12 +146,6 @@ def resolve_tasks(suite: str | None = None, tasks: list[str] | None = None) -> l
             raise ValueError(f"duplicate task in --tasks: {' '.join(tasks)}")
         return list(tasks)
     if suite in MIXTURES:
-        missing = [d for d in MIXTURES[suite] if d not in SUITES]
-        if missing:
-            raise NotAvailableError(
-                f"--suite {suite} needs the domains {', '.join(missing)}, which this version does not build yet; "
-                f"built: {', '.join(d for d in MIXTURES[suite] if d in SUITES)} (pass them with --suite or --tasks)"
-            )
         return [t for d in MIXTURES[suite] for t in SUITES[d]]
     if suite not in SUITES:
         raise _unknown("suite", str(suite), list(SUITES) + list(MIXTURES))
@@ -428,13 +410,7 @@ def make_multitask_env(
 
 
 def _cmd_list(suite: str | None, names_only: bool) -> int:
-    if suite in MIXTURES:  # what of the mixture is built here, and which domains are not
-        missing = [d for d in MIXTURES[suite] if d not in SUITES]
-        names = [t for d in MIXTURES[suite] if d in SUITES for t in SUITES[d]]
-        if missing and not names_only:
-            print(f"{suite}: domains not built yet: {', '.join(missing)}")
-    else:
-        names = resolve_tasks(suite) if suite else list(TASKS)
+    names = resolve_tasks(suite) if suite else list(TASKS)
     if names_only:  # for shells: --tasks $(python envs.py list --suite dmcontrol --names)
         print(" ".join(names))
         return 0

@@ -77,22 +77,13 @@ def test_soup_is_mmbenchs_200_tasks_in_its_order():
     assert envs.resolve_tasks("heldout") == MMBENCH["names"].tolist()[200:]
 
 
-def test_soup_and_heldout_are_mmbench_mixtures():
+def test_every_mmbench_task_is_registered_in_its_group():
     names = MMBENCH["names"].tolist()
-    assert len(names) == 234
-    soup_domains = [d for d in envs.SOUP_DOMAINS if d in envs.SUITES]
-    built = [t for d in soup_domains for t in envs.SUITES[d]]
-    assert set(built) <= set(names[:200]) and not set(built) & set(names[200:])
+    assert sorted(names) == sorted(envs.TASKS) and len(names) == 234
+    assert set(envs.SUITES) == set(MMBENCH_SUITE_SIZES)
     assert sum(MMBENCH_SUITE_SIZES[d] for d in envs.SOUP_DOMAINS) == 200
     assert sum(MMBENCH_SUITE_SIZES[d] for d in envs.HELDOUT_DOMAINS) == 34
-    assert [t for t in names[200:] if t in envs.TASKS] == [
-        t for d in envs.HELDOUT_DOMAINS if d in envs.SUITES for t in envs.SUITES[d]
-    ]
-    if all(d in envs.SUITES for d in envs.SOUP_DOMAINS):
-        assert len(envs.resolve_tasks("soup")) == 200
-    else:
-        with pytest.raises(envs.NotAvailableError, match="not build yet"):
-            envs.resolve_tasks("soup")
+    assert set(envs.resolve_tasks("soup")) == set(names[:200])
 
 
 @pytest.mark.parametrize("task", CORE_TASKS)
