@@ -21,7 +21,7 @@ MR.Q does. Every `policy_delay` critic updates the actor takes one step and the 
 theta_targ <- theta_targ + tau (theta - theta_targ). Acting: a = clip(tanh(pi(s, e)) + N(0, sigma_expl^2), -1, 1)
 * mask_k while training, tanh(pi(s, e)) * mask_k in evaluation; uniform random (unmasked) actions while seeding.
 
-Defaults and where they come from (ScaleMRL = MR.Q's `mmbench` preset, reference/mrq.md part B):
+Defaults and where they come from (ScaleMRL = MR.Q's `mmbench` preset, johanobandoc/ScaleMRL `tdmpc2/config.py`):
 
 | hyperparameter | value | source / reason |
 |---|---|---|
