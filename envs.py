@@ -33,6 +33,13 @@ Command line:
     python envs.py check --suite S      build, reset and run one random episode of every task
     python envs.py embed                write the shipped MiniLM task-embedding file
     python envs.py bench --suite S      vector-env steps/s in sync and async mode
+    python envs.py bench --obs rgb --suite S [--vision-model PATH]   render and DINOv2 encode frames/s
+
+Pixels (MMBench's `obs=rgb`): `MMBenchEnv.render_rgb(size)` / `MultitaskVectorEnv.render_rgb(size)` render
+224 x 224 uint8 frames offscreen from each domain's MMBench camera (`make_multitask_env(render_size=224)`
+renders inside every step, keeping the last frame of finished episodes); `VisionEncoder` is the frozen DINOv2
+that turns them into 768-d CLS features; `FeatureStack` stacks features per env; `write_video` and
+`tile_frames` make MP4 videos.
 """
 
 from __future__ import annotations
@@ -196,6 +203,16 @@ class MMBenchEnv(gym.Env):
             close()
         super().close()
 
+    def render_rgb(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame of the current state, offscreen, from the camera MMBench uses for the
+        task's domain (see each backend's `render`); NotAvailableError where the domain cannot render."""
+        render = getattr(self.backend, "render", None)
+        if render is None:
+            raise NotAvailableError(f"the {self.spec_.suite} backend has no renderer")
+        frame = render(size)
+        assert frame.shape == (size, size, 3) and frame.dtype == np.uint8, (frame.shape, frame.dtype)
+        return frame
+
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         obs, reward, success = self.backend.step(action)
@@ -211,11 +228,16 @@ def make_env(task: str, seed: int = 0) -> MMBenchEnv:
 
 
 class PaddedEnv(gym.Wrapper):
-    """Zero-pads observations to MAX_OBS_DIM and drops the padded entries of a MAX_ACTION_DIM action."""
+    """Zero-pads observations to MAX_OBS_DIM and drops the padded entries of a MAX_ACTION_DIM action.
 
-    def __init__(self, env: MMBenchEnv):
+    With `render_size`, every reset and step also renders the new state into `info["rgb"]` (render_size x
+    render_size x 3 uint8), inside the sub-env and so before a vector env's autoreset: the frame of an
+    episode's last state survives in the vector env's `final_info`."""
+
+    def __init__(self, env: MMBenchEnv, render_size: int | None = None):
         super().__init__(env)
         self.obs_dim, self.action_dim = env.spec_.obs_dim, env.spec_.action_dim
+        self.render_size = render_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (MAX_OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (MAX_ACTION_DIM,), np.float32)
 
@@ -224,13 +246,21 @@ class PaddedEnv(gym.Wrapper):
         out[: self.obs_dim] = obs
         return out
 
+    def render_rgb(self, size: int = 224) -> np.ndarray:
+        return self.env.render_rgb(size)
+
+    def _with_frame(self, info: dict) -> dict:
+        if self.render_size is not None:
+            info = dict(info, rgb=self.env.render_rgb(self.render_size))
+        return info
+
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        return self._pad(obs), info
+        return self._pad(obs), self._with_frame(info)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(np.asarray(action)[: self.action_dim])
-        return self._pad(obs), reward, terminated, truncated, info
+        return self._pad(obs), reward, terminated, truncated, self._with_frame(info)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -347,10 +377,24 @@ class MultitaskVectorEnv(gym.vector.VectorWrapper):
     When sub-env j finishes an episode, the returned obs[j] is already the first observation of the next one;
     `infos["final_obs"]` is a dense (num_envs, 128) array whose rows flagged by `infos["_final_obs"]` hold the
     last observation of the finished episodes, and `infos["final_info"]` holds their score/success/return.
+
+    Pixels: `render_rgb(size)` renders the current state of every sub-env on demand ((num_envs, H, W, 3)
+    uint8; after an autoreset that is the new episode's first frame, matching `obs`). A vector env made with
+    `render_size` (`make_multitask_env(..., render_size=224)`) instead renders inside every reset and step:
+    `infos["rgb"]` holds the frames of `obs`, and `infos["final_rgb"]` (dense, rows flagged by `_final_obs`)
+    the frames of the finished episodes' last states, which an on-demand render can no longer see.
     """
 
-    def __init__(self, env: gym.vector.VectorEnv, tasks: list[str], task_ids: np.ndarray, encoder: str):
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv,
+        tasks: list[str],
+        task_ids: np.ndarray,
+        encoder: str,
+        render_size: int | None = None,
+    ):
         super().__init__(env)
+        self.render_size = render_size
         specs = [TASKS[t] for t in tasks]
         self.task_names = list(tasks)
         self.task_ids = task_ids
@@ -370,7 +414,26 @@ class MultitaskVectorEnv(gym.vector.VectorWrapper):
             for j in np.flatnonzero(infos["_final_obs"]):
                 dense[j] = infos["final_obs"][j]
             infos["final_obs"] = dense
+            final_info = infos.get("final_info", {})
+            if "rgb" in final_info:
+                infos["final_rgb"] = final_info.pop("rgb")
+                final_info.pop("_rgb", None)
         return obs, rewards, terminations, truncations, infos
+
+    def render_rgb(self, size: int = 224, env_ids: list[int] | np.ndarray | None = None) -> np.ndarray:
+        """(len(env_ids), size, size, 3) uint8 frames of the sub-envs' current states (all envs by default).
+
+        Sync vector envs render only the envs asked for; async ones render all of them in their worker
+        processes (gymnasium's `call` reaches every worker) and keep the rows asked for."""
+        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids, dtype=np.int64)
+        if isinstance(self.env, gym.vector.SyncVectorEnv):
+            frames = [self.env.envs[j].render_rgb(size) for j in ids]
+        else:
+            every = self.env.call("render_rgb", size)
+            frames = [every[j] for j in ids]
+        if not frames:
+            return np.zeros((0, size, size, 3), dtype=np.uint8)
+        return np.stack(frames)
 
 
 def default_vector_mode(num_envs: int) -> str:
@@ -378,22 +441,46 @@ def default_vector_mode(num_envs: int) -> str:
     return "async" if (os.cpu_count() or 1) >= 8 and num_envs > 1 else "sync"
 
 
-def _env_thunk(task: str, seed: int):
-    return lambda: PaddedEnv(MMBenchEnv(task, seed))
+def _env_thunk(task: str, seed: int, render_size: int | None = None):
+    return lambda: PaddedEnv(MMBenchEnv(task, seed), render_size)
+
+
+def shard_tasks(num_tasks: int, rank: int = 0, world_size: int = 1) -> np.ndarray:
+    """The task ids one process of a data-parallel run steps: task i runs on rank i mod world_size (as Newt)."""
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank must be in [0, {world_size}), got {rank}")
+    if world_size > num_tasks:
+        raise ValueError(f"{world_size} processes for {num_tasks} tasks: each process needs a task of its own; "
+                         f"use at most {num_tasks} processes")  # fmt: skip
+    return np.arange(rank, num_tasks, world_size, dtype=np.int64)
 
 
 def make_multitask_env(
-    tasks: list[str], seed: int = 0, envs_per_task: int = 1, mode: str | None = None, encoder: str = "mmbench"
+    tasks: list[str],
+    seed: int = 0,
+    envs_per_task: int = 1,
+    mode: str | None = None,
+    encoder: str = "mmbench",
+    rank: int = 0,
+    world_size: int = 1,
+    render_size: int | None = None,
 ) -> MultitaskVectorEnv:
-    """`envs_per_task` padded envs per task, sub-env j running task `task_ids[j]`; seeds derived from `seed`."""
+    """`envs_per_task` padded envs per task, sub-env j running task `task_ids[j]`; seeds derived from `seed`.
+
+    With `world_size` > 1 only this rank's share of the tasks (`shard_tasks`) is built; task ids, masks, lengths,
+    discounts and embeddings stay those of the whole task list, and each env gets the seed it has in a single
+    process, so the ranks together step exactly the envs of a single-process run. With `render_size`, every
+    reset and step also renders each sub-env (`infos["rgb"]`, `infos["final_rgb"]`; see MultitaskVectorEnv)."""
     tasks = resolve_tasks(None, list(tasks))
     if envs_per_task < 1:
         raise ValueError(f"envs_per_task must be >= 1, got {envs_per_task}")
     if encoder not in EMBEDDING_ENCODERS:
         raise _unknown("encoder", encoder, list(EMBEDDING_ENCODERS))
-    task_ids = np.repeat(np.arange(len(tasks), dtype=np.int64), envs_per_task)
-    seeds = np.random.SeedSequence(seed).generate_state(len(task_ids)) % (2**31)
-    thunks = [_env_thunk(tasks[i], int(s)) for i, s in zip(task_ids, seeds, strict=True)]
+    all_ids = np.repeat(np.arange(len(tasks), dtype=np.int64), envs_per_task)
+    seeds = np.random.SeedSequence(seed).generate_state(len(all_ids)) % (2**31)
+    mine = np.isin(all_ids, shard_tasks(len(tasks), rank, world_size))
+    task_ids, seeds = all_ids[mine], seeds[mine]
+    thunks = [_env_thunk(tasks[i], int(s), render_size) for i, s in zip(task_ids, seeds, strict=True)]
     mode = mode or default_vector_mode(len(thunks))
     if mode == "sync":
         vec = gym.vector.SyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -401,7 +488,243 @@ def make_multitask_env(
         vec = gym.vector.AsyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     else:
         raise ValueError(f"unknown vector env mode '{mode}'; valid: sync, async")
-    return MultitaskVectorEnv(vec, tasks, task_ids, encoder)
+    return MultitaskVectorEnv(vec, tasks, task_ids, encoder, render_size)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Pixels: a frozen pretrained vision encoder, feature stacking, videos
+# --------------------------------------------------------------------------------------------------------------
+
+# MMBench's pixel encoder (nicklashansen/newt `tdmpc2/common/vision_encoder.py`): DINOv2 ViT-B/14, the CLS token of
+# the last hidden state (768-d) of a 224 x 224 frame scaled to [0, 1] and normalised with ImageNet's mean and std
+VISION_MODEL = "facebook/dinov2-base"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+RENDER_SIZE = 224
+
+
+def _torch_module():
+    import torch
+
+    return torch
+
+
+def _vision_encoder_class():
+    torch = _torch_module()
+
+    class VisionEncoder(torch.nn.Module):
+        """A frozen pretrained image encoder (DINOv2 as MMBench uses it): uint8 frames in, CLS features out.
+
+        `path_or_name` is a folder holding `config.json` and the weights, or a model name (`facebook/dinov2-base`)
+        already in the local Hugging Face cache; nothing is downloaded. `encode(frames)` takes (B, H, W, 3) uint8
+        frames (a tensor or an array) and returns (B, feature_dim) float32 features on `device`, without
+        gradients: [0, 1] scaling, a bilinear resize only where the frame is not `image_size` (None: any
+        multiple of the patch size is kept, as MMBench feeds 224 x 224 frames to a model configured for 518,
+        DINOv2 interpolating its position embeddings), ImageNet mean/std, the CLS token of the last hidden state.
+        `dtype=torch.bfloat16` runs the model under bf16 autocast (CUDA only); the weights stay float32, frozen
+        (`requires_grad_(False)`) and in eval mode, also after `.train()`."""
+
+        def __init__(
+            self, path_or_name: str = VISION_MODEL, device="cpu", dtype=None, image_size: int | None = None
+        ):
+            super().__init__()
+            transformers = require("transformers", "transformers")
+            self.device_ = torch.device(device)
+            if dtype not in (None, torch.float32, torch.bfloat16):
+                raise ValueError(f"dtype must be None, torch.float32 or torch.bfloat16, got {dtype}")
+            if dtype == torch.bfloat16 and self.device_.type != "cuda":
+                raise ValueError(
+                    "bf16 autocast for the vision encoder is for CUDA only; use dtype=None on the CPU"
+                )
+            self.autocast = dtype == torch.bfloat16
+            folder = Path(path_or_name).expanduser()
+            if folder.is_dir() and not (folder / "config.json").is_file():
+                raise NotAvailableError(f"{folder} holds no config.json: pass a folder with config.json and the "
+                                        "weights (e.g. a huggingface snapshot of facebook/dinov2-base)")  # fmt: skip
+            source = str(folder) if folder.is_dir() else path_or_name
+            transformers.utils.logging.disable_progress_bar()  # no "Loading weights" bar per encoder
+            try:
+                model = transformers.AutoModel.from_pretrained(source, local_files_only=True)
+            except (
+                OSError,
+                ValueError,
+            ) as exc:  # not in the local cache (and never fetched), or a bad folder
+                raise NotAvailableError(
+                    f"vision encoder weights '{path_or_name}' are not on this machine ({type(exc).__name__}); on a "
+                    f'machine with internet run `hf download {path_or_name}` (or `python -c "from huggingface_hub '
+                    f"import snapshot_download; snapshot_download('{path_or_name}')\"`) and copy the Hugging Face "
+                    "cache (HF_HOME) here, or pass a folder holding config.json and the weights"
+                ) from None
+            self.model = model.to(self.device_).eval().requires_grad_(False)
+            self.name = str(path_or_name)
+            self.patch_size = int(getattr(model.config, "patch_size", 1))
+            self.image_size = image_size
+            self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1).to(self.device_))
+            self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1).to(self.device_))
+
+        @property
+        def feature_dim(self) -> int:
+            return int(self.model.config.hidden_size)
+
+        @property
+        def num_parameters(self) -> int:
+            return sum(p.numel() for p in self.model.parameters())
+
+        def train(self, mode: bool = True):
+            super().train(mode)
+            self.model.eval()  # frozen: dropout and the like stay off whatever the caller's mode
+            return self
+
+        def _input_size(self, h: int, w: int) -> tuple[int, int]:
+            if self.image_size is not None:
+                return self.image_size, self.image_size
+            if h % self.patch_size == 0 and w % self.patch_size == 0:
+                return h, w
+            return (max(1, round(h / self.patch_size)) * self.patch_size,
+                    max(1, round(w / self.patch_size)) * self.patch_size)  # fmt: skip
+
+        def preprocess(self, frames) -> torch.Tensor:
+            """(B, H, W, 3) uint8 -> the model's (B, 3, H', W') float32 input."""
+            frames = torch.as_tensor(frames)
+            if frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                raise ValueError(
+                    f"expected uint8 frames (B, H, W, 3), got {tuple(frames.shape)} {frames.dtype}"
+                )
+            x = frames.to(self.device_).permute(0, 3, 1, 2).float() / 255.0
+            size = self._input_size(*x.shape[-2:])
+            if tuple(x.shape[-2:]) != size:
+                x = torch.nn.functional.interpolate(
+                    x, size=size, mode="bilinear", antialias=True, align_corners=False
+                )
+            return (x - self.mean) / self.std
+
+        @torch.no_grad()
+        def encode(self, frames, chunk_size: int = 256) -> torch.Tensor:
+            """(B, H, W, 3) uint8 frames -> (B, feature_dim) float32 CLS features, `chunk_size` frames at a time."""
+            frames = torch.as_tensor(frames)
+            out = []
+            for start in range(0, len(frames), chunk_size):
+                x = self.preprocess(frames[start : start + chunk_size])
+                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
+                    hidden = self.model(pixel_values=x).last_hidden_state
+                out.append(hidden[:, 0].float())
+            if not out:
+                return torch.zeros((0, self.feature_dim), device=self.device_)
+            return torch.cat(out)
+
+        def forward(self, frames) -> torch.Tensor:
+            return self.encode(frames)
+
+    return VisionEncoder
+
+
+def __getattr__(name: str):
+    # `envs.VisionEncoder` / `envs.FeatureStack` are made on first use: importing envs never imports torch
+    if name == "VisionEncoder":
+        cls = _vision_encoder_class()
+    elif name == "FeatureStack":
+        cls = _feature_stack_class()
+    else:
+        raise AttributeError(f"module 'envs' has no attribute '{name}'")
+    globals()[name] = cls
+    return cls
+
+
+def make_tiny_dinov2(folder: str | Path, image_size: int = RENDER_SIZE, seed: int = 0) -> Path:
+    """Writes a randomly initialised, tiny DINOv2 (hidden 32, 2 layers, 2 heads, patch 14) to `folder`: the
+    real loading and encoding path of `VisionEncoder` for tests and benchmarks, with no download."""
+    transformers = require("transformers", "transformers")
+    torch = _torch_module()
+
+    config = transformers.Dinov2Config(
+        hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, patch_size=14,
+        image_size=image_size,
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    transformers.utils.logging.disable_progress_bar()
+    transformers.Dinov2Model(config).save_pretrained(str(folder))
+    return Path(folder)
+
+
+def _feature_stack_class():
+    torch = _torch_module()
+
+    class FeatureStack:
+        """Per-env stacks of the last `num_frames` feature vectors, MMBench's `--frame-stack` on pixels.
+
+        MMBench stacks encoder features, not frames (nicklashansen/newt `tdmpc2/envs/wrappers/embedding.py`,
+        EmbeddingWrapper: a deque of 768-d CLS features per env, concatenated oldest first; its default and the
+        value its multitask runs use is 1 frame). A new episode's stack is its first features repeated.
+        `reset(features)` starts every env; `step(features, done, final_features)` pushes this step's features
+        and returns (stacked, final_stacked): envs flagged by `done` have autoreset, so `features` are their new
+        episode's first and `final_features` (rows flagged by `done`; e.g. encoded `infos["final_rgb"]`) their
+        finished episode's last; `final_stacked` is that last step's stack, None when nothing finished.
+        (MMBench's wrapper gives a finished episode's last step a stack of its final features repeated; here it
+        is the episode's true history. With one frame both are the same.)"""
+
+        def __init__(self, num_envs: int, num_frames: int, feature_dim: int, device="cpu"):
+            if num_frames < 1:
+                raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+            self.num_frames, self.feature_dim = num_frames, feature_dim
+            self.frames = torch.zeros((num_envs, num_frames, feature_dim), device=device)
+
+        @property
+        def dim(self) -> int:
+            return self.num_frames * self.feature_dim
+
+        def _flat(self, frames):
+            return frames.reshape(frames.shape[0], self.dim).clone()
+
+        def reset(self, features, env_ids=None):
+            rows = slice(None) if env_ids is None else torch.as_tensor(env_ids, dtype=torch.long)
+            self.frames[rows] = features.to(self.frames).unsqueeze(1)
+            return self._flat(self.frames)
+
+        def step(self, features, done=None, final_features=None):
+            features = features.to(self.frames)
+            pushed = torch.cat([self.frames[:, 1:], features.unsqueeze(1)], dim=1)
+            final_stacked = None
+            if done is not None and bool(torch.as_tensor(done).any()):
+                done = torch.as_tensor(done, dtype=torch.bool, device=self.frames.device)
+                if final_features is not None:
+                    last = torch.cat([self.frames[:, 1:], final_features.to(self.frames).unsqueeze(1)], dim=1)
+                    final_stacked = self._flat(last)
+                pushed[done] = features[done].unsqueeze(1).expand(-1, self.num_frames, -1)
+            self.frames = pushed
+            return self._flat(self.frames), final_stacked
+
+    return FeatureStack
+
+
+def tile_frames(frames: np.ndarray, columns: int | None = None) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> one (rows * H, columns * W, 3) frame, left to right then top to bottom; empty
+    cells black. Default columns: ceil(sqrt(N)) (a near-square grid of, e.g., one env per task)."""
+    frames = np.asarray(frames)
+    n, h, w, c = frames.shape
+    columns = columns or int(np.ceil(np.sqrt(n)))
+    rows = int(np.ceil(n / columns))
+    grid = np.zeros((rows * columns, h, w, c), dtype=frames.dtype)
+    grid[:n] = frames
+    return grid.reshape(rows, columns, h, w, c).transpose(0, 2, 1, 3, 4).reshape(rows * h, columns * w, c)
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: int = 15) -> Path:
+    """Writes (T, H, W, 3) uint8 frames to an H.264 MP4 at `path` (yuv420p, playable everywhere).
+
+    imageio's ffmpeg plugin runs the ffmpeg binary that the imageio-ffmpeg wheel bundles, so no system ffmpeg
+    package is needed. Sides that are not multiples of 16 are padded by the encoder (macro_block_size)."""
+    imageio = require("imageio", "imageio imageio-ffmpeg")
+    require("imageio_ffmpeg", "imageio imageio-ffmpeg")
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"expected uint8 frames (T, H, W, 3), got {frames.shape} {frames.dtype}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with imageio.get_writer(str(path), format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                            pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error") as writer:  # fmt: skip
+        for frame in frames:
+            writer.append_data(frame)
+    return path
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -476,9 +799,24 @@ def _cmd_check(suite: str, seed: int) -> int:
     return 1 if failures else 0
 
 
-def _cmd_bench(suite: str, steps: int, seed: int) -> int:
-    tasks = resolve_tasks(suite)
-    for mode in ("sync", "async"):
+def _buildable(tasks: list[str], seed: int) -> list[str]:
+    """The tasks whose env builds on this machine; the others (missing package or assets) are named once."""
+    ok = []
+    for name in tasks:
+        try:
+            make_env(name, seed).close()
+            ok.append(name)
+        except NotAvailableError as exc:
+            print(f"skipped {name}: {exc}", flush=True)
+    return ok
+
+
+def _cmd_bench(suite: str, steps: int, seed: int, modes: tuple[str, ...] = ("sync", "async")) -> int:
+    tasks = _buildable(resolve_tasks(suite), seed)
+    if not tasks:
+        print(f"{suite}: no task of the suite builds on this machine")
+        return 1
+    for mode in modes:
         vec = make_multitask_env(tasks, seed, mode=mode, encoder="onehot")
         vec.reset(seed=seed)
         actions = (
@@ -497,6 +835,79 @@ def _cmd_bench(suite: str, steps: int, seed: int) -> int:
     return 0
 
 
+def _bench_encoder(label: str, path: str, frames: np.ndarray, device: str, chunk_size: int) -> None:
+    torch = _torch_module()
+    try:
+        encoder = _vision_encoder_class()(path, device=device)
+    except NotAvailableError as exc:
+        print(f"encode {label}: skipped: {exc}", flush=True)
+        return
+    batch = torch.from_numpy(frames)
+    encoder.encode(batch[: min(len(batch), 2)])  # warm-up
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    features = encoder.encode(batch, chunk_size=chunk_size)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    elapsed = time.perf_counter() - start
+    print(f"encode {label}: {len(frames) / elapsed:8.1f} frames/s ({encoder.num_parameters:,} parameters, "
+          f"{tuple(features.shape[1:])} features, batch {len(frames)}, {device}, "
+          f"{torch.get_num_threads()} threads)", flush=True)  # fmt: skip
+
+
+def _cmd_bench_rgb(
+    suite: str | None,
+    steps: int,
+    seed: int,
+    size: int,
+    vision_model: str | None,
+    device: str,
+    tasks: list[str] | None = None,
+) -> int:
+    """Render frames/s of the suite's vector env (sync, one render per env step), then encode frames/s."""
+    tasks = _buildable(resolve_tasks(suite, tasks), seed)
+    suite = suite or " ".join(tasks)
+    if not tasks:
+        print(f"{suite}: no task of the suite builds on this machine")
+        return 1
+    vec = make_multitask_env(tasks, seed, mode="sync", encoder="onehot")
+    vec.reset(seed=seed)
+    try:
+        vec.render_rgb(size)  # warm-up: GL contexts are made on the first frame
+    except NotAvailableError as exc:
+        vec.close()
+        print(f"{suite}: cannot render here: {exc}")
+        return 1
+    rng, frames = np.random.default_rng(seed), []
+    start = time.perf_counter()
+    for _ in range(steps):
+        vec.step(rng.uniform(-1, 1, (vec.num_envs, MAX_ACTION_DIM)).astype(np.float32))
+        frames.append(vec.render_rgb(size))
+    elapsed = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(steps):
+        vec.render_rgb(size)
+    render_only = time.perf_counter() - start
+    vec.close()
+    n = steps * vec.num_envs
+    print(f"{suite} render: {vec.num_envs} envs, {n / render_only:8.1f} frames/s rendering alone, "
+          f"{n / elapsed:8.1f} env steps/s stepping and rendering ({size}x{size}, MUJOCO_GL="
+          f"{os.environ.get('MUJOCO_GL')}, {os.cpu_count()} cores)", flush=True)  # fmt: skip
+    frames = np.concatenate(frames)
+    import tempfile
+
+    chunk = 64
+    if vision_model:
+        _bench_encoder(vision_model, vision_model, frames, device, chunk)
+    else:
+        with tempfile.TemporaryDirectory() as folder:
+            _bench_encoder("tiny random DINOv2", str(make_tiny_dinov2(folder)), frames, device, chunk)
+    for name in ("facebook/dinov2-small", VISION_MODEL):
+        _bench_encoder(name, name, frames, device, chunk)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -507,10 +918,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--suite", required=True)
     p.add_argument("--seed", type=int, default=0)
     sub.add_parser("embed", help=f"write {EMBEDDING_FILE.name} (MiniLM embeddings of every registered task)")
-    p = sub.add_parser("bench", help="vector-env steps/s in sync and async mode")
-    p.add_argument("--suite", required=True)
-    p.add_argument("--steps", type=int, default=200, help="vector steps per mode")
+    p = sub.add_parser(
+        "bench", help="vector-env steps/s in sync and async mode (--obs rgb: render/encode frames/s)"
+    )
+    p.add_argument("--suite", default=None, help="required, except with --obs rgb --tasks")
+    p.add_argument("--steps", type=int, default=None, help="vector steps per mode (default 200; rgb: 10)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--obs", choices=("state", "rgb"), default="state")
+    p.add_argument("--size", type=int, default=RENDER_SIZE, help="rgb: frame side in pixels")
+    p.add_argument(
+        "--vision-model",
+        default=None,
+        help="rgb: encoder folder or cached name (default: a tiny "
+        "random DINOv2 made in a temporary folder); dinov2-small/base are timed too where cached",
+    )
+    p.add_argument("--device", default="cpu", help="rgb: the encoder's device (cpu, cuda)")
+    p.add_argument("--tasks", nargs="+", default=None, help="rgb: these tasks instead of the whole suite")
+    p.add_argument(
+        "--mode",
+        choices=("sync", "async", "both"),
+        default="both",
+        help="state: vector-env mode(s) to time (async starts one process per env: the soup needs ~200)",
+    )
     args = parser.parse_args(argv)
     try:
         if args.command == "list":
@@ -521,7 +950,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "embed":
             print(f"wrote {write_embedding_file()} task embeddings to {EMBEDDING_FILE}")
             return 0
-        return _cmd_bench(args.suite, args.steps, args.seed)
+        if args.obs == "rgb":
+            if not (args.suite or args.tasks):
+                raise ValueError("bench --obs rgb needs --suite or --tasks")
+            return _cmd_bench_rgb(args.suite, args.steps or 10, args.seed, args.size, args.vision_model,
+                                  args.device, args.tasks)  # fmt: skip
+        if not args.suite:
+            raise ValueError("bench needs --suite")
+        modes = ("sync", "async") if args.mode == "both" else (args.mode,)
+        return _cmd_bench(args.suite, args.steps or 200, args.seed, modes)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

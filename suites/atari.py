@@ -127,3 +127,10 @@ class Backend:
         # a finished game is not an episode end (MMBench): ALE keeps returning the final RAM and zero reward
         ram, reward, _, _, _ = self.env.step(ale_action)
         return ram.astype(np.float32) / 255.0, float(reward), 0.0
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame as MMBench makes it (nicklashansen/newt `tdmpc2/envs/atari.py`): ALE's
+        210 x 160 RGB screen centred on a black size x size canvas (resized to fit when size < 210)."""
+        from suites import shrink_to_fit
+
+        return shrink_to_fit(self.env.unwrapped.ale.getScreenRGB(), size)

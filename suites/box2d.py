@@ -162,6 +162,7 @@ def _walker_classes() -> dict[str, type]:
         """gymnasium's walker on an MMBench terrain, seeing SCALE and the viewport as MMBench set them."""
 
         step = _with_constants(stock.BipedalWalker.step, stock, **mmbench_view)
+        render_frame = _with_constants(stock.BipedalWalker.render, stock, **mmbench_view)
         _generate_clouds = _with_constants(stock.BipedalWalker._generate_clouds, stock, **mmbench_view)
 
         def __init__(self, global_rng: np.random.RandomState):
@@ -308,6 +309,9 @@ def _lander_classes() -> dict[str, type]:
         # engines, world step and the 8-d observation, with MMBench's 400 x 400 viewport
         _stock_step = _with_constants(
             stock.LunarLander.step, stock, VIEWPORT_W=LANDER_VIEWPORT, VIEWPORT_H=LANDER_VIEWPORT
+        )
+        render_frame = _with_constants(
+            stock.LunarLander.render, stock, VIEWPORT_W=LANDER_VIEWPORT, VIEWPORT_H=LANDER_VIEWPORT
         )
         obs_dim, settle_steps = 8, 0
 
@@ -525,3 +529,20 @@ class Backend:
                 sub_reward = np.clip(sub_reward, low, high) / divisor
             reward += sub_reward
         return obs.astype(np.float32), float(reward), 0.0
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame: gymnasium's own drawing with MMBench's viewport and scale (walker
+        224 x 224 at SCALE 15, lander 400 x 400), shrunk to size x size when larger, as MMBench does
+        (nicklashansen/newt `tdmpc2/envs/box2d.py`). MMBench's recoloured drawing (random sky, ground and
+        lander colours) is not reproduced, and the lander shows no exhaust particles (see the module docstring).
+        The env stays in `render_mode=None` between frames, so stepping never depends on rendering."""
+        from suites import shrink_to_fit
+        from suites.pygame.base import import_pygame
+
+        import_pygame()  # headless SDL (dummy video and audio drivers) before gymnasium's drawing imports pygame
+        self.env.render_mode = "rgb_array"
+        try:
+            frame = self.env.render_frame()
+        finally:
+            self.env.render_mode = None
+        return shrink_to_fit(frame, size)

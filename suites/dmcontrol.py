@@ -171,6 +171,10 @@ class Backend:
         action_spec = self.env.action_spec()
         self.low, self.high = action_spec.minimum.astype(np.float64), action_spec.maximum.astype(np.float64)
         self.repeat = spec.action_repeat
+        # MMBench's camera (nicklashansen/newt `tdmpc2/envs/dmcontrol.py`, DMControlWrapper.camera_id): id 2 for
+        # the quadruped, else id 0 (the model's first camera: "side" of the stock walker/cheetah/hopper, this
+        # project's own bodies in `suites/assets/` put theirs first too), for every task of the three suites
+        self.camera_id = 2 if spec.native_id.split("/")[0] == "quadruped" else 0
 
     @staticmethod
     def _flat(observation) -> np.ndarray:
@@ -188,3 +192,7 @@ class Backend:
             timestep = self.env.step(native)
             reward += timestep.reward or 0.0
         return self._flat(timestep.observation), reward, 0.0
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame of the current state, rendered offscreen at that size (MUJOCO_GL)."""
+        return np.ascontiguousarray(self.env.physics.render(size, size, camera_id=self.camera_id))

@@ -106,6 +106,7 @@ class Backend:
             True  # draw goals from the env's own seeded generator, not numpy's global one
         )
         self.repeat, self.seed = spec.action_repeat, seed
+        self.frames = None  # made on the first render() only
 
     def reset(self, seed: int | None) -> np.ndarray:
         seed = self.seed if seed is None else seed
@@ -126,3 +127,22 @@ class Backend:
             if terminated or truncated:
                 break
         return obs.astype(np.float32), reward, float(info["success"])
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame from MMBench's view (nicklashansen/newt `tdmpc2/envs/metaworld.py`): the
+        "corner2" camera moved to (0.75, 0.075, 0.7), the frame flipped upside down (MMBench flips the rows of
+        what the camera gives). MMBench renders 480 x 480 and resizes to 224; this renders at `size`."""
+        if self.frames is None:
+            import mujoco
+
+            from suites import GymMujocoFrames
+
+            model = self.env.model
+            camera = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
+            model.cam_pos[camera] = (0.75, 0.075, 0.7)  # a rendering-only field: the physics never reads it
+            self.frames = GymMujocoFrames(self.env, camera=camera)
+        return np.ascontiguousarray(self.frames(size)[::-1])
+
+    def close(self) -> None:
+        if self.frames is not None:
+            self.frames.close()

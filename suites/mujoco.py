@@ -123,6 +123,7 @@ class Backend:
             self.env = gym.make(spec.native_id, **kwargs).unwrapped
         self.high = self.env.action_space.high.astype(np.float64)  # MMBench: action * high (symmetric bounds)
         self.name, self.repeat, self.seed, self.fallen = spec.name, spec.action_repeat, seed, False
+        self.frames = None  # made on the first render() only: state runs never open a GL context
 
     def reset(self, seed: int | None) -> np.ndarray:
         obs, _ = self.env.reset(seed=self.seed if seed is None else seed)
@@ -141,3 +142,18 @@ class Backend:
                 r = 0.0 if self.fallen else r
             reward += r
         return obs.astype(np.float32), reward, 0.0
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame from MMBench's camera (nicklashansen/newt `tdmpc2/envs/mujoco.py`:
+        `gym.make(..., render_mode="rgb_array")`, gymnasium 0.29.1): the model's "track" camera where it has one
+        (ant, half-cheetah, hopper, walker), else the free camera of the task's `default_camera_config`
+        (inverted pendulum, reacher). MMBench renders 480 x 480 and resizes to 224; this renders at `size`."""
+        if self.frames is None:
+            from suites import GymMujocoFrames, mujoco_track_camera
+
+            self.frames = GymMujocoFrames(self.env, camera=mujoco_track_camera(self.env.model))
+        return self.frames(size)
+
+    def close(self) -> None:
+        if self.frames is not None:
+            self.frames.close()

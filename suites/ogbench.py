@@ -305,6 +305,7 @@ class Backend:
         with global_rng_from(self.rng):  # og-ant and og-antball reset once while being built
             self.env = _build(spec.native_id)
         self.inner = self.env.unwrapped
+        self.frames = None  # made on the first render() only
 
     def reset(self, seed: int | None) -> np.ndarray:
         seed = self.seed if seed is None else seed  # the first reset of a new env uses the construction seed
@@ -352,3 +353,25 @@ class Backend:
         else:
             success = float(info.get("success", 0.0))
         return self._observation(obs, info), float(reward), success
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame from MMBench's view (nicklashansen/newt `tdmpc2/envs/ogbench.py`, which
+        builds the env with `render_mode="rgb_array"` at 224 x 224): the mazes' own top-down camera of ogbench
+        (`custom_camera`: above the maze centre, elevation -90); og-ant the model's "track" camera (gymnasium
+        0.29.1's choice, see `mujoco_track_camera`); og-antball ogbench's top-down free camera above the origin
+        with MMBench's distance of 8 (ogbench's own: 30)."""
+        if self.frames is None:
+            from suites import CameraFrames, GymMujocoFrames, mujoco_track_camera
+
+            if self.kind in ("point", "ant"):
+                self.frames = CameraFrames(self.inner.model, self.inner.data, self.inner.custom_camera)
+            elif self.kind == "online-ant":
+                self.frames = GymMujocoFrames(self.inner, camera=mujoco_track_camera(self.inner.model))
+            else:
+                view = {"lookat": (0.0, 0.0), "distance": 8.0, "elevation": -90.0}
+                self.frames = GymMujocoFrames(self.inner, camera=-1, free_camera=view)
+        return self.frames(size)
+
+    def close(self) -> None:
+        if self.frames is not None:
+            self.frames.close()

@@ -119,6 +119,7 @@ class Backend:
         self.env.render = lambda *args, **kwargs: None  # every observation would otherwise render an image
         self.success_of = self.env.reward_functions[spec.native_id]
         self.rng = np.random.RandomState(seed)
+        self.frames = None  # made on the first render() only
 
     def _observation(self, obs: dict) -> np.ndarray:
         return np.concatenate([np.ravel(obs[key]) for key in OBS_KEYS], dtype=np.float32)
@@ -139,3 +140,19 @@ class Backend:
         obs, reward, _, _ = self.env.step(action.astype(np.float32))
         success = float(np.ravel(self.success_of("success"))[0])  # a bool, an int or a 1-element array
         return self._observation(obs), float(reward), success
+
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame from MMBench's camera (nicklashansen/newt `tdmpc2/envs/robodesk.py`, its
+        replacement of robodesk's render): a free camera looking at (0, 0.535, 1.1) from distance 1.4, azimuth
+        90, elevation -60, rendered at `size` without robodesk's crop."""
+        if self.frames is None:
+            from suites import CameraFrames, free_camera
+
+            physics = self.env.physics
+            camera = free_camera((0.0, 0.535, 1.1), distance=1.4, azimuth=90.0, elevation=-60.0)
+            self.frames = CameraFrames(physics.model.ptr, physics.data.ptr, camera)
+        return self.frames(size)
+
+    def close(self) -> None:
+        if self.frames is not None:
+            self.frames.close()

@@ -11,7 +11,10 @@ global numpy RNG must draw the same numbers in the same order for this to match.
 from __future__ import annotations
 
 import json
+import os
 import random
+import subprocess
+import sys
 from functools import cache
 from pathlib import Path
 
@@ -87,3 +90,35 @@ def assert_matches_reference(domain: str, task: str, seed: int) -> None:
     np.testing.assert_array_equal(ours["success"], ref["success"], err_msg=where)
     np.testing.assert_allclose(ours["score"], ref["score"], rtol=1e-6, atol=STEP_ATOL, err_msg=where)
     np.testing.assert_array_equal(ours["truncated"], ref["truncated"].astype(np.float64), err_msg=where)
+
+
+# replays the given cases of a domain through envs.make_env under the fixture's protocol and saves what it saw
+_REPLAY_SCRIPT = """
+import sys
+import numpy as np
+sys.path[:0] = [{root!r}, {tests!r}]
+import mmbench_fixture
+arrays, _ = mmbench_fixture.load({domain!r})
+out = {{}}
+for task, seed in {cases!r}:
+    ours = mmbench_fixture.replay(task, seed, arrays[f"{{task}}|{{seed}}|actions"])
+    out.update({{f"{{task}}|{{seed}}|{{key}}": value for key, value in ours.items()}})
+np.savez({path!r}, **out)
+"""
+
+
+def replay_in_subprocess(
+    domain: str, cases: list[tuple[str, int]], env_vars: dict[str, str], path: Path
+) -> dict[tuple[str, int], dict[str, np.ndarray]]:
+    """`replay` of every case in a fresh interpreter whose environment adds `env_vars` (numeric libraries read
+    their kernel choice once, at load: OPENBLAS_CORETYPE, MKL_ENABLE_INSTRUCTIONS)."""
+    root = DATA_DIR.parents[1]
+    script = _REPLAY_SCRIPT.format(
+        root=str(root), tests=str(DATA_DIR.parent), domain=domain, cases=list(cases), path=str(path)
+    )
+    env = {**os.environ, **env_vars}
+    done = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    keys = ("observations", "rewards", "success", "score", "truncated")
+    with np.load(path) as saved:
+        return {(task, seed): {key: saved[f"{task}|{seed}|{key}"] for key in keys} for task, seed in cases}

@@ -326,3 +326,52 @@ def test_cli_list_check_and_errors():
     assert out.returncode == 0 and "mujoco: 6 ok, 0 failed" in out.stdout
     out = subprocess.run(run + ["check", "--suite", "dmcontorl"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "dmcontrol" in out.stderr
+
+
+def test_bench_skips_tasks_that_cannot_build(monkeypatch, capsys):
+    """`envs.py bench --suite soup` runs on a machine without ManiSkill's downloads: such tasks are named, then
+    left out of the vector env."""
+    real_make_env = envs.make_env
+
+    def make_env(name, seed=0):
+        if name == "cartpole-swingup":
+            raise envs.NotAvailableError("cartpole-swingup needs a stand-in pack: run `fetch it`")
+        return real_make_env(name, seed)
+
+    monkeypatch.setattr(envs, "make_env", make_env)
+    monkeypatch.setattr(
+        envs,
+        "resolve_tasks",
+        lambda suite=None, tasks=None: ["cartpole-balance", "cartpole-swingup"] if suite else list(tasks),
+    )
+    assert envs.main(["bench", "--suite", "dmcontrol", "--steps", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "skipped cartpole-swingup: cartpole-swingup needs a stand-in pack" in out
+    assert "dmcontrol sync : 1 envs" in out and "dmcontrol async: 1 envs" in out, out
+
+
+def test_shards_split_tasks_as_newt_and_keep_global_ids():
+    assert [envs.shard_tasks(5, r, 2).tolist() for r in range(2)] == [[0, 2, 4], [1, 3]]
+    for bad in [(2, 3, 2), (0, 3, -1)]:
+        with pytest.raises(ValueError):
+            envs.shard_tasks(bad[0], bad[2], bad[1])  # rank outside the world / more ranks than tasks
+    with pytest.raises(ValueError, match="at most 2 processes"):
+        envs.shard_tasks(2, 0, 3)
+    tasks = ["cartpole-balance", "pendulum-swingup", "cartpole-swingup"]
+    whole = envs.make_multitask_env(tasks, seed=7, envs_per_task=2, mode="sync", encoder="onehot")
+    part = envs.make_multitask_env(
+        tasks, seed=7, envs_per_task=2, mode="sync", encoder="onehot", rank=1, world_size=2
+    )
+    try:
+        assert part.task_ids.tolist() == [1, 1] and part.num_envs == 2
+        assert part.task_names == tasks and part.action_masks.shape == (3, envs.MAX_ACTION_DIM)
+        assert (part.episode_lengths == whole.episode_lengths).all()
+        np.testing.assert_array_equal(part.task_embeddings, whole.task_embeddings)
+        # each env keeps its single-process seed: rank 1's envs are sub-envs 2 and 3 of the whole run
+        for j, k in [(0, 2), (1, 3)]:
+            a, _ = part.env.envs[j].reset()
+            b, _ = whole.env.envs[k].reset()
+            np.testing.assert_array_equal(a, b)
+    finally:
+        part.close()
+        whole.close()

@@ -5,11 +5,13 @@ command, seeding is per env, and a missing mani-skill or Vulkan driver is one cl
 
 End-effector pose control (`pd_ee_delta_pose`, 8 of the 20 tasks) runs ManiSkill's float32 torch IK at every
 control step, and torch's `sqrt`, `log`, `tanh` and `linalg.solve` go through MKL, whose results depend on the
-code path MKL picks for the CPU. The reference rollouts were made on a CPU whose MKL path differs from the one
-an AVX-512 Intel machine takes: there 6 of these 16 rollouts are within the fixture's tolerances (14 with
-`MKL_ENABLE_INSTRUCTIONS=SSE4_2`); finger-joint velocities move by up to 3e-3 for a step, object quaternions
-by 2e-4, joint positions by 1.2e-4 and rewards by 1e-5. Those tasks are compared with wider observation
-tolerances; the other 12 tasks are bit-identical and use the fixture's own.
+code path MKL picks for the CPU. The reference rollouts were made on a CPU where MKL took a pre-AVX2 path: on
+an AVX-512 Intel machine MKL's own path leaves 10 of these 16 rollouts outside the fixture's tolerances, with
+`MKL_ENABLE_INSTRUCTIONS=SSE4_2` (or AVX, which MKL maps to SSE4.2) 2. So these tasks replay in a subprocess
+with that setting: 14 rollouts meet the fixture's own tolerances; in the other two (ms-stack-cube seed 1,
+ms-pull-cube-tool seed 1) one observation entry drifts by up to 1.2e-4 and 1.3e-3 from step 3 and 16 on, and
+they are compared with wider observation tolerances (rewards, success, score and truncation as the fixture).
+The other 12 tasks are bit-identical in this process.
 """
 
 import dataclasses
@@ -94,13 +96,37 @@ def test_rollout_matches_mmbench(task, seed):
     mmbench_fixture.assert_matches_reference("maniskill", task, seed)
 
 
-@pytest.mark.parametrize(("task", "seed"), [c for c in CASES if c[0] in IK_TASKS])
-def test_end_effector_pose_rollout_matches_mmbench(task, seed):
-    """The fixture's protocol and tolerances, except observations within 1e-2 (joint positions 1e-3): the IK's
-    float32 round-off follows the CPU's MKL code path (module docstring)."""
+IK_CASES = [c for c in CASES if c[0] in IK_TASKS]
+IK_NEAR = {("ms-stack-cube", 1), ("ms-pull-cube-tool", 1)}  # outside the fixture's 1e-4 even on its MKL path
+
+
+@pytest.fixture(scope="module")
+def ik_replays(tmp_path_factory) -> dict[tuple[str, int], dict[str, np.ndarray]]:
+    chosen = os.environ.get("MKL_ENABLE_INSTRUCTIONS", "SSE4_2")
+    if chosen != "SSE4_2":  # a machine that pins MKL's instruction set for its own sake: respect it
+        pytest.skip(
+            f"this machine pins MKL_ENABLE_INSTRUCTIONS={chosen}; the fixture needs MKL's SSE4.2 path"
+        )
+    path = tmp_path_factory.mktemp("maniskill") / "ik_replays.npz"
+    # read by MKL when torch loads it
+    return mmbench_fixture.replay_in_subprocess(
+        "maniskill", IK_CASES, {"MKL_ENABLE_INSTRUCTIONS": "SSE4_2"}, path
+    )
+
+
+@pytest.mark.parametrize(("task", "seed"), [c for c in IK_CASES if c not in IK_NEAR])
+def test_end_effector_pose_rollout_matches_mmbench_on_its_mkl_path(task, seed, ik_replays, monkeypatch):
+    """The fixture's own tolerances, replayed with MKL's SSE4.2 code path (module docstring)."""
+    monkeypatch.setattr(mmbench_fixture, "replay", lambda *_: ik_replays[(task, seed)])
+    mmbench_fixture.assert_matches_reference("maniskill", task, seed)
+
+
+@pytest.mark.parametrize(("task", "seed"), sorted(IK_NEAR))
+def test_end_effector_pose_rollout_near_mmbench(task, seed, ik_replays):
+    """The fixture's protocol and tolerances, except observations within 1e-2 (joint positions 1e-3)."""
     arrays, _ = mmbench_fixture.load("maniskill")
     ref = {k.rsplit("|", 1)[1]: v for k, v in arrays.items() if k.startswith(f"{task}|{seed}|")}
-    ours = mmbench_fixture.replay(task, seed, ref["actions"])
+    ours = ik_replays[(task, seed)]
     where, steps = f"{task} seed {seed}", slice(0, mmbench_fixture.STEPS_COMPARED + 1)
     assert ours["observations"].shape == ref["observations"].shape, where
     np.testing.assert_allclose(

@@ -12,7 +12,6 @@ then leaves the fixture at the first step (max |obs diff| 0.04) exactly as ours 
 
 import os
 import platform
-import subprocess
 import sys
 from pathlib import Path
 
@@ -25,19 +24,6 @@ import mmbench_fixture
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_TABLE = ROOT / "assets" / "mmbench_clip_text_embeddings.npz"
 CASES = mmbench_fixture.cases("robodesk")
-# replays every recorded case through envs.make_env under the fixture's protocol and saves what it saw
-REPLAY_SCRIPT = """
-import sys
-import numpy as np
-sys.path[:0] = [{root!r}, {tests!r}]
-import mmbench_fixture
-arrays, _ = mmbench_fixture.load("robodesk")
-out = {{}}
-for task, seed in mmbench_fixture.cases("robodesk"):
-    ours = mmbench_fixture.replay(task, seed, arrays[f"{{task}}|{{seed}}|actions"])
-    out.update({{f"{{task}}|{{seed}}|{{key}}": value for key, value in ours.items()}})
-np.savez({path!r}, **out)
-"""
 MMBENCH_ORDER = ["rd-push-red", "rd-push-green", "rd-push-blue", "rd-open-slide", "rd-open-drawer",
                  "rd-flat-block-in-bin"]  # fmt: skip
 
@@ -72,13 +58,8 @@ def replays_on_fixture_kernel(tmp_path_factory) -> dict[tuple[str, int], dict[st
             f"this machine pins OPENBLAS_CORETYPE={chosen}; the fixture needs OpenBLAS's Haswell kernels"
         )
     path = tmp_path_factory.mktemp("robodesk") / "replays.npz"
-    script = REPLAY_SCRIPT.format(root=str(ROOT), tests=str(ROOT / "tests"), path=str(path))
-    env = {**os.environ, "OPENBLAS_CORETYPE": "Haswell"}  # read by OpenBLAS when numpy loads it
-    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-3000:]
-    keys = ("observations", "rewards", "success", "score", "truncated")
-    with np.load(path) as saved:
-        return {(task, seed): {key: saved[f"{task}|{seed}|{key}"] for key in keys} for task, seed in CASES}
+    # OPENBLAS_CORETYPE is read by OpenBLAS when numpy loads it
+    return mmbench_fixture.replay_in_subprocess("robodesk", CASES, {"OPENBLAS_CORETYPE": "Haswell"}, path)
 
 
 @pytest.mark.parametrize(("task", "seed"), CASES)

@@ -320,5 +320,15 @@ class Backend:
                 break
         return np.asarray(obs, dtype=np.float32), float(reward), float(info.get("success", False))
 
+    def render(self, size: int = 224) -> np.ndarray:
+        """Not available: the env is built state-only (`render_backend="none"`, no cameras), which keeps SAPIEN
+        from allocating render targets in state runs. MMBench renders ManiSkill's human-view camera at 224 x 224
+        (nicklashansen/newt `tdmpc2/envs/maniskill.py`: `render_mode="rgb_array"`,
+        `human_render_camera_configs=dict(width=224, height=224)`)."""
+        raise NotAvailableError(
+            "ManiSkill tasks are built state-only here (render_backend='none'), so they cannot render frames; "
+            "pixel observations are not wired for the maniskill suite yet"
+        )
+
     def close(self) -> None:
         self.env.close()

@@ -148,6 +148,9 @@ class Backend:
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, float]:
         return self.game.step(action)
 
-    def render(self) -> np.ndarray:
-        """A (224, 224, 3) uint8 frame of the current state (headless)."""
-        return self.game.render()
+    def render(self, size: int = 224) -> np.ndarray:
+        """A (size, size, 3) uint8 frame of the current state (headless): the game's 224 x 224 canvas, the frame
+        MMBench renders (nicklashansen/newt `tdmpc2/envs/pygame.py`), resized when another size is asked for."""
+        from suites import resize_frame
+
+        return resize_frame(self.game.render(), size)
