@@ -39,8 +39,62 @@ observation and 16-d action (finetuning on other tasks keeps the shapes). A sing
 `--preset original` builds MR.Q's own networks instead (`--native-shapes`: the task's own observation and action
 sizes, no task input; same parameter count as facebookresearch/MRQ, 3,847,237 on cartpole-balance).
 
+Pixels (`--obs rgb`, Newt's and MMBench's obs=rgb): every env renders a 224 x 224 frame at each reset and step
+(`envs.make_multitask_env(render_size=224)`) and a frozen pretrained DINOv2 (`--vision-model`: facebook/dinov2-base
+from the local Hugging Face cache by default, or a folder with config.json and the weights; never downloaded, and
+missing weights stop the run before any env is built, in one line) turns the frames of the new observations and of
+the finished episodes' last states into 768-d CLS features: one batch per env step on the training device, no
+gradients, float32 as Newt (`--vision-bf16`: bf16 autocast, CUDA only). `--frame-stack k` concatenates each env's
+last k feature vectors (Newt stacks features, not frames; default 1; a new episode starts from its first repeated).
+What the networks see is what Newt's encoder sees (tdmpc2/common/world_model.py `encode`: the state, the task
+embedding and the rgb features concatenated into the one state encoder): f takes [s, phi, e] (the padded 128-d
+state, the 768k-d features, the task embedding) in its first layer, which grows by 768k x its width; zsa, the model
+head, Q and the policy read zs and do not change, and the dynamics loss predicts f's latent of the next [s, phi].
+The replay stores features, not pixels: a record's observation is the state at the mixture's widest native width
+followed by the features (at the defaults 367 B per dmcontrol transition under state, 3,439 B under rgb; 567 / 3,639
+B for the 200-task soup). `--native-shapes` refuses `--obs rgb` (MR.Q's own pixel networks are a CNN on raw stacked
+frames, not an MLP on DINOv2 features), so a single task under `--preset original --obs rgb` keeps the padded
+networks. The encoder is in no checkpoint (it is frozen); config.json's `vision` has its name, parameter count and
+feature dimension. `--obs state` (the default) is unchanged: no rendering, the same numbers.
+
+Videos (`--capture-video`, state or rgb runs): at every `--video-every`-th evaluation (evaluation n is the one at
+step n x eval_every; the last of a run and --eval-only always record) the first evaluation episode of each task goes
+to `videos/<task>/step_N.mp4` in the run dir: T frames of 224 x 224 for a T-step episode, the reset frame first and
+each frame the state an action was taken in (the state after the last action is not shown). Under --obs rgb these
+are the frames the encoder sees; a state run renders on demand only the recorded envs during that episode. The same
+episodes go to TensorBoard (`videos/<task>`) when SummaryWriter.add_video can run (it needs moviepy 1.x, which is not
+in requirements.txt; without it the run says so in one line at start) and, with --track, to W&B as the MP4 files.
+
 Checkpoints: `checkpoints/step_N.pt` holds networks, optimisers, scales, counters and RNG states; `latest.pt`
 holds the same plus the replay buffer, and only it can resume a run. `--finetune` and `--eval-only` read either.
+
+Several GPUs (torchrun, data parallel):
+
+    torchrun --nproc-per-node 4 mrq_multitask.py --suite dmcontrol --model-size large --utd 2
+    torchrun --nnodes 2 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST:29500 mrq_multitask.py --suite dmcontrol
+
+One process per device (NCCL on CUDA, LOCAL_RANK picks the GPU; gloo on CPU); without torchrun nothing changes.
+Rank r steps tasks r, r + W, ... (W processes; each env with its single-process seeds) into a replay of its own
+(the single-process rings of those envs), seeds its RNGs with --seed + r and starts from rank 0's networks.
+Every count and schedule (env steps, --utd, learning starts, evaluations, checkpoints) is over all ranks' envs,
+so every rank takes the same updates at the same steps. --batch-size is the global batch: each rank samples
+batch_size / W windows from its own buffer, so its tasks get 1/W of every batch (as Newt's multi-GPU trainer;
+one process samples every task from one buffer instead). Gradients are averaged over the ranks (one flat
+all-reduce per optimiser step, before the clip), and what an update reads from the whole batch or buffer is
+reduced: the policy's running scale (P5/P95 of every rank's Q), MR.Q's reward scale (sum and count of |r| of
+every buffer; the target scale is the previous one), the done-loss switch (a termination stored on any rank) and
+LAP's running max priority; so a distributed update is the single-process update on the concatenated batch, and
+the hard-target bursts take the same number of encoder steps on every rank (each rank's target-latent cache is
+its own buffer's, from the same target encoder). Rank 0 alone prints and writes files; evaluation runs on every
+rank for its tasks and rank 0 writes every task's row; train.csv's metrics are the means over the ranks; the
+probe states of the representation metrics are drawn per rank and gathered. `step_N.pt` is rank 0's (networks,
+optimisers, scales, counters) plus `world_size`; in `latest.pt` the replay and RNG entries are lists by rank. A
+resume needs the same world size (rank 0 reads the file and sends each rank its share); `--finetune` and
+`--eval-only` read a distributed checkpoint in one process (or under torchrun). At the end every rank checks
+that its weights equal rank 0's bit for bit (`weights identical on all W ranks`). Under --obs rgb every rank
+renders and encodes its own envs' frames with its own frozen copy of the vision encoder on its device. Videos: each
+rank records its own tasks' episodes and sends them to rank 0 as MP4 bytes (a few hundred kB per task, encoded in a
+scratch folder), which writes every task's file and logs them (raw frames would be ~75 MB per 500-step task).
 
 Presets (`--preset`; every value is a flag of its own that overrides it; `config.json` has the resolved ones):
 
@@ -95,6 +149,7 @@ it has ended; here the open episode's complete windows are sampleable too.
 Usage:
     python mrq_multitask.py --tasks cartpole-balance --preset original
     python mrq_multitask.py --suite dmcontrol --model-size large --utd 2
+    python mrq_multitask.py --suite dmcontrol --obs rgb --capture-video --video-every 5
 """
 
 from __future__ import annotations
@@ -110,11 +165,14 @@ import random
 import subprocess
 import sys
 import time
+import typing
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
+import torch.distributed as tdist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -180,6 +238,20 @@ class Args:
     """probe states per task for the representation metrics (drawn once from the replay buffer, then kept)"""
     save_features: bool = False
     """write <run_dir>/features.npz (probe zs, task ids and names) at the end of the run"""
+    dist_timeout: float = 600.0
+    """seconds a process waits for the others in a collective before the whole job fails (torchrun only)"""
+    obs: Literal["state", "rgb"] = "state"
+    """network input: the state, or the state and frozen DINOv2 features of a 224 x 224 frame (Newt's rgb)"""
+    vision_model: str = envs.VISION_MODEL
+    """--obs rgb: a model in the local Hugging Face cache, or a folder with config.json and weights (never downloaded)"""
+    frame_stack: int = 1
+    """--obs rgb: feature vectors of this many consecutive frames per observation (Newt stacks features)"""
+    vision_bf16: bool = False
+    """--obs rgb: run DINOv2 under bf16 autocast (CUDA only; Newt runs it in float32)"""
+    capture_video: bool = False
+    """record one evaluation episode per task as runs/<run>/videos/<task>/step_N.mp4 (also TensorBoard / W&B)"""
+    video_every: int = 1
+    """with --capture-video: record at every k-th evaluation (evaluation n = step // eval_every; the last always)"""
 
     # --- preset values -------------------------------------------------------------------------------------
     arch: Literal["newt", "mrq"] = "newt"
@@ -203,7 +275,7 @@ class Args:
     tau: float = 0.01
     """EMA rate of the targets"""
     batch_size: int = 1024
-    """replay batch size"""
+    """replay batch size (the global batch: under torchrun each rank samples batch_size / world_size)"""
     buffer_size: int = 10_000_000
     """replay capacity in transitions over all envs, capped at what the run can fill (+ a record per episode end)"""
     sampling: Literal["episodes", "windows"] = "episodes"
@@ -270,7 +342,8 @@ SIMNORM_DIM = 8
 METRICS = ("encoder_loss", "dyn_loss", "reward_loss", "done_loss", "value_loss", "policy_loss", "q_mean",
            "reward_scale", "policy_scale")
 CHOICES = {"--preset": tuple(PRESETS), "--model-size": tuple(MODEL_SIZES), "--device": ("auto", "cpu", "cuda"),
-           "--embedding": ("mmbench", "minilm", "clip", "onehot"), "--sampling": ("episodes", "windows")}
+           "--embedding": ("mmbench", "minilm", "clip", "onehot"), "--sampling": ("episodes", "windows"),
+           "--obs": ("state", "rgb")}
 # fmt: on
 
 
@@ -320,6 +393,145 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def fail(msg: str):
     print(f"error: {msg}", file=sys.stderr)
     sys.exit(2)
+
+
+# ==============================================================================================================
+# Several processes (torchrun): the few collectives of data-parallel training
+# ==============================================================================================================
+
+
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a torchrun job; Dist() (rank 0 of 1, no group) without torchrun."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    group: typing.Any = None
+    """gloo process group for the object collectives (rows, checkpoints); None in a single process"""
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def env_world_size() -> int:
+    """The number of processes torchrun started (1 without torchrun), known before any process group exists."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def init_distributed(args: Args) -> Dist:
+    """Join the torchrun job (NCCL on CUDA, gloo on CPU; LOCAL_RANK picks the GPU); Dist() without torchrun."""
+    if env_world_size() == 1:
+        return Dist()
+    local_rank = int(os.environ["LOCAL_RANK"])
+    cuda = args.device != "cpu" and torch.cuda.is_available()
+    if cuda:
+        torch.cuda.set_device(local_rank)
+    timeout = timedelta(seconds=args.dist_timeout)  # a hung rank fails the job instead of blocking it forever
+    tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+    group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
+    return Dist(tdist.get_rank(), tdist.get_world_size(), local_rank, group)
+
+
+def average_gradients(params: list[torch.Tensor], dist: Dist) -> None:
+    """Mean of the ranks' gradients in place: one flat all-reduce (a missing gradient counts as zeros)."""
+    if dist.world_size == 1:
+        return
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    grads = [p.grad for p in params]
+    flat = torch._utils._flatten_dense_tensors(grads)
+    tdist.all_reduce(flat)
+    flat /= dist.world_size
+    torch._foreach_copy_(grads, torch._utils._unflatten_dense_tensors(flat, grads))
+
+
+@torch.compiler.disable
+def _all_gather(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
+    tdist.all_gather_single(out, x.contiguous())
+    return out
+
+
+def all_ranks(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    """Every rank's x (same shape on all) concatenated along dim 0 in rank order; x itself in one process."""
+    return x if dist.world_size == 1 else _all_gather(x, dist)
+
+
+def all_reduce(x: torch.Tensor, dist: Dist, op: str = "sum") -> torch.Tensor:
+    """x summed (or its maximum, op="max") over the ranks, on the device (no host sync); x in one process."""
+    if dist.world_size == 1:
+        return x
+    x = x.clone()
+    tdist.all_reduce(x, op=tdist.ReduceOp.SUM if op == "sum" else tdist.ReduceOp.MAX)
+    return x
+
+
+def broadcast_state(tensors: list[torch.Tensor], dist: Dist) -> None:
+    """Rank 0's values of `tensors` (parameters, buffers, scales) on every rank, one broadcast each; at start."""
+    if dist.world_size == 1:
+        return
+    with torch.no_grad():
+        for tensor in tensors:
+            tdist.broadcast(tensor, src=0)
+
+
+def broadcast_object(obj, dist: Dist):
+    """Rank 0's `obj` on every rank (picklable; over the gloo group)."""
+    if dist.world_size == 1:
+        return obj
+    box = [obj]
+    tdist.broadcast_object_list(box, src=0, group=dist.group)
+    return box[0]
+
+
+def gather_to_main(obj, dist: Dist):
+    """A list of every rank's `obj` on rank 0 (None elsewhere); `obj` itself in a single process."""
+    if dist.world_size == 1:
+        return obj
+    out = [None] * dist.world_size if dist.is_main else None
+    tdist.gather_object(obj, out, dst=0, group=dist.group)
+    return out
+
+
+def scatter_from_main(objs: list | None, dist: Dist):
+    """objs[r] (a list on rank 0) on rank r; `objs` itself in a single process."""
+    if dist.world_size == 1:
+        return objs
+    out = [None]
+    tdist.scatter_object_list(out, objs if dist.is_main else None, src=0, group=dist.group)
+    return out[0]
+
+
+def fail_on_any_rank(error: str | None, dist: Dist) -> None:
+    """Every rank exits 2 with the first rank's error, if any rank has one (no rank is left in a collective)."""
+    if dist.world_size > 1:
+        errors = [None] * dist.world_size
+        tdist.all_gather_object(errors, error, group=dist.group)
+        error = next((e for e in errors if e is not None), None)
+    if error is not None:
+        fail(error)
+
+
+def weights_identical(tensors: list[torch.Tensor], dist: Dist) -> bool:
+    """Whether every rank's `tensors` equal rank 0's bit for bit (True in a single process)."""
+    if dist.world_size == 1:
+        return True
+    mine = torch._utils._flatten_dense_tensors([t.detach() for t in tensors])
+    main = mine.clone()
+    tdist.broadcast(main, src=0)
+    same = torch.tensor([int(torch.equal(mine, main))], device=mine.device)
+    tdist.all_reduce(same, op=tdist.ReduceOp.MIN)
+    return bool(same.item())
+
+
+def env_seeds(seed: int, task_ids: np.ndarray, envs_per_task: int) -> list[int]:
+    """reset() seeds of a vector env that may hold only this rank's share of the envs: each env gets the seed
+    it has in the single-process env (gymnasium's reset(seed=s) seeds sub-env j with s + j)."""
+    index = np.asarray(task_ids) * envs_per_task + np.arange(len(task_ids)) % envs_per_task
+    return (seed + index).tolist()
 
 
 # ==============================================================================================================
@@ -383,12 +595,16 @@ class MLP(nn.Module):
     The first layer on [x, e] is computed as W_x x + (W_e E + b)[task]: the same function as a Linear on the
     concatenation, but the embedding half costs one row per task instead of one per sample. x may be narrower
     than in_dim (the zero padding of the observations cut off): the missing columns would multiply zeros.
+    With `feature_dim` (--obs rgb) the last feature_dim of the in_dim columns take x's last feature_dim entries
+    (the image features) whatever the width of the state before them: x = [state, features].
     """
 
-    def __init__(self, in_dim, hidden, out_dim, act, ln_affine, init, out_act=None, task_dim=0):
+    def __init__(
+        self, in_dim, hidden, out_dim, act, ln_affine, init, out_act=None, task_dim=0, feature_dim=0
+    ):
         super().__init__()
         dims = [in_dim + task_dim, *hidden, out_dim]
-        self.in_dim, self.task_dim = in_dim, task_dim
+        self.in_dim, self.task_dim, self.feature_dim = in_dim, task_dim, feature_dim
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
         n_norms = len(hidden) + (out_act is not None)
         self.norms = nn.ModuleList(
@@ -399,15 +615,25 @@ class MLP(nn.Module):
             init_weight(lin.weight, init)
             nn.init.zeros_(lin.bias)
 
+    def _features_linear(self, x):
+        """W_x x for x = [state, features]: the state's columns from the left, the features' at in_dim's end."""
+        w, k = self.linears[0].weight, self.feature_dim
+        state, features = x[..., :-k], x[..., -k:]
+        return F.linear(state, w[:, : state.shape[-1]]) + F.linear(
+            features, w[:, self.in_dim - k : self.in_dim]
+        )
+
     def forward(self, x, task=None, emb=None):
         first = self.linears[0]
         if self.task_dim:
             w = first.weight
             # an embedding lookup, not table[task]: the backward of advanced indexing is a serial
             # index_put (about 1.4 ms for 256 rows on 2 cores), the embedding backward ~0.06 ms
-            h = F.linear(x, w[:, : x.shape[-1]]) + F.embedding(
-                task, F.linear(emb, w[:, self.in_dim :], first.bias)
-            )
+            h = (
+                self._features_linear(x) if self.feature_dim else F.linear(x, w[:, : x.shape[-1]])
+            ) + F.embedding(task, F.linear(emb, w[:, self.in_dim :], first.bias))
+        elif self.feature_dim:
+            h = self._features_linear(x) + first.bias
         else:
             h = first(x)
         for norm, lin in zip(self.norms, self.linears[1:], strict=False):
@@ -456,13 +682,14 @@ class QEnsemble(nn.Module):
 # ==============================================================================================================
 
 
-def network_io(native_shapes: bool, obs_dim: int, action_dim: int, task_dim: int) -> dict:
+def network_io(native_shapes: bool, obs_dim: int, action_dim: int, task_dim: int, rgb_dim: int = 0) -> dict:
     """Input/output widths of the networks. Padded (multitask): every MMBench task fits (obs 128, action 16) and
     the task embedding is an input, so a finetune on other tasks keeps the shapes; the run's narrower data skip
-    the padded columns (MLP.forward, Encoder.zsa, Policy.forward). Native: MR.Q's own networks for one task."""
-    if native_shapes:
-        return dict(obs=obs_dim, action=action_dim, task=0)
-    return dict(obs=envs.MAX_OBS_DIM, action=envs.MAX_ACTION_DIM, task=task_dim)
+    the padded columns (MLP.forward, Encoder.zsa, Policy.forward). Native: MR.Q's own networks for one task.
+    Under --obs rgb, `rgb` is the width of the stacked image features the state encoder also takes."""
+    io = (dict(obs=obs_dim, action=action_dim, task=0) if native_shapes else
+          dict(obs=envs.MAX_OBS_DIM, action=envs.MAX_ACTION_DIM, task=task_dim))  # fmt: skip
+    return dict(io, rgb=rgb_dim) if rgb_dim else io
 
 
 class Encoder(nn.Module):
@@ -471,7 +698,9 @@ class Encoder(nn.Module):
     def __init__(self, dims: dict, arch: dict, io: dict, za_dim: int, reward_bins: int):
         super().__init__()
         zs, mlp, common = dims["zs_dim"], dims["mlp_dim"], (arch["act"], arch["ln_affine"], arch["init"])
-        self.f = MLP(io["obs"], dims["enc_hidden"], zs, *common, out_act=arch["zs_act"], task_dim=io["task"])
+        rgb = io.get("rgb", 0)  # --obs rgb: f(s, e) reads [state, image features] (Newt's encoder input)
+        self.f = MLP(io["obs"] + rgb, dims["enc_hidden"], zs, *common, out_act=arch["zs_act"], task_dim=io["task"],
+                     feature_dim=rgb)  # fmt: skip
         self.za = nn.Linear(io["action"], za_dim)
         self.g = MLP(zs + za_dim, [mlp, mlp], zs, *common)
         self.head = nn.Linear(zs, 1 + zs + reward_bins)
@@ -605,6 +834,15 @@ class ReplayBuffer:
     def _t(self, x, dtype=torch.float32):
         return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
 
+    def _obs(self, x, rows=None) -> torch.Tensor:
+        """Observations (an array, or under --obs rgb a device tensor of [state, features]) at the stored width."""
+        width = self.obs.shape[1]
+        if isinstance(x, torch.Tensor):
+            x = x if rows is None else x[torch.as_tensor(rows, device=x.device)]
+            return x[:, :width].to(self.device, torch.float32)
+        x = np.asarray(x)
+        return self._t((x if rows is None else x[rows])[:, :width])
+
     # --- episode table (host side; the device copy is written once per add) ---------------------------------
     def _upload_table(self):
         self.table_start = self._t(self.ep_start, torch.long)
@@ -677,11 +915,11 @@ class ReplayBuffer:
     def add(self, obs, action, reward, terminated, truncated, final_obs):
         """One vector-env step: obs[j] is the observation a_j was taken in; final_obs[j] ends an episode."""
         terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
-        width, h = self.obs.shape[1], self.horizon
+        h = self.horizon
         every = np.arange(self.num_envs)
         self._overwrite(every[self.count >= self.capacity])
         slot = self._t(self.base + self.pos, torch.long)
-        self.obs[slot] = self._t(np.asarray(obs)[:, :width])
+        self.obs[slot] = self._obs(obs)
         self.action[slot] = self._t(np.asarray(action)[:, : self.action.shape[1]])
         self.reward[slot], self.not_done[slot] = self._t(reward), self._t(~terminated, torch.bool)
         self.is_step[slot] = True
@@ -698,7 +936,7 @@ class ReplayBuffer:
         if len(done):
             self._overwrite(done[self.count[done] + 1 >= self.capacity])
             f = self._t(self.base[done] + self.pos[done], torch.long)
-            self.obs[f] = self._t(np.asarray(final_obs)[done, :width])
+            self.obs[f] = self._obs(final_obs, done)
             self.action[f], self.reward[f], self.not_done[f], self.is_step[f] = 0.0, 0.0, True, False
             # the last `horizon` starts: complete if the episode terminated (later steps are masked), else
             # only the one whose window ends exactly at the final observation
@@ -764,12 +1002,19 @@ class ReplayBuffer:
     def filled_row(self, idx: torch.Tensor) -> torch.Tensor:
         return idx // self.capacity * self.filled + idx % self.capacity
 
-    def update_priority(self, start: torch.Tensor, priority: torch.Tensor):
+    def update_priority(self, start: torch.Tensor, priority: torch.Tensor, dist: Dist = Dist()):
+        """LAP priorities of the sampled starts; the running maximum new steps enter at is over every rank's batch
+        (one all_reduce MAX under torchrun), as one buffer's over the global batch."""
         self.priority[start] = priority
-        self.max_priority = torch.maximum(self.max_priority, priority.max())
+        self.max_priority = torch.maximum(self.max_priority, all_reduce(priority.max(), dist, "max"))
 
-    def reward_scale(self) -> torch.Tensor:
-        return ((self.reward.abs() * self.is_step).sum() / self.is_step.sum().clamp_min(1)).clamp_min(1e-8)
+    def reward_scale(self, dist: Dist = Dist()) -> torch.Tensor:
+        """MR.Q's mean |r| over the stored steps; under torchrun over every rank's buffer (one all_reduce of the
+        sum and the count)."""
+        total, count = (self.reward.abs() * self.is_step).sum(), self.is_step.sum()
+        if dist.world_size > 1:  # float64: the counts of a 10M-transition buffer are not exact in float32
+            total, count = all_reduce(torch.stack([total.double(), count.double()]), dist)
+        return (total / count.clamp_min(1)).float().clamp_min(1e-8)
 
     @property
     def filled(self) -> int:
@@ -823,9 +1068,21 @@ def lap_priority(td_abs: torch.Tensor, min_priority: float, alpha: float) -> tor
     return td_abs.clamp_min(min_priority).pow(alpha)
 
 
-def two_members(num_q: int, device) -> torch.Tensor | None:
-    """Two distinct random ensemble members (Newt's Q reduction); None (= all) for a twin Q."""
-    return None if num_q == 2 else torch.randperm(num_q, device=device)[:2]
+def two_members(num_q: int, device, generator: torch.Generator | None = None) -> torch.Tensor | None:
+    """Two distinct random ensemble members (Newt's Q reduction); None (= all) for a twin Q.
+
+    From the global RNG in a single process; under torchrun from `generator`, seeded alike on every rank, so all
+    ranks evaluate the same two members without a collective (their global RNGs differ)."""
+    if num_q == 2:
+        return None
+    if generator is None:
+        return torch.randperm(num_q, device=device)[:2]
+    return _members_from(num_q, generator)
+
+
+@torch.compiler.disable  # a generator argument is outside what the compiled losses trace
+def _members_from(num_q: int, generator: torch.Generator) -> torch.Tensor:
+    return torch.randperm(num_q, generator=generator, device=generator.device)[:2]
 
 
 def make_adamw(params, lr, wd, device):
@@ -833,12 +1090,34 @@ def make_adamw(params, lr, wd, device):
 
 
 class MRQAgent:
-    """Online networks, their targets and optimizers, and the three update phases."""
+    """Online networks, their targets and optimizers, and the three update phases.
+
+    Under torchrun (`dist`) each rank updates on its equal share of the global batch (batch_share rows): the
+    gradients are averaged over the ranks before clipping and stepping, and every batch or buffer statistic an
+    update reads (the policy's running scale, MR.Q's reward scale, the termination flag, LAP's max priority) is
+    reduced over the ranks, so every rank takes the single-process step on the whole batch.
+    """
 
     def __init__(
-        self, args: Args, emb: np.ndarray, masks: np.ndarray, discounts: np.ndarray, obs_dim: int, device
+        self,
+        args: Args,
+        emb: np.ndarray,
+        masks: np.ndarray,
+        discounts: np.ndarray,
+        obs_dim: int,
+        device,
+        dist: Dist | None = None,
+        rgb_dim: int = 0,
     ):
-        self.args, self.device = args, device
+        self.args, self.device, self.dist = args, device, dist or Dist()
+        self.rgb_dim = (
+            rgb_dim  # --obs rgb: observations are [state (obs_dim), stacked image features (rgb_dim)]
+        )
+        self.batch_share = args.batch_size // self.dist.world_size
+        # under torchrun the ensemble members come from a generator seeded alike on every rank (two_members)
+        self.member_gen = (
+            torch.Generator(device=device).manual_seed(args.seed) if self.dist.world_size > 1 else None
+        )
         self.dims, arch = network_dims(args), ARCHS[args.arch]
         self.set_tasks(emb, masks, discounts, obs_dim)
         self.nets = self._build(arch)
@@ -880,11 +1159,20 @@ class MRQAgent:
     def set_tasks(self, emb, masks, discounts, obs_dim):
         """Task tables of the run; data widths are the widest task's (obs_dim, action_dim)."""
         self.obs_dim, self.action_dim = obs_dim, int(np.asarray(masks).sum(1).max())
-        self.io = network_io(bool(self.args.native_shapes), obs_dim, self.action_dim, np.shape(emb)[1])
+        self.obs_width = obs_dim + self.rgb_dim  # what a record and the encoder's input hold
+        self.io = network_io(
+            bool(self.args.native_shapes), obs_dim, self.action_dim, np.shape(emb)[1], self.rgb_dim
+        )
         self.emb = torch.as_tensor(emb, dtype=torch.float32, device=self.device)
         self.masks = torch.as_tensor(masks, dtype=torch.float32, device=self.device)[:, : self.action_dim]
         d = np.full(len(masks), self.args.discount) if self.args.discount is not None else discounts
         self.discounts = torch.as_tensor(d, dtype=torch.float32, device=self.device)
+
+    def state_tensors(self) -> list[torch.Tensor]:
+        """Every tensor an update reads besides the optimiser states: parameters and buffers of the networks and
+        their targets, and the scales (what broadcast_state sends and weights_identical compares)."""
+        modules = [t for n in self.nets + self.targets for t in (*n.parameters(), *n.buffers())]
+        return modules + [self.reward_scale, self.target_reward_scale, self.policy_scale]
 
     def param_counts(self) -> dict:
         return {
@@ -895,7 +1183,9 @@ class MRQAgent:
     # --- acting --------------------------------------------------------------------------------------------
     def _act(self, obs, task, explore: bool):
         mask = self.masks[task]
-        action, _ = self.policy(self.encoder.zs(obs[:, : self.obs_dim], task, self.emb), task, self.emb, mask)
+        action, _ = self.policy(
+            self.encoder.zs(obs[:, : self.obs_width], task, self.emb), task, self.emb, mask
+        )
         if explore:
             action = (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1, 1) * mask
         return action
@@ -939,7 +1229,7 @@ class MRQAgent:
             )
             next_a, _ = self.policy_target(target_zs_h, b.task, self.emb, mask)
             next_a = (next_a + noise).clamp(-1, 1) * mask
-            pair = two_members(self.value.num_q, self.device)
+            pair = two_members(self.value.num_q, self.device, self.member_gen)
             next_q = (
                 self._decode_q(self.value_target(self.encoder_target.zsa(target_zs_h, next_a), pair))
                 .min(0)
@@ -961,11 +1251,14 @@ class MRQAgent:
         mask = self.masks[task]
         action, pre = self.policy(zs, task, self.emb, mask)
         q = self._decode_q(
-            self.value(self.encoder.zsa(zs, action), two_members(self.value.num_q, self.device))
+            self.value(
+                self.encoder.zsa(zs, action), two_members(self.value.num_q, self.device, self.member_gen)
+            )
         )
         q = q.mean(0)
         if self.args.value_norm == "newt":  # RunningScale: updated with this batch first, then applied
-            lo, hi = torch.quantile(q.detach(), self.quantiles)
+            # P5 / P95 of the global batch: every rank's share of Q, gathered (all_ranks) under torchrun
+            lo, hi = torch.quantile(all_ranks(q.detach(), self.dist), self.quantiles)
             policy_scale = torch.lerp(policy_scale, (hi - lo).clamp_min(1.0), self.args.tau)
         pre_pen = (pre**2 * mask).sum() / mask.sum()
         return (
@@ -975,10 +1268,10 @@ class MRQAgent:
         )
 
     # --- update phases -------------------------------------------------------------------------------------
-    @staticmethod
-    def _step(opt, loss, params, clip: float):
+    def _step(self, opt, loss, params, clip: float):
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        average_gradients(params, self.dist)  # before the clip: the global batch's gradient is clipped
         if clip > 0:
             torch.nn.utils.clip_grad_norm_(params, clip)
         opt.step()
@@ -1002,6 +1295,7 @@ class MRQAgent:
         self.policy_opt.zero_grad(set_to_none=True)
         for p, g in zip(params, grads, strict=True):
             p.grad = g
+        average_gradients(params, self.dist)
         self.policy_opt.step()
         m = self.metrics
         m["value_loss"], m["policy_loss"], m["q_mean"] = loss.detach(), p_loss.detach(), q_mean
@@ -1011,9 +1305,11 @@ class MRQAgent:
     @torch.no_grad()
     def _target_latents(self, buffer: ReplayBuffer) -> torch.Tensor | None:
         """The burst's target encoder is fixed and no records arrive during it: when the buffer holds fewer
-        records than the burst would encode, encode each record once instead (the same numbers, less work)."""
+        records than the burst would encode, encode each record once instead (the same numbers, less work).
+        Under torchrun each rank decides for its own buffer and batch share: the latents are the same either way
+        (the target encoder is the same on every rank), so the choice changes only this rank's work."""
         a = self.args
-        if buffer.num_envs * buffer.filled > a.target_update_freq * a.batch_size * a.enc_horizon:
+        if buffer.num_envs * buffer.filled > a.target_update_freq * self.batch_share * a.enc_horizon:
             return None
         obs, task = buffer.filled_records()
         return torch.cat(
@@ -1024,33 +1320,48 @@ class MRQAgent:
         )
 
     def train_step(self, buffer: ReplayBuffer):
-        """One RL update (plus the encoder work of its schedule); no host syncs."""
+        """One RL update (plus the encoder work of its schedule) on this rank's batch share; no host syncs.
+
+        Every rank calls it equally often (the update counts come from global counters), so the collectives of
+        the period start (reward scale, the burst's batch_share-row encoder steps) line up across the ranks."""
         a = self.args
         horizon = max(a.enc_horizon, a.q_horizon)
+        terminates = all_reduce(buffer.terminates, self.dist, "max")  # a termination stored by any rank
         if self.updates % a.target_update_freq == 0:
             if a.value_norm == "mrq":
-                self.target_reward_scale.copy_(self.reward_scale)
-                self.reward_scale.copy_(buffer.reward_scale())
+                self.refresh_reward_scale(buffer.reward_scale(self.dist))
             if a.target_update == "hard":
                 torch._foreach_copy_(self.target_params, self.online_params)
                 cache = self._target_latents(buffer)
-                for start in buffer.sample_starts(a.batch_size, a.target_update_freq):
+                for start in buffer.sample_starts(self.batch_share, a.target_update_freq):
                     b = buffer.gather(start, horizon)
                     rows = buffer.filled_row(b.idx[:, 1 : a.enc_horizon + 1])
                     target_zs = take(cache, rows) if cache is not None else None
-                    self.update_encoder(b, buffer.terminates, target_zs)
+                    self.update_encoder(b, terminates, target_zs)
         self.updates += 1
-        b = buffer.gather(buffer.sample_starts(a.batch_size)[0], horizon)
+        b = buffer.gather(buffer.sample_starts(self.batch_share)[0], horizon)
+        td = self.update(b, terminates)
+        if a.prioritized:
+            buffer.update_priority(b.start, lap_priority(td, a.min_priority, a.alpha), self.dist)
+
+    def refresh_reward_scale(self, scale: torch.Tensor):
+        """MR.Q's period start: the target scale takes the last period's, the scale the buffer's mean |r| now."""
+        self.target_reward_scale.copy_(self.reward_scale)
+        self.reward_scale.copy_(scale)
+
+    def update(self, b: Batch, terminates: torch.Tensor) -> torch.Tensor:
+        """The update on one batch (this rank's share under torchrun): the EMA schedule's encoder step, the value
+        and policy steps, the EMA of the targets. Returns the TD errors of the batch (LAP's priorities)."""
+        a = self.args
         target_zs_h = None
         if a.target_update == "ema":
             # the value step bootstraps from the same target encoder: reuse its latents
-            target_zs = self.update_encoder(b, buffer.terminates)
+            target_zs = self.update_encoder(b, terminates)
             target_zs_h = target_zs[:, a.q_horizon - 1] if a.q_horizon <= a.enc_horizon else None
         td = self.update_rl(b, target_zs_h)
-        if a.prioritized:
-            buffer.update_priority(b.start, lap_priority(td, a.min_priority, a.alpha))
         if a.target_update == "ema":
             torch._foreach_lerp_(self.target_params, self.online_params, a.tau)
+        return td
 
     # --- checkpoints ---------------------------------------------------------------------------------------
     NETS = ("encoder", "value", "policy", "encoder_target", "value_target", "policy_target")
@@ -1130,8 +1441,9 @@ def dormant_fractions(acts, forward, taus=DORMANT_TAUS) -> dict[float, float]:
     return {tau: sum(int((s <= tau).sum()) for s in scores) / max(total, 1) for tau in taus}
 
 
-def draw_probe(buffer: ReplayBuffer, num_tasks: int, size: int, seed: int) -> dict | None:
-    """Up to `size` stored states per task, uniformly over the task's written records (None until every task has some).
+def draw_probe(buffer: ReplayBuffer, size: int, seed: int) -> dict | None:
+    """Up to `size` stored states per task of the buffer's envs (under torchrun: this rank's tasks), uniformly over
+    the task's written records (None until every task has some).
 
     Drawn with a generator of its own, so the training's random streams are the same with or without a probe.
     """
@@ -1141,7 +1453,7 @@ def draw_probe(buffer: ReplayBuffer, num_tasks: int, size: int, seed: int) -> di
     written = (slot < count.unsqueeze(1)).flatten()  # (envs * capacity,), flat index = env * capacity + slot
     env_task = torch.as_tensor(buffer.env_tasks.cpu()).repeat_interleave(buffer.capacity)
     picks = []
-    for k in range(num_tasks):
+    for k in torch.unique(env_task).tolist():
         idx = torch.nonzero(written & (env_task == k)).squeeze(1)
         if len(idx) == 0:
             return None
@@ -1150,10 +1462,26 @@ def draw_probe(buffer: ReplayBuffer, num_tasks: int, size: int, seed: int) -> di
     return dict(obs=buffer.obs[idx].clone(), task=buffer.env_tasks[idx // buffer.capacity].clone())
 
 
+def gather_probe(probe: dict | None, dist: Dist, device) -> dict | None:
+    """Every rank's probe (its own tasks) on every rank, in task order: the metrics are over every task. None
+    until every rank has drawn one; the probe itself in a single process."""
+    if dist.world_size == 1:
+        return probe
+    parts = [None] * dist.world_size
+    mine = None if probe is None else {k: v.cpu() for k, v in probe.items()}
+    tdist.all_gather_object(parts, mine, group=dist.group)
+    if any(part is None for part in parts):
+        return None
+    task = torch.cat([part["task"] for part in parts])
+    order = torch.sort(task, stable=True).indices
+    obs = torch.cat([part["obs"] for part in parts])
+    return dict(obs=obs[order].to(device), task=task[order].to(device))
+
+
 @torch.no_grad()
 def probe_metrics(agent: MRQAgent, probe: dict) -> tuple[dict, torch.Tensor]:
     """srank / 95%-d of zs and the dormant fractions of actor, critic and encoder on the probe; also returns zs."""
-    obs, task = probe["obs"][:, : agent.obs_dim], probe["task"]
+    obs, task = probe["obs"][:, : agent.obs_width], probe["task"]
     enc, pol, val = agent.encoder, agent.policy, agent.value
     modes = [n.training for n in agent.nets]
     for n in agent.nets:
@@ -1176,6 +1504,71 @@ def probe_metrics(agent: MRQAgent, probe: dict) -> tuple[dict, torch.Tensor]:
 
 
 # ==============================================================================================================
+# Pixels (--obs rgb) and videos (--capture-video)
+# ==============================================================================================================
+
+VIDEO_FPS = 15
+
+
+class PixelObservations:
+    """--obs rgb: the networks' observation [state, stacked image features] of a vector env made with render_size.
+
+    Every reset and step encodes, in one batch on the training device (no gradients), the frames of the new
+    observations (`infos["rgb"]`) and with `final` those of the finished episodes' last states (the rows of
+    `infos["final_rgb"]` of the envs that finished), pushes them into the per-env FeatureStack and returns device
+    tensors: the observations and, when an episode finished, the final observations the replay stores."""
+
+    def __init__(self, encoder, num_envs: int, frame_stack: int, obs_dim: int, device: torch.device):
+        self.encoder, self.obs_dim, self.device = encoder, obs_dim, device
+        self.stack = envs.FeatureStack(num_envs, frame_stack, encoder.feature_dim, device)
+
+    def _cat(self, state, features: torch.Tensor) -> torch.Tensor:
+        state = torch.as_tensor(np.asarray(state)[:, : self.obs_dim], dtype=torch.float32, device=self.device)
+        return torch.cat([state, features], 1)
+
+    def reset(self, obs, infos) -> torch.Tensor:
+        return self._cat(obs, self.stack.reset(self.encoder.encode(infos["rgb"])))
+
+    def step(self, obs, infos, done: np.ndarray, final: bool = True):
+        """(observations, final observations or None) after a vector-env step whose episodes `done` ended."""
+        n, ended = len(obs), np.flatnonzero(done) if final else np.zeros(0, np.int64)
+        frames = infos["rgb"] if not len(ended) else np.concatenate([infos["rgb"], infos["final_rgb"][ended]])
+        features = self.encoder.encode(frames)
+        last = None
+        if len(ended):
+            last = torch.zeros_like(features[:n])
+            last[torch.as_tensor(ended, device=self.device)] = features[n:]
+        stacked, last_stacked = self.stack.step(features[:n], torch.as_tensor(np.asarray(done)), last)
+        return self._cat(obs, stacked), None if last_stacked is None else self._cat(
+            infos["final_obs"], last_stacked
+        )
+
+
+def load_vision(args: Args, device: torch.device):
+    """The frozen DINOv2 of --obs rgb on the training device (NotAvailableError: the weights are not here)."""
+    return envs.VisionEncoder(
+        args.vision_model, device=device, dtype=torch.bfloat16 if args.vision_bf16 else None
+    )
+
+
+def tensorboard_video_ok() -> bool:
+    """SummaryWriter.add_video needs moviepy 1.x (it imports moviepy.editor, which moviepy 2 removed)."""
+    try:
+        import moviepy.editor  # noqa: F401
+    except Exception:  # not installed, or a moviepy without the editor module
+        return False
+    return True
+
+
+def mp4_bytes(frames: np.ndarray) -> bytes:
+    """An episode's (T, H, W, 3) frames as MP4 bytes (encoded in a scratch folder: rank 0 writes the run's files)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        return envs.write_video(os.path.join(folder, "episode.mp4"), frames, VIDEO_FPS).read_bytes()
+
+
+# ==============================================================================================================
 # Evaluation
 # ==============================================================================================================
 
@@ -1187,15 +1580,38 @@ def pad_actions(action: np.ndarray) -> np.ndarray:
     return out
 
 
-def evaluate(agent: MRQAgent, vec, episodes: int, seed: int) -> list[dict]:
-    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task."""
-    obs, _ = vec.reset(seed=seed)
+def evaluate(agent: MRQAgent, vec, episodes: int, seed: int, pixels: PixelObservations | None = None,
+             video: bool = False) -> tuple[list[dict], dict[str, np.ndarray]]:  # fmt: skip
+    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task of the env (under
+    torchrun the env holds this rank's tasks only), each env reset with its single-process seed.
+
+    With `video`, also each task's first episode (of its first env) as (T, 224, 224, 3) uint8 frames, T = the
+    episode's length: the state each action was taken in, the reset frame first (the state after the last action
+    is not shown). Frames come from `infos["rgb"]` under --obs rgb, else are rendered on demand for those envs
+    during that episode only."""
+    obs, infos = vec.reset(seed=env_seeds(seed, vec.task_ids, 1))
+    if pixels is not None:
+        obs = pixels.reset(obs, infos)
     task = torch.as_tensor(vec.task_ids, device=agent.device)
     count = np.zeros(vec.num_envs, dtype=np.int64)
-    results = [[] for _ in vec.task_names]
+    results = {k: [] for k in np.unique(vec.task_ids)}
+    recorded: dict[int, int] = {}  # task -> the env whose first episode is recorded (the task's first env)
+    for j, k in enumerate(vec.task_ids.tolist() if video else []):
+        recorded.setdefault(k, j)
+    recording = np.zeros(vec.num_envs, dtype=bool)
+    recording[list(recorded.values())] = True
+    frames: list[list[np.ndarray]] = [[] for _ in range(vec.num_envs)]
     while (count < episodes).any():
+        if recording.any():
+            ids = np.flatnonzero(recording)
+            shot = infos["rgb"][ids] if pixels is not None else vec.render_rgb(envs.RENDER_SIZE, ids)
+            for j, frame in zip(ids, shot, strict=True):
+                frames[j].append(frame)
         action = agent.act(torch.as_tensor(obs, device=agent.device), task, explore=False)
-        obs, _, _, _, infos = vec.step(pad_actions(action.cpu().numpy()))
+        obs, _, term, trunc, infos = vec.step(pad_actions(action.cpu().numpy()))
+        if pixels is not None:
+            obs, _ = pixels.step(obs, infos, term | trunc, final=False)
+        recording &= ~(term | trunc)
         if "final_info" in infos:
             fi = infos["final_info"]
             for j in np.flatnonzero(fi["_score"]):
@@ -1205,12 +1621,14 @@ def evaluate(agent: MRQAgent, vec, episodes: int, seed: int) -> list[dict]:
                     )
                     count[j] += 1
     rows = []
-    for name, res in zip(vec.task_names, results, strict=True):
+    for k, res in results.items():
+        name = vec.task_names[k]
         ret, score, success = np.mean(np.asarray(res, dtype=np.float64), axis=0)
         rows.append(
             dict(task=name, suite=envs.TASKS[name].suite, episode_return=ret, score=score, success=success)
         )
-    return rows
+    videos = {vec.task_names[k]: np.stack(frames[j]) for k, j in recorded.items()}
+    return rows, videos
 
 
 # ==============================================================================================================
@@ -1239,17 +1657,23 @@ def atomic_save(obj, path: str):
     os.replace(tmp, path)
 
 
-def rng_states() -> dict:
-    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
-                cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)  # fmt: skip
+def rng_states(agent: MRQAgent) -> dict:
+    """This process's RNG states (under torchrun also the ensemble-member generator, the same on every rank)."""
+    states = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
+                  cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)  # fmt: skip
+    if agent.member_gen is not None:
+        states["members"] = agent.member_gen.get_state()
+    return states
 
 
-def set_rng_states(s: dict):
+def set_rng_states(s: dict, agent: MRQAgent):
     random.setstate(s["python"])
     np.random.set_state(s["numpy"])
     torch.set_rng_state(s["torch"])
     if s["cuda"] is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(s["cuda"])
+    if agent.member_gen is not None and "members" in s:
+        agent.member_gen.set_state(s["members"])
 
 
 def run_config(args: Args, device, dims, tasks, **extra) -> dict:
@@ -1267,19 +1691,24 @@ def run_config(args: Args, device, dims, tasks, **extra) -> dict:
                 versions=versions, git_commit=commit or None, **extra)  # fmt: skip
 
 
-# 2: the replay buffer in latest.pt only, bool flags and episode heads in it, `network_io` (native shapes)
+# 2: the replay buffer in latest.pt only, bool flags and episode heads in it, `network_io` (native shapes);
+# `world_size` (the processes that wrote it; absent: 1) was added within format 2, which still reads older files
 CHECKPOINT_FORMAT = 2
 
 
-def checkpoint_states(agent: MRQAgent, buffer: ReplayBuffer, **state) -> tuple[dict, dict]:
-    """Contents of (step_N.pt, latest.pt): networks, optimisers, scales, counters and `state` in both; the replay
-    buffer (GBs at the references' 10M transitions) only in latest.pt, what a resume needs."""
-    step = dict(format=CHECKPOINT_FORMAT, agent=agent.state_dict(), network_io=agent.io, **state)
-    return step, dict(step, buffer=buffer.state_dict())
+def checkpoint_states(agent: MRQAgent, buffer_state: dict | list, **state) -> tuple[dict, dict]:
+    """Contents of (step_N.pt, latest.pt): networks, optimisers, scales, counters, the world size and `state` in
+    both; the replay buffer (GBs at the references' 10M transitions; `buffer.state_dict()`, or under torchrun the
+    list of every rank's in rank order) only in latest.pt, what a resume needs."""
+    step = dict(format=CHECKPOINT_FORMAT, agent=agent.state_dict(), network_io=agent.io,
+                world_size=agent.dist.world_size, **state)  # fmt: skip
+    return step, dict(step, buffer=buffer_state)
 
 
 # Flags that fix the networks (and, for a resume, the task list): a checkpoint must agree on them.
-SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "native_shapes", "embedding")
+SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "native_shapes", "embedding", "obs",
+               "frame_stack")  # fmt: skip
+SHAPE_DEFAULTS = dict(obs="state", frame_stack=1)  # what checkpoints from before --obs rgb were made with
 
 
 def load_checkpoint(path: str) -> dict:
@@ -1295,14 +1724,22 @@ def load_checkpoint(path: str) -> dict:
     return ckpt
 
 
-def check_checkpoint(ckpt: dict, path: str, args: Args, tasks: list[str], resume: bool):
+def check_checkpoint(ckpt: dict, path: str, args: Args, tasks: list[str], resume: bool, world_size: int = 1):
+    saved_world = ckpt.get("world_size", 1)  # checkpoints from before torchrun support: one process
+    if resume and saved_world != world_size:
+        raise ValueError(
+            f"checkpoint '{path}' was written by {saved_world} process(es) and this run has {world_size}: "
+            f"a resume needs the same world size (torchrun --nproc-per-node {saved_world} mrq_multitask.py ..."
+            f"{' or no torchrun' if saved_world == 1 else ''}), or use --finetune / --eval-only"
+        )
     old = ckpt["args"]
     for k in SHAPE_FLAGS:
         if k == "embedding" and args.native_shapes:
             continue  # MR.Q's own networks take no task input
-        if old[k] != getattr(args, k):
-            raise ValueError(f"checkpoint was made with --{k.replace('_', '-')} {old[k]}, this run has "
-                             f"{getattr(args, k)}; pass --{k.replace('_', '-')} {old[k]}")  # fmt: skip
+        saved = old[k] if k in old else SHAPE_DEFAULTS[k]
+        if saved != getattr(args, k):
+            raise ValueError(f"checkpoint was made with --{k.replace('_', '-')} {saved}, this run has "
+                             f"{getattr(args, k)}; pass --{k.replace('_', '-')} {saved}")  # fmt: skip
     if resume and ckpt["tasks"] != tasks:
         raise ValueError(f"checkpoint was made for tasks {' '.join(ckpt['tasks'])}; resume with the same --tasks "
                          "or use --finetune")  # fmt: skip
@@ -1321,9 +1758,9 @@ def check_checkpoint(ckpt: dict, path: str, args: Args, tasks: list[str], resume
 # ==============================================================================================================
 
 
-def validate(args: Args) -> list[str]:
+def validate(args: Args, dist: Dist = Dist()) -> list[str]:
     for k in ("total_timesteps", "eval_episodes", "batch_size", "buffer_size", "envs_per_task", "log_every",
-              "target_update_freq", "enc_horizon", "q_horizon", "probe_size"):  # fmt: skip
+              "target_update_freq", "enc_horizon", "q_horizon", "probe_size", "frame_stack", "video_every"):  # fmt: skip
         if getattr(args, k) < (0 if k == "total_timesteps" else 1):
             raise ValueError(
                 f"--{k.replace('_', '-')} must be {'>= 0' if k == 'total_timesteps' else '>= 1'}, got {getattr(args, k)}"
@@ -1333,7 +1770,13 @@ def validate(args: Args) -> list[str]:
             raise ValueError(f"--{k.replace('_', '-')} must be >= 0, got {getattr(args, k)}")
     if (args.finetune or args.eval_only) and not args.checkpoint:
         raise ValueError("--finetune and --eval-only need --checkpoint PATH")
-    if args.checkpoint and not os.path.isfile(args.checkpoint):
+    if args.dist_timeout <= 0:
+        raise ValueError(f"--dist-timeout must be > 0, got {args.dist_timeout}")
+    if args.batch_size % dist.world_size:
+        raise ValueError(f"--batch-size must be divisible by the {dist.world_size} processes (each samples an equal "
+                         f"share), got {args.batch_size}")  # fmt: skip
+    # only rank 0 reads the checkpoint: the other machines need not have the file
+    if args.checkpoint and dist.is_main and not os.path.isfile(args.checkpoint):
         raise ValueError(f"checkpoint '{args.checkpoint}' does not exist")
     if args.q_bins == 1 or args.reward_bins < 2:
         raise ValueError("--q-bins must be 0 (scalar) or >= 2 and --reward-bins >= 2")
@@ -1350,10 +1793,14 @@ def validate(args: Args) -> list[str]:
 def resolve_shapes(args: Args, tasks: list[str]):
     """Resolves --native-shapes for the run's final task list (a resume defaults to the checkpoint's tasks)."""
     if args.native_shapes is None:
-        args.native_shapes = args.preset == "original" and len(tasks) == 1
+        args.native_shapes = args.preset == "original" and len(tasks) == 1 and args.obs == "state"
     if args.native_shapes and len(tasks) > 1:
         raise ValueError(f"--native-shapes (MR.Q's own networks) takes one task, this run has {len(tasks)}; "
                          "pass --native-shapes False")  # fmt: skip
+    if args.native_shapes and args.obs == "rgb":
+        # MR.Q's own pixel networks are a CNN on raw stacked frames, not an MLP on DINOv2 features
+        raise ValueError("--native-shapes (MR.Q's own state networks) does not take --obs rgb: the DINOv2 features "
+                         "go to the padded multitask networks; pass --native-shapes False")  # fmt: skip
 
 
 def replay_capacity(args: Args, num_envs: int, min_len: int, max_len: int, horizon: int) -> int:
@@ -1403,133 +1850,263 @@ def check_buffer_fits(args: Args, num_envs: int, capacity: int, record: int, dev
                          f"{args.buffer_size:,} transitions)")  # fmt: skip
 
 
+def saved_capacity(ckpt: dict) -> int | None:
+    """Records per env ring of a checkpoint's replay (rank 0's under torchrun: every rank has the same rings)."""
+    buffer = ckpt.get("buffer")
+    if buffer is None:
+        return None
+    return (buffer[0] if isinstance(buffer, list) else buffer)["capacity"]
+
+
 def main(argv: list[str] | None = None):
     args = parse_args(argv)
+    dist = init_distributed(args)
     try:
-        tasks = validate(args)
-        ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
-        resume = ckpt is not None and not (args.finetune or args.eval_only)
+        run(args, dist)
+    finally:
+        if dist.world_size > 1:
+            tdist.destroy_process_group()
+
+
+def run(args: Args, dist: Dist):
+    """The whole run of one process; under torchrun one rank of the job (rank 0 alone reads the checkpoint and
+    writes files and progress)."""
+    error, ckpt, tasks = None, None, None
+    resume = bool(args.checkpoint) and not (args.finetune or args.eval_only)
+    try:
+        tasks = validate(args, dist)
+        if args.checkpoint and dist.is_main:
+            ckpt = load_checkpoint(args.checkpoint)
         if ckpt is not None and (resume or args.eval_only) and not args.tasks:
             tasks = ckpt["tasks"]  # a resume / evaluation defaults to the checkpoint's own tasks
+    except ValueError as e:
+        error = str(e)
+    fail_on_any_rank(error, dist)
+    # what only rank 0 could read from the checkpoint: its tasks and its replay's ring size
+    tasks, resume_capacity = broadcast_object(
+        (tasks, saved_capacity(ckpt) if resume and ckpt is not None else None), dist
+    )
+    try:
         resolve_shapes(args, tasks)
+        # more processes than tasks is a ValueError with its line
+        own_tasks = envs.shard_tasks(len(tasks), dist.rank, dist.world_size)
         if ckpt is not None:
-            check_checkpoint(ckpt, args.checkpoint, args, tasks, resume)
+            check_checkpoint(ckpt, args.checkpoint, args, tasks, resume, dist.world_size)
         if args.device == "cuda" and not torch.cuda.is_available():
             build = "" if torch.version.cuda else ", a build without CUDA"
             raise ValueError(f"--device cuda: no CUDA device is available (torch {torch.__version__}{build}); "
                              "valid here: auto, cpu")  # fmt: skip
-        if args.track:
+        if args.track and dist.is_main:
             try:
                 import wandb
             except ImportError:
                 raise ValueError("--track needs wandb: pip install wandb") from None
     except ValueError as e:
-        fail(str(e))
+        error = str(e)
+    fail_on_any_rank(error, dist)
 
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if args.device == "auto" else args.device)  # fmt: skip
+    cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
+    device = torch.device(("cuda" if dist.world_size == 1 else f"cuda:{dist.local_rank}") if cuda else "cpu")
     if device.type == "cpu":
         torch.set_num_threads(
             args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1
         )
     torch.set_float32_matmul_precision(args.matmul_precision)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    seed = args.seed + dist.rank  # rank 0 draws what a single process draws; the networks come from rank 0
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
 
     # everything that can fail is checked before any env is built: buffer size, embeddings, checkpoint shapes
     specs = [envs.TASKS[t] for t in tasks]
-    n_envs, lengths = len(tasks) * args.envs_per_task, [s.episode_length for s in specs]
+    # n_global envs over all ranks (what a single process steps; every count and schedule uses it), n_local here
+    n_global, n_local = len(tasks) * args.envs_per_task, len(own_tasks) * args.envs_per_task
+    lengths = [s.episode_length for s in specs]
     obs_dim, action_dim = max(s.obs_dim for s in specs), max(s.action_dim for s in specs)
     horizon = max(args.enc_horizon, args.q_horizon)
-    record = ReplayBuffer.record_bytes(obs_dim, action_dim, args.prioritized)
     embedding = "none" if args.native_shapes else args.embedding
+    emb, net_io, capacity, vision, rgb_dim, record = None, None, 0, None, 0, 0
     try:
-        capacity = (ckpt["buffer"]["capacity"] if resume else
-                    replay_capacity(args, n_envs, min(lengths), max(lengths), horizon))  # fmt: skip
-        check_buffer_fits(args, n_envs, capacity, record, device)
+        if args.obs == "rgb":  # every rank its own frozen copy on its device; missing weights: one line
+            vision = load_vision(args, device)
+            rgb_dim = vision.feature_dim * args.frame_stack
+        # a record: the state at the run's widest native width, then (--obs rgb) the stacked image features
+        record = ReplayBuffer.record_bytes(obs_dim + rgb_dim, action_dim, args.prioritized)
+        # rings of the single-process size per env: each rank's buffer is its n_local / n_global share
+        capacity = (resume_capacity if resume else
+                    replay_capacity(args, n_global, min(lengths), max(lengths), horizon))  # fmt: skip
+        check_buffer_fits(args, n_local, capacity, record, device)
         emb = (
             np.zeros((len(tasks), 0), np.float32)
             if args.native_shapes
             else envs.task_embeddings(tasks, embedding)
         )
-        net_io = network_io(args.native_shapes, obs_dim, action_dim, emb.shape[1])
+        net_io = network_io(args.native_shapes, obs_dim, action_dim, emb.shape[1], rgb_dim)
         if ckpt is not None and ckpt["network_io"] != net_io:
             raise ValueError(f"checkpoint networks take obs/action/task-embedding widths {ckpt['network_io']}, this "
                              f"run's {net_io}; finetune on tasks of the same sizes")  # fmt: skip
     except ValueError as e:  # envs.NotAvailableError included (a missing model or weights)
-        fail(str(e))
-    print(f"task embedding: {embedding} ({emb.shape[1]}-d)" + (" -- MR.Q's own networks take no task input"
-                                                              if args.native_shapes else ""))  # fmt: skip
+        error = str(e)
+    fail_on_any_rank(error, dist)
+    if dist.is_main:
+        print(f"task embedding: {embedding} ({emb.shape[1]}-d)" + (" -- MR.Q's own networks take no task input"
+                                                                  if args.native_shapes else ""))  # fmt: skip
 
     try:  # the embeddings are computed above, once; the envs' own copy is never read (onehot is free)
-        vec = envs.make_multitask_env(
-            tasks, seed=args.seed, envs_per_task=args.envs_per_task, encoder="onehot"
+        # this rank's tasks only; --obs rgb: every reset and step also renders each env (infos["rgb"])
+        shard = dict(
+            rank=dist.rank, world_size=dist.world_size, render_size=envs.RENDER_SIZE if vision else None
         )
-        eval_vec = envs.make_multitask_env(tasks, seed=args.seed + 10_000, encoder="onehot")
-    except ValueError as e:  # a task whose backend package is missing
-        fail(str(e))
+        vec = envs.make_multitask_env(
+            tasks, seed=args.seed, envs_per_task=args.envs_per_task, encoder="onehot", **shard
+        )
+        eval_vec = envs.make_multitask_env(tasks, seed=args.seed + 10_000, encoder="onehot", **shard)
+        if vision is not None:  # a domain that cannot render fails here, in one line (the runs reset again)
+            vec.reset(seed=env_seeds(args.seed, vec.task_ids, args.envs_per_task))
+            eval_vec.reset(seed=env_seeds(args.seed + 10_000, eval_vec.task_ids, 1))
+    except (
+        ValueError
+    ) as e:  # a task whose backend package is missing (or, --obs rgb, whose domain cannot render)
+        error = str(e)
+    fail_on_any_rank(error, dist)
+    pixels = eval_pixels = None
+    if vision is not None:
+        pixels = PixelObservations(vision, n_local, args.frame_stack, obs_dim, device)
+        eval_pixels = PixelObservations(vision, eval_vec.num_envs, args.frame_stack, obs_dim, device)
     max_len = max(lengths)
     if args.learning_starts is None:
-        args.learning_starts = 5 * n_envs * max_len
-    args.learning_starts = max(args.learning_starts, n_envs * (horizon + 2))  # every ring needs a full window
+        args.learning_starts = 5 * n_global * max_len
+    # every ring needs a full window
+    args.learning_starts = max(args.learning_starts, n_global * (horizon + 2))
     if args.eval_every is None:
-        args.eval_every = 10_000 * n_envs
+        args.eval_every = 10_000 * n_global
     if args.save_every is None:
         args.save_every = 5 * args.eval_every or args.total_timesteps
     dims = network_dims(args)
 
-    agent = MRQAgent(args, emb, vec.action_masks, vec.discounts, obs_dim, device)
-    buffer = ReplayBuffer(n_envs, capacity, horizon, vec.task_ids, obs_dim, action_dim, args.prioritized,
+    agent = MRQAgent(args, emb, vec.action_masks, vec.discounts, obs_dim, device, dist, rgb_dim)
+    buffer = ReplayBuffer(n_local, capacity, horizon, vec.task_ids, obs_dim + rgb_dim, action_dim, args.prioritized,
                           args.sampling, device)  # fmt: skip
-    counts = agent.param_counts()
-    print(f"parameters: encoder {counts['encoder']:,}  value ({dims['num_q']} Q) {counts['value']:,}  "
-          f"policy {counts['policy']:,}  total {sum(counts.values()):,}")  # fmt: skip
-    print(f"replay buffer: {n_envs} envs x {capacity:,} records of {record} B = {buffer.nbytes:,} bytes "
-          f"({human_bytes(buffer.nbytes)}) on {device}, sampling {args.sampling}"
-          f"{' + LAP' if args.prioritized else ''}")  # fmt: skip
+    if dist.is_main:
+        counts = agent.param_counts()
+        print(f"parameters: encoder {counts['encoder']:,}  value ({dims['num_q']} Q) {counts['value']:,}  "
+              f"policy {counts['policy']:,}  total {sum(counts.values()):,}")  # fmt: skip
+        where = "" if dist.world_size == 1 else f" (rank 0 of {dist.world_size}, each with its tasks' envs)"
+        if vision is not None:
+            print(f"vision: {vision.name} frozen ({vision.num_parameters:,} parameters, "
+                  f"{'bf16' if args.vision_bf16 else 'float32'} on {device}), {vision.feature_dim}-d CLS features x "
+                  f"{args.frame_stack} frame(s) beside the {obs_dim}-d state")  # fmt: skip
+        parts = (
+            ""
+            if vision is None
+            else f" ({4 * (obs_dim + rgb_dim)} B of them the observation: {4 * rgb_dim} B image features)"
+        )
+        print(f"{'replay buffer' if dist.world_size == 1 else 'replay per rank'}: {n_local} envs x {capacity:,} "
+              f"records of {record} B{parts} = {buffer.nbytes:,} bytes ({human_bytes(buffer.nbytes)}) on {device}"
+              f"{where}, sampling {args.sampling}{' + LAP' if args.prioritized else ''}")  # fmt: skip
 
     global_step, tokens, wall_offset = 0, 0.0, 0.0
     probe: dict | None = (
         None  # fixed probe states of the representation metrics (drawn after the seeding phase)
     )
-    if ckpt is not None:
+    if ckpt is not None:  # rank 0 only under torchrun
         agent.load_state_dict(ckpt["agent"], weights_only=not resume)
-        if resume:
-            buffer.load_state_dict(ckpt["buffer"])
-            buffer.close_episodes()
-            global_step, tokens, wall_offset = ckpt["global_step"], ckpt["tokens"], ckpt["wallclock"]
-            set_rng_states(ckpt["rng"])
-            if ckpt.get("probe") is not None:
-                probe = {k: v.to(device) for k, v in ckpt["probe"].items()}
-
-    if args.run_dir is None:
-        if resume:
-            args.run_dir = os.path.dirname(os.path.dirname(os.path.abspath(args.checkpoint)))
+    if resume:
+        # rank 0 read the file: the others get the counters, optimiser states and probe from it, and each its own
+        # replay and RNG states (the weights follow with broadcast_state below)
+        shared = broadcast_object(
+            dict(agent=ckpt["agent"], global_step=ckpt["global_step"], tokens=ckpt["tokens"],
+                 wallclock=ckpt["wallclock"], probe=ckpt.get("probe")) if dist.is_main else None, dist,
+        )  # fmt: skip
+        if not dist.is_main:
+            agent.load_state_dict(shared["agent"])
+        if dist.world_size == 1:
+            buffer_state, rng = ckpt["buffer"], ckpt["rng"]
         else:
-            label = tasks[0] if len(tasks) == 1 else (f"{len(tasks)}tasks" if args.tasks else args.suite)
-            args.run_dir = os.path.join("runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}")
-    os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
-    replay = dict(envs=n_envs, records_per_env=capacity, record_bytes=record, bytes=buffer.nbytes,
-                  device=str(device), sampling=args.sampling)  # fmt: skip
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:
-        json.dump(run_config(args, device, dims, tasks, task_embedding=dict(encoder=embedding, dim=emb.shape[1]),
-                             network_io=net_io, replay=replay), f, indent=2)  # fmt: skip
-    from torch.utils.tensorboard import SummaryWriter
+            per_rank = list(zip(ckpt["buffer"], ckpt["rng"], strict=True)) if dist.is_main else None
+            buffer_state, rng = scatter_from_main(per_rank, dist)
+        buffer.load_state_dict(buffer_state)
+        buffer.close_episodes()
+        global_step, tokens, wall_offset = shared["global_step"], shared["tokens"], shared["wallclock"]
+        set_rng_states(rng, agent)
+        if shared["probe"] is not None:
+            probe = {k: v.to(device) for k, v in shared["probe"].items()}
+    broadcast_state(agent.state_tensors(), dist)  # every rank starts from rank 0's networks and scales
+
+    writer = eval_log = train_log = None  # rank 0 writes every file
+    tb_video = args.capture_video and dist.is_main and tensorboard_video_ok()
+    if dist.is_main:
+        if args.run_dir is None:
+            if resume:
+                args.run_dir = os.path.dirname(os.path.dirname(os.path.abspath(args.checkpoint)))
+            else:
+                label = tasks[0] if len(tasks) == 1 else (f"{len(tasks)}tasks" if args.tasks else args.suite)
+                args.run_dir = os.path.join(
+                    "runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
+                )
+        os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
+        replay = dict(envs=n_local, records_per_env=capacity, record_bytes=record, bytes=buffer.nbytes,
+                      device=str(device), sampling=args.sampling, obs_width=obs_dim + rgb_dim)  # fmt: skip
+        vision_info = None if vision is None else dict(
+            model=vision.name, parameters=vision.num_parameters, feature_dim=vision.feature_dim,
+            frame_stack=args.frame_stack, input_dim=rgb_dim, dtype="bfloat16" if args.vision_bf16 else "float32",
+        )  # fmt: skip
+        with open(os.path.join(args.run_dir, "config.json"), "w") as f:
+            json.dump(run_config(args, device, dims, tasks, task_embedding=dict(encoder=embedding, dim=emb.shape[1]),
+                                 network_io=net_io, replay=replay, world_size=dist.world_size, vision=vision_info),
+                      f, indent=2)  # fmt: skip
+        from torch.utils.tensorboard import SummaryWriter
+
+        if args.track:
+            wandb.init(project=args.wandb_project, config=dataclasses.asdict(args),
+                       name=os.path.basename(args.run_dir), sync_tensorboard=True, resume="allow")  # fmt: skip
+        writer = SummaryWriter(args.run_dir)
+        if args.capture_video and not tb_video:
+            print("--capture-video: TensorBoard's add_video needs moviepy 1.x (pip install moviepy==1.0.3); the "
+                  f"videos go to {os.path.join(args.run_dir, 'videos')}{' and W&B' if args.track else ''} only")  # fmt: skip
+        eval_log = CSVLog(os.path.join(args.run_dir, "eval.csv"),
+                          ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])  # fmt: skip
     from tqdm import tqdm
 
-    if args.track:
-        wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), name=os.path.basename(args.run_dir),
-                   sync_tensorboard=True, resume="allow")  # fmt: skip
-    writer = SummaryWriter(args.run_dir)
-    eval_log = CSVLog(os.path.join(args.run_dir, "eval.csv"),
-                      ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])  # fmt: skip
     start_time = time.time() - wall_offset
     last_score = float("nan")
 
+    def write_videos(step: int, clips: dict[str, bytes]):
+        """Rank 0: runs/<run>/videos/<task>/step_N.mp4 per task, and the same episodes to TensorBoard / W&B."""
+        for name in (t for t in tasks if t in clips):
+            path = os.path.join(args.run_dir, "videos", name, f"step_{step}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(path, "wb") as f:
+                f.write(clips[name])
+            if tb_video:  # (N, T, C, H, W) uint8, read back from the file (other ranks' tasks arrive as MP4)
+                import imageio
+
+                frames = np.stack(imageio.v2.mimread(path, format="FFMPEG", memtest=False))
+                writer.add_video(f"videos/{name}", frames.transpose(0, 3, 1, 2)[None], step, fps=VIDEO_FPS)
+            if args.track:
+                wandb.log({f"videos/{name}": wandb.Video(path, format="mp4"), "global_step": step})
+
     def run_eval(step: int) -> float:
+        """Every rank evaluates its own tasks; rank 0 writes every task's row and returns the average (nan on the
+        other ranks). With --capture-video each rank records its own tasks' episodes and sends them to rank 0 as
+        MP4 bytes (one small file per task), which writes them."""
         nonlocal probe
-        rows = evaluate(agent, eval_vec, args.eval_episodes, args.seed + 10_000 + step)
+        video = args.capture_video and (args.eval_only or args.eval_every == 0 or step >= args.total_timesteps
+                                        or step // args.eval_every % args.video_every == 0)  # fmt: skip
+        rows, videos = evaluate(
+            agent, eval_vec, args.eval_episodes, args.seed + 10_000 + step, eval_pixels, video
+        )
+        gathered = gather_to_main((rows, {name: mp4_bytes(frames) for name, frames in videos.items()}), dist)
+        if probe is None and not args.eval_only and step >= args.learning_starts:
+            probe = gather_probe(draw_probe(buffer, args.probe_size, args.seed + 20_000), dist, device)
+        if not dist.is_main:
+            return float("nan")
+        if dist.world_size == 1:
+            rows, clips = gathered
+        else:  # the whole task list's order, as one process writes it
+            rows = sorted((r for part, _ in gathered for r in part), key=lambda r: tasks.index(r["task"]))
+            clips = {name: clip for _, part in gathered for name, clip in part.items()}
+        write_videos(step, clips)
         wall = time.time() - start_time
         eval_log.write([dict(r, step=step, wallclock_s=round(wall, 2),
                              success=r["success"] if envs.TASKS[r["task"]].has_success else "")
@@ -1543,8 +2120,6 @@ def main(argv: list[str] | None = None):
             )
         avg = float(np.mean([r["score"] for r in rows]))
         writer.add_scalar("eval/avg_score", avg, step)
-        if probe is None and not args.eval_only and step >= args.learning_starts:
-            probe = draw_probe(buffer, len(tasks), args.probe_size, args.seed + 20_000)
         if probe is not None and not args.eval_only:
             metrics, _ = probe_metrics(agent, probe)
             train_log.write([dict(metrics, step=step, wallclock_s=round(wall, 2))])
@@ -1554,15 +2129,24 @@ def main(argv: list[str] | None = None):
 
     if args.eval_only:
         last_score = run_eval(global_step)
-        print(f"final: step={global_step} avg_score={last_score:.3f}")
+        if dist.is_main:
+            print(f"final: step={global_step} avg_score={last_score:.3f}")
         return
 
-    train_log = CSVLog(os.path.join(args.run_dir, "train.csv"),
-                       ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS])  # fmt: skip
+    if dist.is_main:
+        train_log = CSVLog(os.path.join(args.run_dir, "train.csv"),
+                           ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS])  # fmt: skip
 
     def save(step: int):
+        """Rank 0 writes; under torchrun latest.pt's replay and RNG entries are every rank's, in rank order."""
+        gathered = gather_to_main((buffer.state_dict(), rng_states(agent)), dist)
+        if not dist.is_main:
+            return
+        buffer_state, rng = (
+            gathered if dist.world_size == 1 else (list(x) for x in zip(*gathered, strict=True))
+        )
         step_state, latest_state = checkpoint_states(
-            agent, buffer, global_step=step, tokens=tokens, wallclock=time.time() - start_time, rng=rng_states(),
+            agent, buffer_state, global_step=step, tokens=tokens, wallclock=time.time() - start_time, rng=rng,
             tasks=tasks, args=dataclasses.asdict(args),
             probe=None if probe is None else {k: v.cpu() for k, v in probe.items()},
         )  # fmt: skip
@@ -1572,28 +2156,34 @@ def main(argv: list[str] | None = None):
     evaluated_at = -1
     if args.eval_every > 0 and global_step == 0:
         last_score, evaluated_at = run_eval(0), 0
-    obs, _ = vec.reset(seed=args.seed + global_step)
+    obs, infos = vec.reset(seed=env_seeds(args.seed + global_step, vec.task_ids, args.envs_per_task))
+    if pixels is not None:  # --obs rgb: obs is the device tensor [state, stacked image features] from here on
+        obs = pixels.reset(obs, infos)
     task_ids = torch.as_tensor(vec.task_ids, device=device)
     masks = vec.action_masks[vec.task_ids][:, :action_dim]
-    train_scores: list[float] = []
-    bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True)
+    train_scores: list[float] = []  # rank 0's own episodes under torchrun
+    bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True,
+               disable=not dist.is_main)  # fmt: skip
     last_log_step, last_log_time = global_step, time.time()
     while global_step < args.total_timesteps:
         if global_step < args.learning_starts:
-            action = np.random.uniform(-1, 1, (n_envs, action_dim)).astype(np.float32)
+            action = np.random.uniform(-1, 1, (n_local, action_dim)).astype(np.float32)
         else:
             action = agent.act(torch.as_tensor(obs, device=device), task_ids, explore=True).cpu().numpy()
         next_obs, reward, term, trunc, infos = vec.step(pad_actions(action))
-        buffer.add(obs, action * masks, reward, term, trunc, infos.get("final_obs"))
+        final_obs = infos.get("final_obs")
+        if pixels is not None:  # this step's frames (and the finished episodes' last ones), encoded once
+            next_obs, final_obs = pixels.step(next_obs, infos, term | trunc)
+        buffer.add(obs, action * masks, reward, term, trunc, final_obs)
         if "final_info" in infos:
             fi = infos["final_info"]
             train_scores += list(fi["score"][fi["_score"]])
         obs = next_obs
-        prev_step, global_step = global_step, global_step + n_envs
-        bar.update(n_envs)
+        prev_step, global_step = global_step, global_step + n_global  # every rank counts every rank's envs
+        bar.update(n_global)
 
         if global_step >= args.learning_starts:
-            tokens += n_envs * args.utd
+            tokens += n_global * args.utd
             for _ in range(int(tokens)):
                 agent.train_step(buffer)
             tokens -= int(tokens)
@@ -1601,23 +2191,26 @@ def main(argv: list[str] | None = None):
         if args.eval_every > 0 and global_step // args.eval_every > prev_step // args.eval_every:
             last_score, evaluated_at = run_eval(global_step), global_step
         if global_step // args.log_every > prev_step // args.log_every or global_step >= args.total_timesteps:
-            now = time.time()
-            sps = (global_step - last_log_step) / max(now - last_log_time, 1e-9)
-            last_log_step, last_log_time = global_step, now
-            row = {k: float(v) for k, v in agent.metrics.items()}  # the only device reads of training
-            train_avg = float(np.mean(train_scores)) if train_scores else float("nan")
-            train_scores = []
-            train_log.write([dict(row, step=global_step, wallclock_s=round(now - start_time, 2), sps=round(sps, 1),
-                                  avg_score=train_avg, updates=agent.updates)])  # fmt: skip
-            writer.add_scalar("charts/sps", sps, global_step)
-            writer.add_scalar("charts/avg_score", train_avg, global_step)
-            writer.add_scalar("charts/q_mean", row["q_mean"], global_step)
-            for k in METRICS:
-                if k != "q_mean":
-                    writer.add_scalar(
-                        f"losses/{k}" if k.endswith("loss") else f"charts/{k}", row[k], global_step
-                    )
-            bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_score:.3f}")
+            # the only device reads of training; under torchrun the mean over the ranks (one all_reduce)
+            means = all_reduce(torch.stack([agent.metrics[k] for k in METRICS]), dist) / dist.world_size
+            row = dict(zip(METRICS, means.tolist(), strict=True))
+            if dist.is_main:
+                now = time.time()
+                sps = (global_step - last_log_step) / max(now - last_log_time, 1e-9)
+                last_log_step, last_log_time = global_step, now
+                train_avg = float(np.mean(train_scores)) if train_scores else float("nan")
+                train_scores = []
+                train_log.write([dict(row, step=global_step, wallclock_s=round(now - start_time, 2),
+                                      sps=round(sps, 1), avg_score=train_avg, updates=agent.updates)])  # fmt: skip
+                writer.add_scalar("charts/sps", sps, global_step)
+                writer.add_scalar("charts/avg_score", train_avg, global_step)
+                writer.add_scalar("charts/q_mean", row["q_mean"], global_step)
+                for k in METRICS:
+                    if k != "q_mean":
+                        writer.add_scalar(
+                            f"losses/{k}" if k.endswith("loss") else f"charts/{k}", row[k], global_step
+                        )
+                bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_score:.3f}")
         if (
             global_step // args.save_every > prev_step // args.save_every
             and global_step < args.total_timesteps
@@ -1628,17 +2221,27 @@ def main(argv: list[str] | None = None):
     if evaluated_at != global_step:
         last_score = run_eval(global_step)
     save(global_step)
-    if args.save_features:
+    if args.save_features and dist.is_main:
         if probe is None:
             print("--save-features: no probe set (the run ended before the seeding phase)", file=sys.stderr)
         else:
             zs = probe_metrics(agent, probe)[1]
             np.savez(os.path.join(args.run_dir, "features.npz"), zs=zs.cpu().numpy().astype(np.float32),
                      task_ids=probe["task"].cpu().numpy().astype(np.int64), task_names=np.array(tasks, dtype=str))  # fmt: skip
-    writer.close()
+    if not weights_identical(agent.state_tensors(), dist):
+        if dist.is_main:
+            fail(
+                f"the {dist.world_size} ranks' network weights diverged: they differ from rank 0's at the end"
+            )
+        sys.exit(2)
+    if dist.is_main:
+        if dist.world_size > 1:
+            print(f"weights identical on all {dist.world_size} ranks")
+        writer.close()
     vec.close()
     eval_vec.close()
-    print(f"final: step={global_step} avg_score={last_score:.3f}")
+    if dist.is_main:
+        print(f"final: step={global_step} avg_score={last_score:.3f}")
 
 
 if __name__ == "__main__":

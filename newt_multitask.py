@@ -45,8 +45,8 @@ Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/
 Model sizes (`--model-size`): enc_dim / mlp_dim / latent_dim / encoder layers / num_q =
 small 128/256/384/2/3, base 256/512/512/2/5, large 1024/1024/512/3/5, xlarge 2048/2048/704/4/7.
 
-Replay (as Newt's torchrl buffer): records of T + 1 per episode (the reset observation first), only finished
-episodes sampled, windows of H + 1 records never crossing episodes; `--sampling episodes` (default) draws a
+Replay (as Newt's torchrl buffer): records of T + 1 per episode (the reset observation first), windows of H + 1
+records never crossing episodes; `--sampling episodes` (default) draws a
 stored episode uniformly and then a window inside it, so a task's share of a batch is proportional to 1 / its
 episode length (on `--suite mujoco` reacher, 50 steps, gets 69%); `--sampling windows` is uniform over
 windows. The buffer's size in bytes and its device are printed at start, and a run whose buffer does not fit
@@ -57,9 +57,34 @@ needs (replay, RNG states, probe); `step_N.pt` only networks, optimizers, scale 
 Deviations from Newt, all deliberate: the replay keeps whole episodes per env in one ring each (capacity /
 num_envs transitions per env, plus the episode being written) instead of one shared ring, stores observations
 at the mixture's largest native size and actions at its largest native action size (zero padding restored at
-sampling) and keeps task ids and masks per env instead of per record; actions are stored masked (seeding
-actions included) so padded dims never enter a network; `--embedding minilm|clip|onehot` condition on this
+sampling) and keeps task ids and masks per env instead of per record; the episode being written is sampled
+too, as one more episode once it holds a window (Newt adds an episode at its end; MR.Q and TD3 here count the
+open one, and the three scripts share one rule); actions are stored masked (seeding actions included) so padded
+dims never enter a network; `--embedding minilm|clip|onehot` condition on this
 project's instructions (or a one-hot) for tasks MMBench has no vector for.
+
+Pixels (`--obs rgb`, as Newt's `obs=rgb`; nicklashansen/newt `common/world_model.py` encode, `common/layers.py`
+enc, `envs/wrappers/embedding.py`): every env renders a 224 x 224 frame of each new observation, the frozen
+DINOv2 (`--vision-model`, default facebook/dinov2-base from the local Hugging Face cache, never downloaded; float32
+on the training device as Newt's PretrainedEncoder) turns each frame into its 768-d CLS feature once per env step,
+in one no-grad batch with the final frames of the episodes that just ended, and `--frame-stack` k stacks the last
+k feature vectors per env (Newt stacks features, default 1). The networks see what Newt's see: the encoder's
+input is the padded state beside the stacked features, [s (128), f (768 k), e] (Newt: [s, e, f]; the task block
+last here as in every first layer, the same function up to a permutation of the weight's columns); dynamics,
+reward, policy and Q see only latents and are unchanged, and MPPI plans from the encoded [s, f]. The replay
+stores the features, never pixels: records of native state + 768 k floats (`--suite dmcontrol` at k = 1: 3,436
+instead of 364 bytes per transition). `config.json` records the vision model's name, parameter count and feature
+dimension; checkpoints record obs, frame_stack and the feature dimension and refuse a run that differs. Missing
+weights stop the run before anything is built with one line saying how to place them (exit 2). `--obs state`
+computes exactly what it did before the flag existed.
+
+Videos (`--capture-video`, every `--video-every` k-th evaluation): the first evaluation episode of each task's
+first env as runs/<run>/videos/<task>/step_N.mp4 at 15 fps (Newt's VideoRecorder rate), one 224 x 224 frame per
+action (the observation acted on: the reset frame first, the final state not shown, so T frames for a T-step
+episode); to TensorBoard (`videos/<task>`, a GIF through moviepy 1.x, which torch's add_video needs: without it
+one line at start and MP4 files only) and to wandb (the MP4) when they are on. Under --obs rgb the frames are the
+ones the encoder sees; state runs render the recorded envs on demand during that episode only, and pay nothing
+otherwise.
 
 Compute: MPPI plans every env at once as one (num_envs, num_samples, horizon, 16) batch, with no host syncs in
 the planner or the update; the Q ensemble is one batched matmul per layer. Every first layer applies its
@@ -68,6 +93,32 @@ forms of the same functions (on a 2-core CPU together 1.6-1.9x faster planning, 
 compiles acting and the two loss forwards (backward passes and optimizer steps stay eager). Planning dominates on
 a CPU (one acting step at the defaults on 2 cores: ~0.1 s for one env with the small model, ~5.4 s for the 21
 dmcontrol envs with the base model); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
+
+Several GPUs (torchrun, data parallel; without torchrun nothing changes):
+
+    torchrun --nproc-per-node 4 newt_multitask.py --suite dmcontrol
+    torchrun --nnodes 2 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST:29500 newt_multitask.py --suite dmcontrol
+
+One process per GPU (LOCAL_RANK; NCCL, or gloo with `--device cpu`). Of W ranks, rank r steps tasks r, r + W, ...
+(every env reset with the seed it has in a single process) into its own replay, which holds the per-env share a
+single process gives those envs, and plans with MPPI for its own envs only. The networks start from rank 0's
+weights and every update is the single-process update of the global batch: `--batch-size` is the global batch,
+each rank samples `--batch-size / W` windows from its own replay (so each rank's tasks get 1/W of every batch, as
+in Newt's multi-GPU trainer: the deviation from a single process, whose sampling rule spans all tasks), gradients
+are averaged in one flat all-reduce per optimizer step, the running scale's P5 and P95 are taken over the gathered
+Q(z_0) of the whole batch, and the two random Q-ensemble members of the TD target and the policy loss come from a
+generator seeded alike on every rank. `--utd`, `--learning-starts`, evaluation and checkpoint intervals and the
+constrained-planning schedule count env steps over all ranks, as in one process. Rank 0 alone prints and writes
+files: eval.csv gathers every rank's evaluation of its own tasks, train metrics are the mean over the ranks, the
+probe is drawn by each rank for its tasks and gathered. step_N.pt holds rank 0's networks, optimizers, scale and
+counters (the same on every rank) and `world_size`; latest.pt stores the replay and RNG states as lists indexed
+by rank, so a resume needs the same world size (only rank 0 reads the file and scatters the rest), while
+`--finetune` and `--eval-only` from either file also work in one process. At the end every rank's weights are
+compared with rank 0's bit for bit (`weights identical on all W ranks`). Under --obs rgb each rank loads the
+frozen encoder on its own GPU and renders and encodes frames for its own envs; with --capture-video each rank
+records its own tasks and encodes their MP4s (a temporary file each, outside the run dir) and only the small MP4
+files are gathered to rank 0, which writes them and logs them (the simpler of the correct choices: gathering raw
+frames would move T x 150 KB per task).
 """
 
 from __future__ import annotations
@@ -86,11 +137,13 @@ import time
 import typing
 from collections import deque
 from dataclasses import asdict, dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
+import torch.distributed as torch_dist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -106,6 +159,18 @@ class Args:
     """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld, ...)"""
     tasks: list[str] | None = None
     """explicit task list; overrides --suite; one task = a single-task run"""
+    obs: Literal["state", "rgb"] = "state"
+    """what the networks observe: state (the padded state vector) or rgb (as Newt: the padded state followed by the
+    frozen DINOv2's CLS features of a 224 x 224 render of every env, computed once per env step)"""
+    vision_model: str = envs.VISION_MODEL
+    """--obs rgb: the frozen image encoder, a model name in the local Hugging Face cache or a folder with config.json
+    and the weights (never downloaded)"""
+    frame_stack: int = 1
+    """--obs rgb: feature vectors stacked per env, oldest first (Newt stacks DINOv2 features, not frames; 1 as Newt)"""
+    capture_video: bool = False
+    """record one evaluation episode per task as runs/<run>/videos/<task>/step_N.mp4 (and to TensorBoard / wandb)"""
+    video_every: int = 1
+    """with --capture-video: record at every k-th evaluation of this process (the first one always)"""
     embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
     """task vector that conditions every network: mmbench (MMBench's own 512-d CLIP vectors, as Newt), minilm
     (384-d, of this project's instructions; for tasks MMBench has no vector for), clip (512-d, CLIP text tower on
@@ -146,6 +211,8 @@ class Args:
     """Weights & Biases project"""
     compile: bool = False
     """torch.compile the update and act functions"""
+    dist_timeout: float = 600.0
+    """seconds a process waits for the others in a collective before the whole job fails (torchrun only)"""
 
     mpc: bool = True
     """act by MPPI planning; --no-mpc acts from the policy prior alone"""
@@ -262,7 +329,13 @@ MODEL_SIZES = {
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 EVAL_SEED_OFFSET = 10_000
 # Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them).
-CHECKPOINT_KEYS = ("model_size", "embedding", "embedding_dim", "horizon", "num_bins", "simnorm_dim")
+CHECKPOINT_KEYS = (
+    "model_size", "embedding", "embedding_dim", "horizon", "num_bins", "simnorm_dim", "obs", "frame_stack",
+    "vision_feature_dim",
+)  # fmt: skip
+# What checkpoints written before --obs rgb existed held (state observations)
+OBS_DEFAULTS = {"obs": "state", "frame_stack": 1, "vision_feature_dim": 0}
+VIDEO_FPS = 15  # Newt's VideoRecorder
 # First-layer input order [x, action, task embedding]; checkpoints of the earlier [x, e, a] order have no tag and
 # would load without a shape error, so they are refused by it.
 NET_LAYOUT = "task-embedding-last"
@@ -455,10 +528,19 @@ class WorldModel(nn.Module):
     """Encoder, latent dynamics, reward, policy prior and Q ensemble (+ EMA target), all task-conditioned.
 
     `task` indexes rows of the task tables (embedding, action mask, discount) and its shape is a prefix of the input's
-    leading shape (the embedding is broadcast over the remaining dims).
+    leading shape (the embedding is broadcast over the remaining dims). With `rgb_dim` (--obs rgb) the encoder's
+    input is [padded state (128), image features (rgb_dim), e], Newt's [state, e, rgb] with the task block last;
+    every other network sees only latents and is unchanged.
     """
 
-    def __init__(self, args: Args, task_emb: np.ndarray, action_masks: np.ndarray, discounts: np.ndarray):
+    def __init__(
+        self,
+        args: Args,
+        task_emb: np.ndarray,
+        action_masks: np.ndarray,
+        discounts: np.ndarray,
+        rgb_dim: int = 0,
+    ):
         super().__init__()
         size = MODEL_SIZES[args.model_size]
         obs_dim, act_dim, emb_dim = envs.MAX_OBS_DIM, envs.MAX_ACTION_DIM, task_emb.shape[1]
@@ -469,7 +551,7 @@ class WorldModel(nn.Module):
         self.register_buffer("discount", torch.as_tensor(discounts), persistent=False)
         simnorm = SimNorm(args.simnorm_dim)
         enc_hidden = [size["enc_dim"]] * max(size["num_enc_layers"] - 1, 1)
-        self.encoder = mlp(obs_dim, enc_hidden, latent, simnorm, task_dim=emb_dim)
+        self.encoder = mlp(obs_dim + rgb_dim, enc_hidden, latent, simnorm, task_dim=emb_dim)
         self.dynamics = mlp(latent + act_dim, [hidden, hidden], latent, simnorm, task_dim=emb_dim)
         self.reward_net = mlp(latent + act_dim, [hidden, hidden], args.num_bins, task_dim=emb_dim)
         self.pi_net = mlp(latent, [hidden, hidden], 2 * act_dim, task_dim=emb_dim)
@@ -518,9 +600,19 @@ class WorldModel(nn.Module):
     def q_logits(self, z, a, task):
         return self.qs(*self._in(z, task, a))
 
-    def q(self, z, a, task, reduce: Literal["min", "avg"], target: bool = False, detach: bool = False):
-        """Decoded Q of two distinct random ensemble members, reduced by min or mean -> (..., 1)."""
-        members = torch.randperm(self.num_q, device=z.device)[:2]
+    def q(
+        self,
+        z,
+        a,
+        task,
+        reduce: Literal["min", "avg"],
+        target: bool = False,
+        detach: bool = False,
+        generator: torch.Generator | None = None,
+    ):
+        """Decoded Q of two distinct random ensemble members (drawn from `generator`, default the global RNG),
+        reduced by min or mean -> (..., 1)."""
+        members = torch.randperm(self.num_q, device=z.device, generator=generator)[:2]
         net = self.target_qs if target else self.qs
         values = self.twohot.decode(net(*self._in(z, task, a), members=members, detach=detach))
         return values.min(0).values if reduce == "min" else values.mean(0)
@@ -531,15 +623,17 @@ class WorldModel(nn.Module):
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def replay_slots(capacity: int, env_lengths: np.ndarray) -> np.ndarray:
-    """Episode slots per env: whole episodes holding its share (capacity / num_envs) of transitions, plus the one
-    being written."""
-    return -(-capacity // (len(env_lengths) * env_lengths)) + 1
+def replay_slots(capacity: int, env_lengths: np.ndarray, total_envs: int | None = None) -> np.ndarray:
+    """Episode slots per env: whole episodes holding its share (capacity / total_envs, by default over these
+    envs; under torchrun over all ranks' envs) of transitions, plus the one being written."""
+    return -(-capacity // ((total_envs or len(env_lengths)) * env_lengths)) + 1
 
 
-def replay_bytes(capacity: int, env_lengths: np.ndarray, obs_dim: int, action_dim: int) -> int:
+def replay_bytes(
+    capacity: int, env_lengths: np.ndarray, obs_dim: int, action_dim: int, total_envs: int | None = None
+) -> int:
     """Bytes of an EpisodeReplay's storage: float32 observation, action and reward per record."""
-    rows = int((replay_slots(capacity, env_lengths) * (env_lengths + 1)).sum())
+    rows = int((replay_slots(capacity, env_lengths, total_envs) * (env_lengths + 1)).sum())
     return rows * (obs_dim + action_dim + 1) * 4
 
 
@@ -560,13 +654,20 @@ class EpisodeReplay:
     true last observation. Every MMBench episode has exactly T_i steps, so all indexing is arithmetic on per-env
     counters (kept on the host and mirrored on the device when an episode ends). Observations are stored at the
     mixture's largest native size and actions at its largest native action size (the padding is zeros and is
-    restored at sampling); task ids and action masks belong to the env, not to the record.
+    restored at sampling); task ids and action masks belong to the env, not to the record. Under --obs rgb each
+    record also holds `feature_dim` image-feature columns (the stacked DINOv2 features, never pixels) after the
+    state: observations come in and go out as [padded state (128), features].
 
-    Sampling follows torchrl's SliceSampler as Newt uses it. Only finished episodes are sampled (Newt adds an
-    episode to its buffer when it ends, so the slot being written is excluded); a window never crosses episodes
-    and an episode has T_i - H + 1 of them. `episodes`: one stored episode uniformly, then a window start
-    uniformly inside it (a task's share of a batch is proportional to its number of stored episodes, i.e. to
-    1 / T_i); `windows`: uniformly over all windows (a share proportional to its stored records).
+    Sampling follows torchrl's SliceSampler as Newt uses it: a window never crosses episodes, a finished episode
+    has T_i - H + 1 windows and the episode being written has pos_i - H + 1 (its records so far), so it counts as
+    one more episode once it has a window (the rule of all three multitask scripts here; Newt adds an episode to
+    its buffer when it ends, so there the open one is not sampled: at most one episode per env differs).
+    `episodes`: one stored episode uniformly, then a window start uniformly inside it (a task's share of a batch
+    is proportional to its number of stored episodes, i.e. to 1 / T_i); `windows`: uniformly over all windows (a
+    share proportional to its stored records).
+
+    `capacity` counts transitions over `total_envs` envs (default: these); under torchrun each rank's buffer holds
+    its envs with the per-env share a single process gives them.
     """
 
     def __init__(
@@ -579,16 +680,18 @@ class EpisodeReplay:
         horizon: int,
         device,
         sampling: str = "episodes",
+        total_envs: int | None = None,
+        feature_dim: int = 0,
     ):
         n = len(task_ids)
         self.T = episode_lengths[task_ids].astype(np.int64)
-        self.slots = replay_slots(capacity, self.T)
+        self.slots = replay_slots(capacity, self.T, total_envs)
         rows = self.slots * (self.T + 1)
         self.base = np.concatenate([[0], np.cumsum(rows)[:-1]]).astype(np.int64)  # first row of each env
-        self.obs = torch.zeros(int(rows.sum()), obs_dim, device=device)
+        self.obs = torch.zeros(int(rows.sum()), obs_dim + feature_dim, device=device)
         self.action = torch.zeros(int(rows.sum()), action_dim, device=device)
         self.reward = torch.zeros(int(rows.sum()), device=device)
-        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.obs_dim, self.action_dim, self.feature_dim = obs_dim, action_dim, feature_dim
         self.pos = np.zeros(n, dtype=np.int64)  # record index inside the current episode
         self.episodes = np.zeros(n, dtype=np.int64)  # finished episodes per env
         self.horizon, self.device, self.sampling, self.env_ids = horizon, device, sampling, np.arange(n)
@@ -608,25 +711,32 @@ class EpisodeReplay:
         return np.minimum(self.episodes, self.slots - 1)
 
     def _sync_counts(self):
-        windows = np.maximum(self.T - self.horizon + 1, 0)
-        per_episode = windows if self.sampling == "windows" else (windows > 0).astype(np.int64)
-        weights = self.available * per_episode
+        """Device copies of the counters; the finished-episode ones change only when an episode ends."""
         self._episodes = torch.as_tensor(self.episodes, device=self.device)
         self._available = torch.as_tensor(self.available, device=self.device)
-        self._weights = torch.as_tensor(weights, dtype=torch.float32, device=self.device)
-        self.ready = bool(weights.sum() > 0)
+        self._sync_open()
+
+    def _sync_open(self):
+        """Records of the open episodes (one small host-to-device copy per vector step, no device read)."""
+        self._pos = torch.as_tensor(self.pos, device=self.device)
+        finished = self.available * np.maximum(self.T - self.horizon + 1, 0)
+        self.ready = bool(finished.sum() > 0 or (self.pos >= self.horizon).any())
 
     def _rows(self, env):
         return self.base[env] + (self.episodes[env] % self.slots[env]) * (self.T[env] + 1) + self.pos[env]
 
-    def start(self, obs: np.ndarray):
+    def start(self, obs):
         """Begin a new episode in every env (run start or resume) with its reset observation."""
         self.pos[:] = 0
         self._write(self.env_ids, obs, np.zeros((len(obs), self.action_dim), np.float32), np.zeros(len(obs)))
 
     def _write(self, env, obs, action, reward):
         rows = torch.as_tensor(self._rows(env), device=self.device)
-        self.obs[rows] = torch.as_tensor(obs[:, : self.obs_dim], dtype=torch.float32, device=self.device)
+        if self.feature_dim:  # [state, features]: the state's zero padding is dropped
+            obs = torch.cat([obs[:, : self.obs_dim], obs[:, envs.MAX_OBS_DIM :]], dim=-1)
+        else:
+            obs = obs[:, : self.obs_dim]
+        self.obs[rows] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         self.action[rows] = torch.as_tensor(
             action[:, : self.action_dim], dtype=torch.float32, device=self.device
         )
@@ -647,24 +757,48 @@ class EpisodeReplay:
                 np.zeros(len(ended)),
             )
             self._sync_counts()
+        else:
+            self._sync_open()
 
     def padded_obs(self, rows: torch.Tensor) -> torch.Tensor:
-        """Stored observations at `rows`, zero-padded back to MAX_OBS_DIM."""
-        return F.pad(self.obs[rows], (0, envs.MAX_OBS_DIM - self.obs_dim))
+        """Stored observations at `rows`, the state zero-padded back to MAX_OBS_DIM (features after it)."""
+        obs = self.obs[rows]
+        if not self.feature_dim:
+            return F.pad(obs, (0, envs.MAX_OBS_DIM - self.obs_dim))
+        state, features = obs.split([self.obs_dim, self.feature_dim], dim=-1)
+        return torch.cat([F.pad(state, (0, envs.MAX_OBS_DIM - self.obs_dim)), features], dim=-1)
 
     def sample(self, batch_size: int):
-        """(obs (B, H+1, 128), action (B, H, 16), reward (B, H), task (B,)) without host syncs."""
-        env = torch.multinomial(self._weights, batch_size, replacement=True)
-        back = (torch.rand(batch_size, device=self.device) * self._available[env]).long()
-        slot = (self._episodes[env] - 1 - back) % self._slots[env]
-        offset = (torch.rand(batch_size, device=self.device) * (self._T[env] - self.horizon + 1)).long()
+        """(obs (B, H+1, 128 [+ features]), action (B, H, 16), reward (B, H), task (B,)) without host syncs."""
+        B, H, dev = batch_size, self.horizon, self.device
+        per_finished = (self._T - H + 1).clamp_min(0)  # windows of a finished episode
+        per_open = (self._pos - H + 1).clamp_min(0)  # windows of the episode being written
+        if self.sampling == "episodes":  # episodes with a window, then one of them uniformly
+            finished, opened = self._available * (per_finished > 0), (per_open > 0).long()
+        else:  # windows, then one of them uniformly
+            finished, opened = self._available * per_finished, per_open
+        counts = finished + opened
+        env = torch.multinomial(counts.double(), B, replacement=True)
+        pick = (torch.rand(B, device=dev, dtype=torch.float64) * counts[env]).long()
+        pick = torch.minimum(pick, counts[env] - 1)
+        finished_part = finished[env]
+        is_open = pick >= finished_part
+        if self.sampling == "episodes":
+            back = pick
+            offset = torch.rand(B, device=dev, dtype=torch.float64)
+            offset = (offset * torch.where(is_open, per_open[env], per_finished[env])).long()
+        else:
+            back = pick // per_finished[env].clamp_min(1)
+            offset = torch.where(is_open, pick - finished_part, pick % per_finished[env].clamp_min(1))
+        slot = torch.where(is_open, self._episodes[env], self._episodes[env] - 1 - back) % self._slots[env]
         start = self._base[env] + slot * (self._T[env] + 1) + offset
-        rows = start.unsqueeze(1) + torch.arange(self.horizon + 1, device=self.device)
+        rows = start.unsqueeze(1) + torch.arange(H + 1, device=dev)
         action = F.pad(self.action[rows[:, 1:]], (0, envs.MAX_ACTION_DIM - self.action_dim))
         return self.padded_obs(rows), action, self.reward[rows[:, 1:]], self.task[env]
 
     def _layout(self) -> dict:
-        return {"slots": self.slots.tolist(), "T": self.T.tolist(), "dims": [self.obs_dim, self.action_dim]}
+        dims = [self.obs_dim, self.action_dim] + ([self.feature_dim] if self.feature_dim else [])
+        return {"slots": self.slots.tolist(), "T": self.T.tolist(), "dims": dims}
 
     def state_dict(self):
         """The layout, the counters and, per env, only the rows written so far (its region's prefix), on the CPU."""
@@ -694,6 +828,100 @@ class EpisodeReplay:
         self.reward[rows] = state["reward"].to(self.device)
         self.episodes[:] = state["episodes"]
         self._sync_counts()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Observations: the padded state, under --obs rgb followed by frozen DINOv2 features; evaluation videos
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def load_vision_encoder(args: Args, device):
+    """The frozen DINOv2 of --obs rgb on the training device (float32, as Newt's PretrainedEncoder), or None for
+    state runs. Missing weights raise envs.NotAvailableError (a ValueError: one line, exit 2) before anything is
+    built; what the libraries print on the way is dropped then (passed on after a successful load)."""
+    if args.obs != "rgb":
+        return None
+    captured = io.StringIO()
+    with contextlib.redirect_stderr(captured):
+        encoder = envs.VisionEncoder(args.vision_model, device=device)
+    sys.stderr.write(captured.getvalue())
+    return encoder
+
+
+class Observer:
+    """Turns a vector env's observations into the networks' input, a float32 tensor on the training device.
+
+    --obs state: the padded state (N, 128). --obs rgb: [padded state (N, 128), stacked features (N, F x k)], the
+    features being the frozen encoder's CLS token of `infos["rgb"]` (the frame of each env's new observation),
+    stacked per env by envs.FeatureStack (k = --frame-stack). Every step's frames are encoded in one batch under
+    no_grad together with the `infos["final_rgb"]` rows of the envs that finished, whose features close the
+    finished episode (the true last observation of the bootstrap target).
+    """
+
+    def __init__(self, device, encoder=None, num_envs: int = 0, frame_stack: int = 1):
+        self.device, self.encoder = device, encoder
+        self.stack = None
+        if encoder is not None:
+            self.stack = envs.FeatureStack(num_envs, frame_stack, encoder.feature_dim, device)
+
+    @property
+    def feature_dim(self) -> int:
+        """Image-feature columns after the state (0 for --obs state)."""
+        return 0 if self.stack is None else self.stack.dim
+
+    def _state(self, obs) -> torch.Tensor:
+        return torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+
+    def reset(self, obs, infos) -> torch.Tensor:
+        if self.stack is None:
+            return self._state(obs)
+        return torch.cat([self._state(obs), self.stack.reset(self.encoder.encode(infos["rgb"]))], dim=-1)
+
+    def step(self, obs, infos, done: np.ndarray, with_last: bool = True):
+        """(input of `obs`, input of the true last observation: the final one where `done`). With
+        `with_last=False` (evaluation) the second is None and the final frames are not encoded."""
+        ended = np.flatnonzero(done) if with_last else np.zeros(0, dtype=np.int64)
+        last_state = None
+        if with_last:
+            last_state = np.where(done[:, None], infos["final_obs"], obs) if len(ended) else obs
+        if self.stack is None:
+            return self._state(obs), None if last_state is None else self._state(last_state)
+        n, frames = len(obs), infos["rgb"]
+        if len(ended):
+            frames = np.concatenate([frames, infos["final_rgb"][ended]])
+        features = self.encoder.encode(frames)
+        final = None
+        if len(ended):
+            final = torch.zeros_like(features[:n])
+            final[torch.as_tensor(ended, device=final.device)] = features[n:]
+        stacked, final_stacked = self.stack.step(features[:n], done, final)
+        next_in = torch.cat([self._state(obs), stacked], dim=-1)
+        if not with_last:
+            return next_in, None
+        if final_stacked is not None:
+            is_done = torch.as_tensor(done, device=stacked.device).unsqueeze(-1)
+            stacked = torch.where(is_done, final_stacked, stacked)
+        return next_in, torch.cat([self._state(last_state), stacked], dim=-1)
+
+
+def tensorboard_video_available() -> bool:
+    """Whether SummaryWriter.add_video can write: torch's summary encodes a GIF with `moviepy.editor`, which only
+    moviepy 1.x has (2.x removed it; then add_video prints a warning and writes nothing)."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("moviepy.editor") is not None
+    except ImportError:  # moviepy itself missing
+        return False
+
+
+def mp4_bytes(frames: np.ndarray) -> bytes:
+    """(T, H, W, 3) uint8 frames as an H.264 MP4 (envs.write_video through a temporary file, not in the run dir):
+    the recording rank encodes its own tasks' videos and only the small files travel to rank 0."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        return envs.write_video(Path(folder) / "episode.mp4", frames, fps=VIDEO_FPS).read_bytes()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -785,6 +1013,131 @@ def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg: Plan
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# Data parallelism (torchrun)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a torchrun job; `group` is a gloo group for object and flag collectives (None in a
+    single process)."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    group: object | None
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+SINGLE_PROCESS = Dist(0, 1, 0, None)
+
+
+def init_distributed(args: Args) -> Dist:
+    """Joins the torchrun job (NCCL on CUDA, gloo on the CPU, the collectives' timeout --dist-timeout); without
+    torchrun (no WORLD_SIZE, or 1) a single process and nothing else changes."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size == 1:
+        return SINGLE_PROCESS
+    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = args.device != "cpu" and torch.cuda.is_available()
+    if cuda:
+        torch.cuda.set_device(local_rank)
+    timeout = timedelta(seconds=args.dist_timeout)
+    torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+    group = torch_dist.new_group(backend="gloo", timeout=timeout) if cuda else torch_dist.group.WORLD
+    return Dist(rank, world_size, local_rank, group)
+
+
+def broadcast_state(tensors: list[torch.Tensor], dist: Dist):
+    """Rank 0's values into every rank's `tensors` (once, at start-up: each rank initialised from its own seed)."""
+    if dist.world_size == 1:
+        return
+    with torch.no_grad():
+        for t in tensors:
+            torch_dist.broadcast(t, src=0)
+
+
+def average_gradients(params: list[torch.Tensor], dist: Dist):
+    """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
+    of the batch, so the average is the gradient of the global-batch mean loss (the single-process update)."""
+    if dist.world_size == 1:
+        return
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    grads = [p.grad for p in params]
+    flat = torch._utils._flatten_dense_tensors(grads)
+    torch_dist.all_reduce(flat)
+    flat.div_(dist.world_size)
+    torch._foreach_copy_(grads, torch._utils._unflatten_dense_tensors(flat, grads))
+
+
+def all_gather_batch(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    """A per-row tensor of the global batch: every rank's rows, concatenated in rank order (no host sync)."""
+    if dist.world_size == 1:
+        return x
+    out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
+    torch_dist.all_gather_single(out, x.contiguous())
+    return out
+
+
+def mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:
+    """Scalar metrics averaged over the ranks (one all-reduce; called at log steps only)."""
+    stacked = torch.stack([v.detach().float().reshape(()) for v in values.values()])
+    if dist.world_size > 1:
+        torch_dist.all_reduce(stacked)
+        stacked = stacked / dist.world_size
+    return dict(zip(values, stacked.tolist(), strict=True))
+
+
+def all_ranks(flag: bool, dist: Dist) -> bool:
+    """Whether `flag` holds on every rank (a host flag: one tiny all-reduce on the gloo group)."""
+    if dist.world_size == 1:
+        return bool(flag)
+    t = torch.tensor(int(flag))
+    torch_dist.all_reduce(t, op=torch_dist.ReduceOp.MIN, group=dist.group)
+    return bool(t)
+
+
+def broadcast_object(obj, dist: Dist):
+    """Rank 0's `obj` on every rank."""
+    if dist.world_size == 1:
+        return obj
+    box = [obj]
+    torch_dist.broadcast_object_list(box, src=0, group=dist.group)
+    return box[0]
+
+
+def gather_object(obj, dist: Dist) -> list | None:
+    """Every rank's `obj` in rank order on rank 0, None elsewhere."""
+    if dist.world_size == 1:
+        return [obj]
+    out = [None] * dist.world_size if dist.is_main else None
+    torch_dist.gather_object(obj, out, dst=0, group=dist.group)
+    return out
+
+
+def scatter_object(objs: list | None, dist: Dist):
+    """Rank r receives rank 0's `objs[r]`."""
+    if dist.world_size == 1:
+        return objs[0]
+    out = [None]
+    torch_dist.scatter_object_list(out, objs if dist.is_main else None, src=0, group=dist.group)
+    return out[0]
+
+
+def weights_identical(tensors: list[torch.Tensor], dist: Dist) -> bool:
+    """Whether every rank's `tensors` equal rank 0's bit for bit."""
+    flat = torch.cat([t.detach().reshape(-1).float() for t in tensors])
+    reference = flat.clone()
+    torch_dist.broadcast(reference, src=0)
+    return all_ranks(torch.equal(flat, reference), dist)
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # Agent
 # ---------------------------------------------------------------------------------------------------------------
 
@@ -798,11 +1151,19 @@ def percentile(x: torch.Tensor, p: float) -> torch.Tensor:
 
 
 class Agent:
-    """World model + optimizers + running Q scale; `act` and `update` are free of host syncs."""
+    """World model + optimizers + running Q scale; `act` and `update` are free of host syncs.
 
-    def __init__(self, args: Args, vec, device):
-        self.args, self.device = args, device
-        self.model = WorldModel(args, vec.task_embeddings, vec.action_masks, vec.discounts).to(device)
+    Under torchrun (`dist`) `update` takes this rank's share of the global batch and performs the single-process
+    update of the whole batch: gradients are averaged over the ranks, the running scale's percentiles are taken
+    over the gathered Q(z_0) of all ranks, and the two random ensemble members come from `update_rng`, a generator
+    seeded alike on every rank (in a single process they come from the global RNG, as without torchrun).
+    """
+
+    def __init__(self, args: Args, vec, device, dist: Dist = SINGLE_PROCESS, rgb_dim: int = 0):
+        self.args, self.device, self.dist = args, device, dist
+        self.model = WorldModel(args, vec.task_embeddings, vec.action_masks, vec.discounts, rgb_dim).to(
+            device
+        )
         m = self.model
         self.model_optim = torch.optim.Adam(
             [
@@ -811,9 +1172,11 @@ class Agent:
             ],
             lr=args.lr,
         )
-        self.pi_optim = torch.optim.Adam(m.pi_net.parameters(), lr=args.lr, eps=1e-5)
+        self.pi_params = list(m.pi_net.parameters())
+        self.pi_optim = torch.optim.Adam(self.pi_params, lr=args.lr, eps=1e-5)
         self.model_params = [p for g in self.model_optim.param_groups for p in g["params"]]
         self.scale = torch.ones((), device=device)
+        self.update_rng = None if dist.world_size == 1 else torch.Generator(device).manual_seed(args.seed)
         rho = args.rho ** torch.arange(args.horizon + 1, dtype=torch.float32, device=device)
         self.rho = rho / rho.sum()
         self.plan_cfg = PlanConfig(
@@ -860,7 +1223,8 @@ class Agent:
         gamma = m.discount[task].view(-1, 1, 1)
         with torch.no_grad():
             next_z = m.encode(obs[:, 1:], task)
-            td_target = reward + gamma * m.q(next_z, m.pi(next_z, task)[0], task, "min", target=True)
+            next_q = m.q(next_z, m.pi(next_z, task)[0], task, "min", target=True, generator=self.update_rng)
+            td_target = reward + gamma * next_q
         z, zs, consistency = m.encode(obs[:, 0], task), [], 0.0
         zs.append(z)
         for t in range(horizon):
@@ -881,7 +1245,7 @@ class Agent:
         """Max-Q + entropy + behaviour prior on detached latents; Q weights frozen (gradient only via actions)."""
         a, m, rho = self.args, self.model, self.rho
         pi_action, _, entropy = m.pi(zs, task)
-        q = m.q(zs, pi_action, task, "avg", detach=True)
+        q = m.q(zs, pi_action, task, "avg", detach=True, generator=self.update_rng)
         max_q = (-a.entropy_coef * entropy - q / self.scale).squeeze(-1)
         mask = m.mask(task, action)
         prior = ((pi_action[:, :-1] - action).pow(2) * mask).sum(-1) / mask.sum(-1)
@@ -889,14 +1253,17 @@ class Agent:
         return loss, q[:, 0, 0].detach(), entropy.detach().mean()
 
     def update_scale(self, q0: torch.Tensor):
-        """S <- lerp(S, max(P95 - P5 of Q(z_0), 1), tau): Newt's RunningScale moves at the target rate `tau`."""
+        """S <- lerp(S, max(P95 - P5 of Q(z_0), 1), tau): Newt's RunningScale moves at the target rate `tau`. The
+        percentiles are those of the global batch (all ranks' rows)."""
+        q0 = all_gather_batch(q0, self.dist)
         self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), self.args.tau)
 
     def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
-        a, m = self.args, self.model
+        a = self.args
         total, zs, (consistency, reward_loss, value_loss) = self.model_loss(obs, action, reward, task)
         self.model_optim.zero_grad(set_to_none=True)
         total.backward()
+        average_gradients(self.model_params, self.dist)
         grad_norm = nn.utils.clip_grad_norm_(self.model_params, a.grad_clip_norm)
         self.model_optim.step()
         torch._foreach_lerp_(self.target_params, self.online_q_params, a.tau)
@@ -904,7 +1271,8 @@ class Agent:
         pi_loss, q0, entropy = self.pi_loss(zs.detach(), action, task)
         self.pi_optim.zero_grad(set_to_none=True)
         pi_loss.backward()
-        pi_grad_norm = nn.utils.clip_grad_norm_(m.pi_net.parameters(), a.grad_clip_norm)
+        average_gradients(self.pi_params, self.dist)
+        pi_grad_norm = nn.utils.clip_grad_norm_(self.pi_params, a.grad_clip_norm)
         self.pi_optim.step()
         self.update_scale(q0)
         return {
@@ -921,12 +1289,15 @@ class Agent:
         }
 
     def state_dict(self):
-        return {
+        state = {
             "model": self.model.state_dict(),
             "model_optim": self.model_optim.state_dict(),
             "pi_optim": self.pi_optim.state_dict(),
             "scale": self.scale.clone(),
         }
+        if self.update_rng is not None:
+            state["update_rng"] = self.update_rng.get_state()
+        return state
 
     def load_state_dict(self, state, weights_only: bool = False):
         self.model.load_state_dict(state["model"])
@@ -934,6 +1305,13 @@ class Agent:
             self.model_optim.load_state_dict(state["model_optim"])
             self.pi_optim.load_state_dict(state["pi_optim"])
             self.scale.copy_(state["scale"])
+            if self.update_rng is not None and "update_rng" in state:
+                self.update_rng.set_state(state["update_rng"])
+
+    def tensors(self) -> list[torch.Tensor]:
+        """Every parameter and buffer of the networks (target Q ensemble included) and the running scale: what the
+        ranks must hold identically."""
+        return [*self.model.parameters(), *self.model.buffers(), self.scale]
 
 
 TRAIN_METRICS = (
@@ -1010,11 +1388,12 @@ def dormant_fractions(nets: list[nn.Module], forward, taus=DORMANT_TAUS) -> dict
     return {tau: sum(int((s <= tau).sum()) for s in scores) / total for tau in taus}
 
 
-def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, num_tasks: int, size: int, seed: int):
-    """Up to `size` stored states per task, uniform over its finished episodes' records; None until every task has
-    one. Uses its own generator, so drawing the probe leaves the training RNG streams untouched."""
+def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, size: int, seed: int):
+    """Up to `size` stored states per task of `env_tasks` (the buffer's envs' tasks), uniform over its finished
+    episodes' records; None until every task has one. Uses its own generator, so drawing the probe leaves the
+    training RNG streams untouched."""
     rng, picked = np.random.default_rng(seed), []
-    for t in range(num_tasks):
+    for t in np.unique(env_tasks):
         envs_t = [e for e in np.flatnonzero(env_tasks == t) if buffer.available[e] > 0]
         if not envs_t:
             return None
@@ -1067,31 +1446,60 @@ def probe_metrics(
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def evaluate(agent: Agent, vec, episodes: int, seed: int, step: int, use_plan: bool) -> list[dict]:
-    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task (means; success is
-    None for tasks without a success notion)."""
+def evaluate(
+    agent: Agent,
+    vec,
+    episodes: int,
+    seed: int | list[int],
+    step: int,
+    use_plan: bool,
+    observer: Observer | None = None,
+    videos: dict | None = None,
+) -> list[dict]:
+    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task of `vec`'s envs, in
+    task-list order (means; success is None for tasks without a success notion). `seed`: the vector env's reset
+    seed(s); `observer`: what the networks see (default: the state).
+
+    With `videos` (a dict), the first episode of each task's first env is recorded into videos[task] as MP4 bytes:
+    one 224 x 224 frame per action, the observation acted on (the reset frame first, the episode's final state not
+    shown), so a video has exactly the episode's length in frames. Under --obs rgb the frames are the ones the
+    encoder sees (`infos["rgb"]`); state runs render the recorded envs on demand during that episode only."""
     device, n, h = agent.device, vec.num_envs, agent.args.horizon
-    obs, _ = vec.reset(seed=seed)
+    observer = observer or Observer(device)
+    obs, infos = vec.reset(seed=seed)
+    obs_t = observer.reset(obs, infos)
     task = torch.as_tensor(vec.task_ids, device=device)
     prev_mean = torch.zeros(n, h, envs.MAX_ACTION_DIM, device=device)
     is_first = torch.ones(n, dtype=torch.bool, device=device)
     pi_weight = torch.tensor(agent.pi_weight(step), device=device)
     done_count = np.zeros(n, dtype=np.int64)
     results = {k: [[] for _ in range(n)] for k in ("episode_return", "score", "success")}
+    recording = {}  # env -> its frames so far
+    if videos is not None:
+        recording = {int(np.flatnonzero(vec.task_ids == k)[0]): [] for k in np.unique(vec.task_ids)}
     while (done_count < episodes).any():
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        live = [i for i in recording if done_count[i] == 0]
+        if live:
+            shots = infos["rgb"][live] if "rgb" in infos else vec.render_rgb(envs.RENDER_SIZE, env_ids=live)
+            for i, frame in zip(live, shots, strict=True):
+                recording[i].append(frame)
         action, prev_mean = agent.act(obs_t, task, prev_mean, is_first, pi_weight, False, use_plan)
         obs, _, term, trunc, infos = vec.step(action.cpu().numpy())
         done = term | trunc
+        obs_t, _ = observer.step(obs, infos, done, with_last=False)
         for i in np.flatnonzero(done):
             if done_count[i] < episodes:
                 for key in results:
                     results[key][i].append(float(infos["final_info"][key][i]))
+            if (
+                done_count[i] == 0 and i in recording
+            ):  # encoded at once: only unfinished videos stay in memory
+                videos[vec.task_names[vec.task_ids[i]]] = mp4_bytes(np.stack(recording.pop(i)))
             done_count[i] += 1
         is_first = torch.as_tensor(done, device=device)
     rows = []
-    for k, name in enumerate(vec.task_names):
-        envs_k = np.flatnonzero(vec.task_ids == k)
+    for k in np.unique(vec.task_ids):  # under torchrun this rank's tasks only
+        name, envs_k = vec.task_names[k], np.flatnonzero(vec.task_ids == k)
         mean = {key: float(np.mean([v for i in envs_k for v in results[key][i]])) for key in results}
         if not envs.TASKS[name].has_success:  # info["success"] is 0 there; eval.csv leaves the cell empty
             mean["success"] = None
@@ -1167,12 +1575,40 @@ def save_checkpoint(path: Path, state: dict):
     os.replace(tmp, path)
 
 
-def rng_state() -> dict:
+# latest.pt entries that under torchrun are lists indexed by rank
+PER_RANK_KEYS = ("buffer", "rng")
+
+
+def checkpoint_states(
+    agent: Agent,
+    buffer: EpisodeReplay,
+    state: dict,
+    resume_state: dict,
+    rank_states: list[dict] | None = None,
+) -> tuple[dict, dict]:
+    """Contents of (step_N.pt, latest.pt): networks, optimizers, scale and the counters in `state` in both; the
+    replay (GBs at the references' 10M transitions) and the rest of a resume's needs (`resume_state`) only in
+    latest.pt. Under torchrun `rank_states` holds every rank's {"buffer": ..., "rng": ...} in rank order (rank 0's
+    own included) and latest.pt stores each of PER_RANK_KEYS as that list."""
+    step = {**state, "agent": agent.state_dict()}
+    if rank_states is None:
+        per_rank = {"buffer": buffer.state_dict()}
+    else:
+        per_rank = {k: [r[k] for r in rank_states] for k in PER_RANK_KEYS}
+    return step, {**step, **resume_state, **per_rank}
+
+
+def rng_state(all_devices: bool = True) -> dict:
+    """Python, numpy, torch and CUDA RNG states; CUDA's of every device, or with all_devices=False of this process's
+    device only (under torchrun, where each process owns one GPU)."""
+    cuda = None
+    if torch.cuda.is_available():
+        cuda = torch.cuda.get_rng_state_all() if all_devices else torch.cuda.get_rng_state()
     return {
         "python": random.getstate(),
         "numpy": np.random.get_state(),
         "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "cuda": cuda,
     }
 
 
@@ -1181,7 +1617,10 @@ def set_rng_state(state: dict):
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])
     if state["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        if isinstance(state["cuda"], torch.Tensor):  # this process's device only (torchrun)
+            torch.cuda.set_rng_state(state["cuda"])
+        else:
+            torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def validate(args: Args):
@@ -1216,6 +1655,8 @@ def validate(args: Args):
             "--finetune and --eval-only need --checkpoint",
         ),
         (not (args.finetune and args.eval_only), "--finetune and --eval-only are exclusive"),
+        (args.dist_timeout > 0, "--dist-timeout must be > 0"),
+        (args.frame_stack >= 1 and args.video_every >= 1, "--frame-stack and --video-every must be >= 1"),
     ]
     for ok, message in checks:
         if not ok:
@@ -1227,9 +1668,19 @@ def validate(args: Args):
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def load_checkpoint(path: str, device, args: Args, tasks: list[str], embedding_dim: int) -> dict:
+def load_checkpoint(
+    path: str,
+    device,
+    args: Args,
+    tasks: list[str],
+    embedding_dim: int,
+    world_size: int = 1,
+    vision_feature_dim: int = 0,
+) -> dict:
     """A checkpoint that fits this run (one-line ValueError otherwise). latest.pt holds the replay buffer and the
-    resume state; step_N.pt only networks, optimizers, scale and counters (enough to finetune or evaluate)."""
+    resume state; step_N.pt only networks, optimizers, scale and counters (enough to finetune or evaluate). A
+    resume needs the world size the checkpoint was written with (its replay and RNG states are per rank;
+    checkpoints from before torchrun support have none and count as 1); finetuning and evaluation do not."""
     if not Path(path).is_file():
         raise ValueError(f"checkpoint '{path}' does not exist")
     try:
@@ -1241,11 +1692,13 @@ def load_checkpoint(path: str, device, args: Args, tasks: list[str], embedding_d
         raise ValueError(f"'{path}' is not a newt_multitask checkpoint")
     if ckpt.get("layout") != NET_LAYOUT:
         raise ValueError(f"'{path}' was written by an older newt_multitask.py (other layer layout)")
-    config = {"embedding": ckpt["config"].get("task_encoder"), **ckpt["config"]}  # the flag's former name
-    this_run = {**asdict(args), "embedding_dim": embedding_dim}
+    # "task_encoder": the --embedding flag's former name; OBS_DEFAULTS: what checkpoints before --obs rgb held
+    config = {"embedding": ckpt["config"].get("task_encoder"), **OBS_DEFAULTS, **ckpt["config"]}
+    this_run = {**asdict(args), "embedding_dim": embedding_dim, "vision_feature_dim": vision_feature_dim}
     for key in CHECKPOINT_KEYS:
         if key in config and config[key] != this_run[key]:
-            hint = "" if key == "embedding_dim" else f"; pass --{key.replace('_', '-')} {config[key]}"
+            flag = key in asdict(args)
+            hint = f"; pass --{key.replace('_', '-')} {config[key]}" if flag else ""
             raise ValueError(f"checkpoint has {key}={config[key]!r}, this run {this_run[key]!r}{hint}")
     if not args.finetune and config["tasks"] != tasks:
         raise ValueError(
@@ -1257,16 +1710,73 @@ def load_checkpoint(path: str, device, args: Args, tasks: list[str], embedding_d
             f"'{path}' holds no replay buffer (only latest.pt does); resume from checkpoints/latest.pt, or use it "
             "with --finetune or --eval-only"
         )
+    written = ckpt.get("world_size", 1)
+    if not (args.finetune or args.eval_only) and written != world_size:
+        how = (
+            "without torchrun (one process)"
+            if written == 1
+            else f"with torchrun --nproc-per-node {written} newt_multitask.py ... ({written} processes in all)"
+        )
+        raise ValueError(
+            f"'{path}' was written with world size {written} and this run has world size {world_size}; resume it "
+            f"{how}, or use it with --finetune or --eval-only"
+        )
     return ckpt
+
+
+def read_checkpoint(
+    args: Args, device, tasks: list[str], embedding_dim: int, dist: Dist, vision_feature_dim: int = 0
+) -> dict:
+    """load_checkpoint; under torchrun only rank 0 reads the file, and its one-line error or the checkpoint (less
+    the per-rank replay and RNG lists, which rank 0 keeps to scatter) reach every rank, so no other machine needs
+    the file."""
+    if dist.world_size == 1:
+        return load_checkpoint(
+            args.checkpoint, device, args, tasks, embedding_dim, vision_feature_dim=vision_feature_dim
+        )
+    ckpt, error = None, None
+    if dist.is_main:
+        try:  # on the CPU: the objects sent to the other ranks must not name rank 0's GPU
+            ckpt = load_checkpoint(
+                args.checkpoint, "cpu", args, tasks, embedding_dim, dist.world_size, vision_feature_dim
+            )
+        except ValueError as exc:
+            error = str(exc)
+    error = broadcast_object(error, dist)
+    if error is not None:
+        raise ValueError(error)
+    shared = broadcast_object(
+        {k: v for k, v in ckpt.items() if k not in PER_RANK_KEYS} if ckpt else None, dist
+    )
+    return ckpt if dist.is_main else shared
 
 
 def main(args: Args):
     validate(args)
+    dist = init_distributed(args)
+    try:
+        train(args, dist)
+    finally:
+        if dist.world_size > 1:
+            torch_dist.destroy_process_group()
+
+
+def train(args: Args, dist: Dist):
     tasks = envs.resolve_tasks(args.suite, args.tasks)
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(auto if args.device == "auto" else args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but CUDA is not available; valid: auto, cpu")
+    if device.type == "cuda" and dist.world_size > 1:
+        device = torch.device("cuda", dist.local_rank)
+    if args.batch_size % dist.world_size:
+        raise ValueError(
+            f"--batch-size {args.batch_size} is not divisible by the {dist.world_size} processes (each rank samples "
+            "an equal share of the global batch)"
+        )
+    local_tasks = envs.shard_tasks(
+        len(tasks), dist.rank, dist.world_size
+    )  # more processes than tasks: one line
     # The task vectors first: a missing optional model fails here, before anything is built, with one line (what
     # the libraries print on the way, e.g. download retries, is dropped then; on success it is passed on).
     captured = io.StringIO()
@@ -1274,33 +1784,52 @@ def main(args: Args):
         task_emb = envs.task_embeddings(tasks, args.embedding)
     sys.stderr.write(captured.getvalue())
     embedding_dim = int(task_emb.shape[1])
-    ckpt = load_checkpoint(args.checkpoint, device, args, tasks, embedding_dim) if args.checkpoint else None
+    # --obs rgb: the frozen image encoder next (missing weights: one line, before anything is built)
+    vision = load_vision_encoder(args, device)
+    vision_feature_dim = 0 if vision is None else vision.feature_dim
+    rgb_dim = vision_feature_dim * args.frame_stack  # image-feature columns after the state
+    ckpt = None
+    if args.checkpoint:
+        ckpt = read_checkpoint(args, device, tasks, embedding_dim, dist, vision_feature_dim)
     resume = ckpt is not None and not (args.finetune or args.eval_only)
 
     # The replay must fit before any env is built or stepped. A resumed run keeps its replay layout even when it
-    # extends the budget (the ring then wraps).
+    # extends the budget (the ring then wraps). Under torchrun each rank holds its own envs' share.
     specs = [envs.TASKS[t] for t in tasks]
-    env_lengths = np.repeat([sp.episode_length for sp in specs], args.envs_per_task).astype(np.int64)
+    n_global = len(tasks) * args.envs_per_task  # the envs a single process steps
+    local_lengths = np.repeat([specs[t].episode_length for t in local_tasks], args.envs_per_task).astype(
+        np.int64
+    )
     obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
     capacity = ckpt["buffer_capacity"] if resume else min(args.buffer_size, max(args.total_timesteps, 1))
-    buffer_bytes = replay_bytes(capacity, env_lengths, obs_dim, action_dim)
+    buffer_bytes = replay_bytes(capacity, local_lengths, obs_dim + rgb_dim, action_dim, n_global)
+    record_bytes = (obs_dim + rgb_dim + action_dim + 1) * 4  # float32 observation, action, reward
     if not args.eval_only and buffer_bytes > free_memory(device):
         raise ValueError(
             f"the replay buffer needs {buffer_bytes / 1e9:.2f} GB for {capacity:,} transitions but {device} has "
             f"{free_memory(device) / 1e9:.2f} GB free; lower --buffer-size"
         )
 
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, encoder=args.embedding)
+    random.seed(args.seed + dist.rank)
+    np.random.seed(args.seed + dist.rank)
+    torch.manual_seed(args.seed + dist.rank)
+    # --obs rgb: every env renders its new observation inside each reset and step (infos["rgb"], "final_rgb")
+    shard = dict(rank=dist.rank, world_size=dist.world_size, render_size=envs.RENDER_SIZE if vision else None)
+    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, encoder=args.embedding, **shard)
     eval_vec = envs.make_multitask_env(
-        tasks, args.seed + EVAL_SEED_OFFSET, args.envs_per_task, encoder=args.embedding
+        tasks, args.seed + EVAL_SEED_OFFSET, args.envs_per_task, encoder=args.embedding, **shard
     )
     n = vec.num_envs
+    # Each env's index among all ranks' envs: reset seeds are seed + that index, so every env resets as it would in
+    # a single process (whose vector env gives env j the seed + j).
+    env_index = np.flatnonzero(np.isin(np.repeat(np.arange(len(tasks)), args.envs_per_task), local_tasks))
+
+    def env_seeds(seed: int) -> list[int]:
+        return [seed + int(j) for j in env_index]
+
     max_len = int(vec.episode_lengths.max())
-    learning_starts = 5 * n * max_len if args.learning_starts is None else args.learning_starts
-    eval_every = 20 * 500 * n if args.eval_every is None else args.eval_every
+    learning_starts = 5 * n_global * max_len if args.learning_starts is None else args.learning_starts
+    eval_every = 20 * 500 * n_global if args.eval_every is None else args.eval_every
     save_every = args.save_every or (5 * eval_every if eval_every else args.total_timesteps or 1)
 
     if args.run_dir:
@@ -1312,9 +1841,13 @@ def main(args: Args):
             args.suite if args.tasks is None else "-".join(tasks) if len(tasks) <= 2 else f"{len(tasks)}tasks"
         )
         run_dir = Path("runs") / f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = Path(broadcast_object(str(run_dir), dist))  # rank 0's clock names it
+    if dist.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
 
-    agent = Agent(args, vec, device)
+    agent = Agent(args, vec, device, dist, rgb_dim)
+    observer = Observer(device, vision, n, args.frame_stack)
+    eval_observer = Observer(device, vision, eval_vec.num_envs, args.frame_stack)
     if ckpt is not None:
         try:
             agent.load_state_dict(ckpt["agent"], weights_only=args.finetune)
@@ -1322,53 +1855,127 @@ def main(args: Args):
             raise ValueError(
                 f"checkpoint networks do not fit this configuration ({str(exc).splitlines()[0]})"
             ) from None
+    broadcast_state(agent.tensors(), dist)  # each rank initialised from its own seed; rank 0's weights win
     num_params = sum(p.numel() for p in agent.model.parameters() if p.requires_grad)
-    print(
-        f"newt: {len(tasks)} tasks, {n} envs, model {args.model_size} ({num_params / 1e6:.2f}M params), "
+    log = print if dist.is_main else lambda *_: None  # other ranks print only errors
+    log(
+        f"newt: {len(tasks)} tasks, {n_global} envs, model {args.model_size} ({num_params / 1e6:.2f}M params), "
         f"device {device}, run dir {run_dir}"
     )
-    print(f"task embedding: {args.embedding} ({embedding_dim}-d)")
-    if not args.eval_only:
-        print(
-            f"replay: {capacity:,} transitions, {buffer_bytes:,} bytes ({buffer_bytes / 1e9:.2f} GB) on {device}; "
-            f"observations stored at {obs_dim} of {envs.MAX_OBS_DIM} dims, actions at {action_dim} of "
-            f"{envs.MAX_ACTION_DIM}; sampling {args.sampling}"
+    if dist.world_size > 1:
+        log(
+            f"torchrun: {dist.world_size} processes, {n} envs on rank 0 (task i on rank i mod {dist.world_size}), "
+            f"{args.batch_size // dist.world_size} of every {args.batch_size} windows from each rank's replay"
         )
-    meta = run_metadata(args, device, tasks)
-    meta.update(
-        learning_starts=learning_starts,
-        eval_every=eval_every,
-        save_every=save_every,
-        num_params=num_params,
-        embedding_dim=embedding_dim,
-        buffer_capacity=capacity,
-        buffer_bytes=buffer_bytes,
-    )
+    log(f"task embedding: {args.embedding} ({embedding_dim}-d)")
+    if vision is not None:
+        log(
+            f"observations: rgb: state ({obs_dim} of {envs.MAX_OBS_DIM} dims) + {args.frame_stack} x "
+            f"{vision_feature_dim}-d CLS features of {vision.name} ({vision.num_parameters:,} params, frozen) on "
+            f"{device}, {envs.RENDER_SIZE}x{envs.RENDER_SIZE} frames encoded once per env step"
+        )
+    tb_video = args.capture_video and tensorboard_video_available()
+    if args.capture_video and not tb_video:
+        log(
+            "--capture-video: MP4 files only; TensorBoard's add_video needs moviepy 1.x (pip install "
+            "moviepy==1.0.3)"
+        )
     if not args.eval_only:
-        (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+        held = f": {capacity:,} transitions"
+        if dist.world_size > 1:  # each rank sizes and checks its own
+            held = (
+                f" per rank: {capacity * n // n_global:,} of {capacity:,} transitions on rank 0 ({n} of "
+                f"{n_global} envs)"
+            )
+        log(
+            f"replay{held}, {buffer_bytes:,} bytes ({buffer_bytes / 1e9:.2f} GB) on {device}; observations stored "
+            f"at {obs_dim} of {envs.MAX_OBS_DIM} dims, actions at {action_dim} of {envs.MAX_ACTION_DIM}; "
+            f"sampling {args.sampling}; {record_bytes:,} bytes per transition ({obs_dim + rgb_dim} observation "
+            f"floats{f', {rgb_dim} of them image features' if rgb_dim else ''})"
+        )
 
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ValueError("--track needs Weights & Biases: pip install wandb") from None
-        wandb.init(project=args.wandb_project, config=meta, name=run_dir.name, sync_tensorboard=True)
-    writer = SummaryWriter(str(run_dir))
-    eval_log = CsvLog(
-        run_dir / "eval.csv", ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-    )
+    writer = eval_log = None
+    if dist.is_main:  # rank 0 alone writes files
+        meta = run_metadata(args, device, tasks)
+        meta.update(
+            learning_starts=learning_starts,
+            eval_every=eval_every,
+            save_every=save_every,
+            num_params=num_params,
+            embedding_dim=embedding_dim,
+            buffer_capacity=capacity,
+            buffer_bytes=buffer_bytes,
+            world_size=dist.world_size,
+            bytes_per_transition=record_bytes,
+            vision_model_name=None if vision is None else vision.name,
+            vision_num_parameters=None if vision is None else vision.num_parameters,
+            vision_feature_dim=None if vision is None else vision_feature_dim,
+        )
+        if not args.eval_only:
+            (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+        if args.track:
+            try:
+                import wandb
+            except ImportError:
+                raise ValueError("--track needs Weights & Biases: pip install wandb") from None
+            wandb.init(project=args.wandb_project, config=meta, name=run_dir.name, sync_tensorboard=True)
+        writer = SummaryWriter(str(run_dir))
+        eval_log = CsvLog(
+            run_dir / "eval.csv",
+            ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"],
+        )
     start_time = time.time()
     global_step, num_updates, utd_tokens, wallclock_offset = 0, 0, 0.0, 0.0
     if resume:
         global_step, num_updates = ckpt["global_step"], ckpt["num_updates"]
         utd_tokens, wallclock_offset = ckpt["utd_tokens"], ckpt["wallclock_s"]
 
+    def write_videos(step: int, videos: dict[str, bytes]):
+        """runs/<run>/videos/<task>/step_N.mp4 (rank 0), and each to TensorBoard (a GIF, when moviepy allows) and
+        wandb (the MP4) when they are on."""
+        for name in [t for t in tasks if t in videos]:
+            path = run_dir / "videos" / name / f"step_{step}.mp4"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(videos[name])
+            if tb_video:
+                import imageio
+
+                frames = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+                writer.add_video(f"videos/{name}", frames.transpose(0, 3, 1, 2)[None], step, fps=VIDEO_FPS)
+            if args.track:
+                import wandb
+
+                wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4")})
+
+    evaluations = 0
+
     def run_eval(step: int) -> float:
+        """Every rank evaluates its own tasks; rank 0 writes all rows in task-list order and returns the average
+        score over all tasks (NaN on the other ranks). With --capture-video (every --video-every-th evaluation)
+        each rank records and encodes its own tasks' videos and rank 0 writes the gathered MP4s."""
+        nonlocal evaluations
+        videos = {} if args.capture_video and evaluations % args.video_every == 0 else None
+        evaluations += 1
         seed = args.seed + EVAL_SEED_OFFSET + step
-        rows = evaluate(agent, eval_vec, args.eval_episodes, seed, step, args.mpc and step > 0)
+        rows = evaluate(
+            agent,
+            eval_vec,
+            args.eval_episodes,
+            env_seeds(seed),
+            step,
+            args.mpc and step > 0,
+            eval_observer,
+            videos,
+        )
+        gathered = gather_object((rows, videos), dist)
+        if not dist.is_main:
+            return float("nan")
+        rows = sorted((r for part, _ in gathered for r in part), key=lambda r: tasks.index(r["task"]))
+        if videos is not None:
+            write_videos(step, {name: mp4 for _, part in gathered for name, mp4 in part.items()})
         wall = wallclock_offset + time.time() - start_time
         for r in rows:
             eval_log.write(
@@ -1394,34 +2001,64 @@ def main(args: Args):
 
     if args.eval_only:
         avg = run_eval(ckpt["global_step"])
-        print(f"final: step={ckpt['global_step']} avg_score={avg:.3f}")
+        log(f"final: step={ckpt['global_step']} avg_score={avg:.3f}")
         return
 
     buffer = EpisodeReplay(
-        capacity, vec.task_ids, vec.episode_lengths, obs_dim, action_dim, args.horizon, device, args.sampling
+        capacity,
+        vec.task_ids,
+        vec.episode_lengths,
+        obs_dim,
+        action_dim,
+        args.horizon,
+        device,
+        args.sampling,
+        total_envs=n_global,
+        feature_dim=rgb_dim,
     )
-    train_scores = deque(maxlen=max(n, 10))
+    train_scores = deque(maxlen=max(n, 10))  # this rank's (rank 0's in the progress bar)
     if resume:
+        if dist.world_size == 1:
+            mine = {k: ckpt[k] for k in PER_RANK_KEYS}
+        else:  # rank 0 read the file: each rank gets its own replay and RNG states
+            mine = scatter_object(
+                [{k: ckpt[k][r] for k in PER_RANK_KEYS} for r in range(dist.world_size)]
+                if dist.is_main
+                else None,
+                dist,
+            )
         try:
-            buffer.load_state_dict(ckpt["buffer"])
+            buffer.load_state_dict(mine["buffer"])
         except (ValueError, RuntimeError) as exc:
             raise ValueError(str(exc).splitlines()[0]) from None
-        train_scores.extend(ckpt["train_scores"])
-        set_rng_state(ckpt["rng"])
-    train_log = CsvLog(
-        run_dir / "train.csv", ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
-    )
+        if dist.is_main:
+            train_scores.extend(ckpt["train_scores"])
+        set_rng_state(mine["rng"])
+        del mine
+    train_log = None
+    if dist.is_main:
+        train_log = CsvLog(
+            run_dir / "train.csv", ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
+        )
+    # The probe: every task's states, held by rank 0 (the metrics are computed there); `probe_drawn` on every rank.
     probe = ckpt.get("probe") if resume else None
-    probe = None if probe is None else tuple(x.to(device) for x in probe)
+    probe_drawn = probe is not None
+    probe = None if probe is None or not dist.is_main else tuple(x.to(device) for x in probe)
 
     def run_repr(step: int):
-        """Draw the probe once (first evaluation past seeding with data for every task), then log its metrics."""
-        nonlocal probe
-        if probe is None and step >= learning_starts:
-            probe = draw_probe(
-                buffer, vec.task_ids, len(tasks), args.probe_size, args.seed + EVAL_SEED_OFFSET
-            )
-        if probe is None:
+        """Draw the probe once (first evaluation past seeding with data for every task: each rank draws its own
+        tasks' states, rank 0 gathers them in task order), then log its metrics (rank 0)."""
+        nonlocal probe, probe_drawn
+        if not probe_drawn and step >= learning_starts:
+            local = draw_probe(buffer, vec.task_ids, args.probe_size, args.seed + EVAL_SEED_OFFSET)
+            probe_drawn = all_ranks(local is not None, dist)
+            if probe_drawn:
+                parts = gather_object(tuple(x.cpu() for x in local), dist)
+                if dist.is_main:
+                    obs, task = (torch.cat(xs) for xs in zip(*parts, strict=True))
+                    order = torch.argsort(task, stable=True)  # a single process's order: task by task
+                    probe = (obs[order].to(device), task[order].to(device))
+        if not (probe_drawn and dist.is_main):
             return
         values, _ = probe_metrics(agent.model, *probe)
         for k, v in values.items():
@@ -1432,29 +2069,43 @@ def main(args: Args):
         )
 
     def checkpoint(step: int):
-        """step_N.pt: networks, optimizers, scale and counters; latest.pt adds what a resume needs (the replay)."""
+        """step_N.pt: networks, optimizers, scale and counters; latest.pt adds what a resume needs (the replay).
+        Under torchrun every rank's replay and RNG states are gathered to rank 0, which writes both files."""
+        rank_states = None
+        if dist.world_size > 1:
+            rank_states = gather_object(
+                {"buffer": buffer.state_dict(), "rng": rng_state(all_devices=False)}, dist
+            )
+        if not dist.is_main:
+            return
         state = {
-            "config": {**asdict(args), "tasks": tasks, "embedding_dim": embedding_dim},
+            "config": {
+                **asdict(args),
+                "tasks": tasks,
+                "embedding_dim": embedding_dim,
+                "vision_feature_dim": vision_feature_dim,
+            },
             "layout": NET_LAYOUT,
-            "agent": agent.state_dict(),
+            "world_size": dist.world_size,
             "global_step": step,
             "num_updates": num_updates,
             "utd_tokens": utd_tokens,
             "wallclock_s": wallclock_offset + time.time() - start_time,
         }
-        save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", state)
         resume_state = {
             "rng": rng_state(),
-            "buffer": buffer.state_dict(),
             "buffer_capacity": capacity,
             "train_scores": list(train_scores),
             "probe": None if probe is None else tuple(x.cpu() for x in probe),
         }
-        save_checkpoint(run_dir / "checkpoints" / "latest.pt", {**state, **resume_state})
+        step_state, latest_state = checkpoint_states(agent, buffer, state, resume_state, rank_states)
+        save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", step_state)
+        save_checkpoint(run_dir / "checkpoints" / "latest.pt", latest_state)
 
     last_avg, last_eval_step = (float("nan"), -1) if resume else (run_eval(global_step), global_step)
-    obs, _ = vec.reset(seed=args.seed + global_step)
-    buffer.start(obs)
+    obs, infos = vec.reset(seed=env_seeds(args.seed + global_step))
+    obs_t = observer.reset(obs, infos)
+    buffer.start(obs_t)
     task = torch.as_tensor(vec.task_ids, device=device)
     masks = vec.action_masks[vec.task_ids]
     prev_mean = torch.zeros(n, args.horizon, envs.MAX_ACTION_DIM, device=device)
@@ -1463,61 +2114,72 @@ def main(args: Args):
     metrics, next_log = None, (global_step // args.log_every + 1) * args.log_every
     next_eval = (global_step // eval_every + 1) * eval_every if eval_every else None
     next_save = (global_step // save_every + 1) * save_every
+    # Updates start when every rank's replay holds a window (asked of the ranks until it does: readiness never
+    # reverts), so all ranks update at the same vector steps.
+    all_ready = False
     sps_step, sps_time = global_step, time.time()
-    bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True)
+    bar = tqdm(
+        total=args.total_timesteps,
+        initial=global_step,
+        unit="step",
+        dynamic_ncols=True,
+        disable=not dist.is_main,
+    )
     while global_step < args.total_timesteps:
         if global_step < learning_starts and not args.finetune:
             actions = np.random.uniform(-1, 1, (n, envs.MAX_ACTION_DIM)).astype(np.float32)
         else:
             pi_weight.fill_(agent.pi_weight(global_step))
-            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
             use_plan = args.mpc and global_step >= learning_starts
             action, prev_mean = agent.act(obs_t, task, prev_mean, is_first, pi_weight, True, use_plan)
             actions = action.cpu().numpy()
         next_obs, rewards, term, trunc, infos = vec.step(actions)
         done = term | trunc
-        last_obs = np.where(done[:, None], infos["final_obs"], next_obs) if done.any() else next_obs
-        buffer.add(last_obs, actions * masks, rewards, done, next_obs)
+        next_t, last_t = observer.step(next_obs, infos, done)  # last: the final observation where done
+        buffer.add(last_t, actions * masks, rewards, done, next_t)
         for i in np.flatnonzero(done):
             train_scores.append(float(infos["final_info"]["score"][i]))
         is_first = torch.as_tensor(done, device=device)
-        obs = next_obs
-        global_step += n
-        bar.update(n)
+        obs_t = next_t
+        global_step += n_global
+        bar.update(n_global)
 
-        if global_step >= learning_starts and buffer.ready:
-            utd_tokens += n * args.utd
-            for _ in range(int(utd_tokens)):
-                metrics = agent.update(*buffer.sample(args.batch_size))
-                num_updates += 1
-            utd_tokens -= int(utd_tokens)
+        if global_step >= learning_starts:
+            all_ready = all_ready or all_ranks(buffer.ready, dist)
+            if all_ready:
+                utd_tokens += n_global * args.utd
+                for _ in range(int(utd_tokens)):
+                    metrics = agent.update(*buffer.sample(args.batch_size // dist.world_size))
+                    num_updates += 1
+                utd_tokens -= int(utd_tokens)
 
         if global_step >= next_log:
             next_log += args.log_every
-            sps = (global_step - sps_step) / max(time.time() - sps_time, 1e-9)
-            sps_step, sps_time = global_step, time.time()
-            avg_score = float(np.mean(train_scores)) if train_scores else float("nan")
-            writer.add_scalar("charts/sps", sps, global_step)
-            writer.add_scalar("charts/avg_score", avg_score, global_step)
-            writer.add_scalar("charts/num_updates", num_updates, global_step)
-            values = {k: float(v) for k, v in metrics.items()} if metrics is not None else {}
-            for k, v in values.items():
-                writer.add_scalar(
-                    f"charts/{k}" if k in ("q_mean", "pi_scale", "pi_entropy") else f"losses/{k}",
-                    v,
-                    global_step,
+            values = mean_over_ranks(metrics, dist) if metrics is not None else {}
+            if dist.is_main:
+                sps = (global_step - sps_step) / max(time.time() - sps_time, 1e-9)
+                sps_step, sps_time = global_step, time.time()
+                avg_score = float(np.mean(train_scores)) if train_scores else float("nan")
+                writer.add_scalar("charts/sps", sps, global_step)
+                writer.add_scalar("charts/avg_score", avg_score, global_step)
+                writer.add_scalar("charts/num_updates", num_updates, global_step)
+                for k, v in values.items():
+                    writer.add_scalar(
+                        f"charts/{k}" if k in ("q_mean", "pi_scale", "pi_entropy") else f"losses/{k}",
+                        v,
+                        global_step,
+                    )
+                train_log.write(
+                    [
+                        global_step,
+                        f"{wallclock_offset + time.time() - start_time:.1f}",
+                        f"{sps:.1f}",
+                        fmt(avg_score),
+                        *[fmt(values.get(k)) for k in TRAIN_METRICS],
+                        *[""] * len(REPR_METRICS),
+                    ]
                 )
-            train_log.write(
-                [
-                    global_step,
-                    f"{wallclock_offset + time.time() - start_time:.1f}",
-                    f"{sps:.1f}",
-                    fmt(avg_score),
-                    *[fmt(values.get(k)) for k in TRAIN_METRICS],
-                    *[""] * len(REPR_METRICS),
-                ]
-            )
-            bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_avg:.3f}")
+                bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_avg:.3f}")
         if next_eval is not None and global_step >= next_eval:
             next_eval += eval_every
             last_avg, last_eval_step = run_eval(global_step), global_step
@@ -1530,7 +2192,7 @@ def main(args: Args):
     if last_eval_step != global_step:
         last_avg = run_eval(global_step)
         run_repr(global_step)
-    if args.save_features and probe is not None:
+    if args.save_features and probe is not None:  # rank 0
         z = probe_metrics(agent.model, *probe)[1]
         np.savez(
             run_dir / "features.npz",
@@ -1539,10 +2201,17 @@ def main(args: Args):
             task_names=np.array(tasks, dtype=str),
         )
     checkpoint(global_step)
-    writer.close()
+    if dist.world_size > 1:
+        if not weights_identical(agent.tensors(), dist):
+            raise ValueError(
+                f"the {dist.world_size} ranks' network weights diverged (compared with rank 0's)"
+            )
+        log(f"weights identical on all {dist.world_size} ranks")
+    if writer is not None:
+        writer.close()
     vec.close()
     eval_vec.close()
-    print(f"final: step={global_step} avg_score={last_avg:.3f}")
+    log(f"final: step={global_step} avg_score={last_avg:.3f}")
 
 
 if __name__ == "__main__":

@@ -45,7 +45,9 @@ LABELS = {
 }
 STYLES = {"mrq_multitask": "-", "newt_multitask": "--", "td3_multitask": ":", "ppo_mbrep": "-."}
 MODEL_SIZES = ["small", "medium", "base", "large", "xlarge"]
-SETTING_KEYS = ("suite", "tasks", "env_id", "preset", "model_size", "utd", "mb_rep", "mpc", "encoder")
+SETTING_KEYS = ("suite", "tasks", "env_id", "preset", "model_size", "utd", "mb_rep", "mpc", "encoder", "obs",
+                "frame_stack")  # fmt: skip
+SETTING_DEFAULTS = {"obs": "state", "frame_stack": 1}  # runs written before the flags existed
 METRIC_PREFIXES = {
     "srank_": "SRank",
     "pca95_": "95%-d (principal components)",
@@ -72,7 +74,9 @@ class Run:
     def setting(self, *exclude: str) -> tuple:
         """The settings that define an experiment (seeds of one setting are pooled), less the `exclude` keys."""
         return tuple(
-            (k, json.dumps(self.config.get(k), sort_keys=True)) for k in SETTING_KEYS if k not in exclude
+            (k, json.dumps(self.config.get(k, SETTING_DEFAULTS.get(k)), sort_keys=True))
+            for k in SETTING_KEYS
+            if k not in exclude
         )
 
 
@@ -197,6 +201,7 @@ def _group(runs) -> dict[tuple, list[Run]]:
 def _label(members: list[Run]) -> str:
     c = members[0].config
     extra = [f"{k}={c[k]}" for k in ("model_size", "utd", "preset") if k in c]
+    extra += ["obs=rgb"] if c.get("obs") == "rgb" else []
     return f"{members[0].label} " + " ".join(extra)
 
 

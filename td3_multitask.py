@@ -72,6 +72,37 @@ the start. The buffer's size in bytes (21 DMControl envs at 10M steps: 3.71e9 by
 device are printed at start, and a buffer that does not fit in 90% of the device's free memory is refused before
 any env is built.
 
+Pixels (`--obs rgb`; default `--obs state`, whose runs are unchanged). Newt trains MMBench's rgb tasks on a frozen
+DINOv2 (`facebook/dinov2-base`, the CLS token of a 224 x 224 frame, 768-d) and feeds those features *beside* the
+state: its encoder's input is [s, e, f] (nicklashansen/newt `tdmpc2/common/world_model.py` encode() and
+`common/layers.py` enc(): state + task_dim + rgb width). TD3 has no encoder, so its networks take that same
+input: the actor sees [s, f, e] and every critic [s, f, e, a], with s the padded state (128), f the features of
+the last `--frame-stack` frames (Newt stacks features, envs.FeatureStack; default 1) and e the task embedding
+(the order inside the first layer's input is immaterial to an MLP). The widths of the size table stay; only the
+first layers grow (768 x (hidden + ensemble x hidden) more weights), and the MR.Q count printed beside ours adds
+the same 768 inputs to its encoder. Each vector env renders every step (`render_size=224`); this step's frames
+(infos["rgb"], the next observations) and the finished episodes' last frames (infos["final_rgb"], the true last
+observations for the bootstrap target) are encoded in one batch per env step on the training device, without
+gradients (float32 as in Newt; `--vision-bf16` runs it under bf16 autocast on CUDA). The encoder is `envs.VisionEncoder`: weights from
+`--vision-model` (a folder with config.json and the weights, or a name in the local Hugging Face cache), never
+downloaded; missing ones stop the run before anything starts, in one line (exit 2). The replay buffer stores
+the features, not pixels: a record's observation is the mixture's widest native state + 768 x frame-stack
+floats (21 DMControl tasks: 370 bytes a record for state, 370 + 3,072 = 3,442 for rgb; the buffer line prints
+the record size). config.json records the vision model, its parameter count and feature dimension; a
+checkpoint loads only into a run with the same `--obs`, `--frame-stack` and feature dimension. Under torchrun
+each rank renders and encodes its own envs (one encoder per rank).
+
+Videos (`--capture-video`, every `--video-every` k-th evaluation, the first included). The first evaluation
+episode of every task is recorded: the frames the policy acted on, from the reset frame to the frame before the
+last step, so a video has exactly the episode's length in frames (224 x 224, 15 fps). `--obs rgb` records its
+observation frames; a state run renders only those recorded episodes (on demand), so it pays nothing otherwise.
+Files: runs/<run>/videos/<task>/step_N.mp4 (envs.write_video, H.264); TensorBoard `video/<task>` when
+SummaryWriter.add_video can run (it needs moviepy 1.x: `pip install moviepy==1.0.3` adds only moviepy, decorator
+4.4.2 and proglog and keeps every pin; a line at start says when it is missing) and wandb `video/<task>` under
+`--track`. Under torchrun each rank records its own tasks, encodes their MP4s (a few hundred kB each) and
+sends the bytes to rank 0, which alone writes files and logs (so every task gets its video; no frames cross
+processes).
+
 Runs. A resume (`--checkpoint .../latest.pt`, same tasks, sizes, horizon, envs per task and buffer) restores
 networks, optimizers, RunningScale, counters, RNG states and the replay buffer, so it continues the same run;
 only the envs restart their episodes (their states are not saved) and the interrupted episodes end at their last
@@ -88,6 +119,27 @@ evaluation then adds one train.csv row (and TensorBoard `repr/*`) with srank / p
 of the actor's and the critic's hidden units. `--save-features` writes those features with their task ids to
 features.npz at the end.
 
+Several GPUs. The script runs data-parallel under torchrun (without WORLD_SIZE it is one process as before):
+    torchrun --nproc-per-node 4 td3_multitask.py --suite dmcontrol --model-size large --utd 2
+    torchrun --nnodes 2 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST:29500 td3_multitask.py --suite dmcontrol
+One process per device (LOCAL_RANK picks the GPU; NCCL on CUDA, gloo on CPU, `--dist-timeout` on every
+collective). Task i runs on rank i mod world size, in train and eval envs, and each rank keeps the replay of its
+own envs (the single-process rings, so the buffer splits across ranks); every count (`--utd`, learning starts,
+eval / save / log intervals, total timesteps) is of all ranks' env steps, so all ranks update at the same steps.
+Weights start as rank 0's (broadcast) and stay identical: `--batch-size` is the global batch, each rank samples
+batch / world windows from its own buffer (so each rank's tasks get 1/world of every batch, as in Newt's
+multi-GPU trainer, rather than the share a single buffer gives them), and the gradients of the critic, and of the
+actor on its (delayed) steps, are averaged in one flat all-reduce each. The update reads two batch statistics,
+both over the global batch (one all-gather): the P5 / P95 of Q for the RunningScale and the number of real
+action dims that normalises the pre-activation penalty. The two critic members come from a generator seeded
+from --seed, the same on every rank. Seeds are --seed + rank (torch, numpy, python); each env keeps its
+single-process seed. Rank 0 alone writes files and prints; each rank evaluates its own tasks and rank 0 writes
+all rows (and the representation metrics over every rank's probe states); train metrics are the mean over
+ranks. step_N.pt holds rank 0's networks, optimizers, scale and counters and "world_size"; latest.pt adds the
+replay buffers and RNG states as lists indexed by rank. A resume needs the same world size (only rank 0 reads
+the file); `--finetune` and `--eval-only` take a distributed checkpoint in a single process or under torchrun.
+At the end the ranks check that their weights are bit-identical ("weights identical on all N ranks").
+
 UTD is counted over all envs, so a single-task run gets only 0.075 updates per env step (1,312 updates in
 20k steps; cartpole-balance scored 0.38 there). The learning check (tests/test_td3.py, marker slow) therefore
 uses `--utd 0.5 --batch-size 128`, which draws about as many samples per env step as the preset (64 vs 77).
@@ -98,6 +150,7 @@ Usage:
     python td3_multitask.py --checkpoint runs/RUN/checkpoints/latest.pt --suite dmcontrol           # resume
     python td3_multitask.py --checkpoint CKPT --finetune --tasks walker-run-backward               # finetune
     python td3_multitask.py --checkpoint CKPT --eval-only --suite dmcontrol                         # evaluate
+    python td3_multitask.py --suite dmcontrol --obs rgb --capture-video --video-every 5            # pixels
 """
 
 from __future__ import annotations
@@ -117,12 +170,14 @@ import sys
 import time
 import typing
 from dataclasses import asdict, dataclass
+from datetime import timedelta
 from importlib import metadata
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
+import torch.distributed as tdist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -214,6 +269,24 @@ class Args:
     """probe states per task (drawn once from the replay buffer) for the representation metrics"""
     save_features: bool = False
     """write the probe features with their task ids to <run_dir>/features.npz at the end of the run"""
+    dist_timeout: float = 600.0
+    """seconds a process waits for the others in a collective before the whole job fails (torchrun only)"""
+    obs: Literal["state", "rgb"] = "state"
+    """network observation: the padded state; or (rgb) the padded state and the frozen DINOv2 features of a
+    224 x 224 frame, as Newt's encoder input (module docstring)"""
+    vision_model: str = envs.VISION_MODEL
+    """--obs rgb: a folder holding config.json and the weights, or a model name in the local Hugging Face
+    cache (never downloaded)"""
+    frame_stack: int = 1
+    """--obs rgb: feature vectors of the last k frames per observation (Newt stacks features; Newt's default 1)"""
+    vision_bf16: bool = False
+    """--obs rgb: run the frozen encoder under bf16 autocast (CUDA only; Newt runs it in float32; features stored
+    as float32)"""
+    capture_video: bool = False
+    """MP4 of the first evaluation episode of every task, runs/<run>/videos/<task>/step_N.mp4 (and TensorBoard
+    / wandb videos when they are on)"""
+    video_every: int = 1
+    """with --capture-video: record every k-th evaluation (the first is always recorded)"""
 
 
 def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
@@ -279,11 +352,14 @@ SEEDING_ROUNDS = 5
 SCALE_TAU = 0.01  # RunningScale's own rate (Newt), independent of the target tau
 EVAL_SEED_OFFSET = 10_000  # evaluation at step N resets its envs with seed + 10,000 + N (as mrq_multitask.py)
 DEFAULT_BUFFER_STEPS = 10_000_000
+RENDER_SIZE = envs.RENDER_SIZE  # 224 x 224 frames, MMBench's rgb observations (and the videos)
+VIDEO_FPS = 15
 FREE_MEMORY_SHARE = 0.9  # of the device's free memory the buffer may take (the rest: networks, batches)
 
 
-def mrq_param_count(size: str, task_dim: int, num_bins: int = NUM_BINS) -> int:
-    """Parameters of ScaleMRL's MR.Q at `size` (online networks; LayerNorms affine as in Newt's NormedLinear)."""
+def mrq_param_count(size: str, task_dim: int, num_bins: int = NUM_BINS, feature_dim: int = 0) -> int:
+    """Parameters of ScaleMRL's MR.Q at `size` (online networks; LayerNorms affine as in Newt's NormedLinear);
+    `feature_dim` image features join its encoder's input under --obs rgb, as in Newt."""
     c = MRQ_SIZES[size]
 
     def linear(i, o):
@@ -295,7 +371,7 @@ def mrq_param_count(size: str, task_dim: int, num_bins: int = NUM_BINS) -> int:
         )
 
     e, m, z = c["enc_dim"], c["mlp_dim"], c["latent_dim"]
-    encoder = mlp(envs.MAX_OBS_DIM + task_dim, [e] * max(c["num_enc_layers"] - 1, 1), z) + 2 * z
+    encoder = mlp(envs.MAX_OBS_DIM + feature_dim + task_dim, [e] * max(c["num_enc_layers"] - 1, 1), z) + 2 * z
     za = linear(envs.MAX_ACTION_DIM, MRQ_ZA_DIM)
     zsa = mlp(z + MRQ_ZA_DIM, [m, m], z)
     head = linear(
@@ -304,6 +380,147 @@ def mrq_param_count(size: str, task_dim: int, num_bins: int = NUM_BINS) -> int:
     q_ensemble = c["num_q"] * mlp(z, [m, m], num_bins)
     policy = mlp(z + task_dim, [m, m], envs.MAX_ACTION_DIM)
     return encoder + za + zsa + head + q_ensemble + policy
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Several processes (torchrun): the few collectives of data-parallel training
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a torchrun job; Dist() (rank 0 of 1, no group) without torchrun."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    group: typing.Any = None
+    """gloo process group for the object collectives (rows, checkpoints); None in a single process"""
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def env_world_size() -> int:
+    """The number of processes torchrun started (1 without torchrun), known before any process group exists."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def init_distributed(args: Args) -> Dist:
+    """Join the torchrun job (NCCL on CUDA, gloo on CPU; LOCAL_RANK picks the GPU); Dist() without torchrun."""
+    if env_world_size() == 1:
+        return Dist()
+    local_rank = int(os.environ["LOCAL_RANK"])
+    cuda = args.device != "cpu" and torch.cuda.is_available()
+    if cuda:
+        torch.cuda.set_device(local_rank)
+    timeout = timedelta(seconds=args.dist_timeout)  # a hung rank fails the job instead of blocking it forever
+    tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+    group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
+    return Dist(tdist.get_rank(), tdist.get_world_size(), local_rank, group)
+
+
+def average_gradients(params: list[torch.Tensor], dist: Dist) -> None:
+    """Mean of the ranks' gradients in place: one flat all-reduce (a missing gradient counts as zeros)."""
+    if dist.world_size == 1:
+        return
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    grads = [p.grad for p in params]
+    flat = torch._utils._flatten_dense_tensors(grads)
+    tdist.all_reduce(flat)
+    flat /= dist.world_size
+    torch._foreach_copy_(grads, torch._utils._unflatten_dense_tensors(flat, grads))
+
+
+@torch.compiler.disable
+def _all_gather(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
+    tdist.all_gather_single(out, x.contiguous())  # all_gather_into_tensor's name since torch 2.13
+    return out
+
+
+def all_ranks(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    """Every rank's x (same shape on all) concatenated along dim 0 in rank order; x itself in one process."""
+    return x if dist.world_size == 1 else _all_gather(x, dist)
+
+
+def broadcast_state(module: nn.Module, dist: Dist) -> None:
+    """Rank 0's parameters and buffers (targets and the running scale included) on every rank; once, at start."""
+    if dist.world_size == 1:
+        return
+    for tensor in module.state_dict().values():  # detached views: the broadcast writes into the module
+        tdist.broadcast(tensor, src=0)
+
+
+def broadcast_object(obj, dist: Dist):
+    """Rank 0's `obj` on every rank (picklable; over the gloo group)."""
+    if dist.world_size == 1:
+        return obj
+    box = [obj]
+    tdist.broadcast_object_list(box, src=0, group=dist.group)
+    return box[0]
+
+
+def gather_to_main(obj, dist: Dist):
+    """A list of every rank's `obj` on rank 0 (None elsewhere); `obj` itself in a single process."""
+    if dist.world_size == 1:
+        return obj
+    out = [None] * dist.world_size if dist.is_main else None
+    tdist.gather_object(obj, out, dst=0, group=dist.group)
+    return out
+
+
+def scatter_from_main(objs: list | None, dist: Dist):
+    """objs[r] (a list on rank 0) on rank r."""
+    if dist.world_size == 1:
+        return objs
+    out = [None]
+    tdist.scatter_object_list(out, objs if dist.is_main else None, src=0, group=dist.group)
+    return out[0]
+
+
+def fail_on_any_rank(error: str | None, dist: Dist) -> None:
+    """Every rank exits 2 with the first rank's error, if any rank has one (no rank is left in a collective)."""
+    if dist.world_size > 1:
+        errors = [None] * dist.world_size
+        tdist.all_gather_object(errors, error, group=dist.group)
+        error = next((e for e in errors if e is not None), None)
+    if error is not None:
+        fail(error)
+
+
+def weights_identical(module: nn.Module, dist: Dist) -> bool:
+    """Whether every rank's parameters and buffers equal rank 0's bit for bit (True in a single process)."""
+    if dist.world_size == 1:
+        return True
+    mine = torch._utils._flatten_dense_tensors([t.detach() for t in module.state_dict().values()])
+    main = mine.clone()
+    tdist.broadcast(main, src=0)
+    same = torch.tensor([int(torch.equal(mine, main))], device=mine.device)
+    tdist.all_reduce(same, op=tdist.ReduceOp.MIN)
+    return bool(same.item())
+
+
+def gather_probe(probe: dict[str, torch.Tensor], dist: Dist) -> dict[str, torch.Tensor]:
+    """Every rank's probe states (drawn from its own tasks' buffer) on every rank, grouped by task id in task
+    order as a single process draws them; the probe set is small (probe_size states per task)."""
+    if dist.world_size == 1:
+        return probe
+    parts = [None] * dist.world_size
+    tdist.all_gather_object(parts, {k: v.cpu() for k, v in probe.items()}, group=dist.group)
+    whole = {k: torch.cat([part[k] for part in parts]) for k in probe}
+    order = torch.argsort(whole["task"], stable=True)
+    return {k: v[order].to(probe[k].device) for k, v in whole.items()}
+
+
+def env_seeds(seed: int, task_ids: np.ndarray, envs_per_task: int) -> list[int]:
+    """reset() seeds of a vector env that may hold only this rank's share of the envs: each env gets the seed
+    it has in the single-process env (gymnasium's reset(seed=s) seeds sub-env j with s + j)."""
+    index = np.asarray(task_ids) * envs_per_task + np.arange(len(task_ids)) % envs_per_task
+    return (seed + index).tolist()
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -352,11 +569,11 @@ def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> nn.Seque
 
 
 class Actor(nn.Module):
-    """pi([s, e]) -> pre-tanh action (B, 16)."""
+    """pi([s, e]) -> pre-tanh action (B, 16); s is `obs_dim` wide (128, or 128 + image features under rgb)."""
 
-    def __init__(self, task_dim: int, hidden_dim: int, num_layers: int):
+    def __init__(self, task_dim: int, hidden_dim: int, num_layers: int, obs_dim: int = envs.MAX_OBS_DIM):
         super().__init__()
-        self.net = mlp(envs.MAX_OBS_DIM + task_dim, hidden_dim, num_layers, envs.MAX_ACTION_DIM)
+        self.net = mlp(obs_dim + task_dim, hidden_dim, num_layers, envs.MAX_ACTION_DIM)
 
     def forward(self, obs_task: torch.Tensor) -> torch.Tensor:
         return self.net(obs_task)
@@ -369,10 +586,11 @@ class CriticEnsemble(nn.Module):
     Output (E, B, NUM_BINS) logits, or (E, B, 1) for a scalar critic.
     """
 
-    def __init__(self, task_dim: int, hidden_dim: int, num_layers: int, num_q: int, out_dim: int):
+    def __init__(self, task_dim: int, hidden_dim: int, num_layers: int, num_q: int, out_dim: int,
+                 obs_dim: int = envs.MAX_OBS_DIM):  # fmt: skip
         super().__init__()
         self.num_q = num_q
-        dims = [envs.MAX_OBS_DIM + task_dim + envs.MAX_ACTION_DIM] + [hidden_dim] * num_layers + [out_dim]
+        dims = [obs_dim + task_dim + envs.MAX_ACTION_DIM] + [hidden_dim] * num_layers + [out_dim]
         self.weights = nn.ParameterList(
             nn.Parameter(torch.empty(num_q, a, b)) for a, b in zip(dims[:-1], dims[1:], strict=True)
         )
@@ -481,6 +699,10 @@ class ReplayBuffer:
     stored episode, the number of its valid starts (0 elsewhere); the open episode of each env counts the
     windows it has so far. Overwriting the oldest record of a ring removes at most that start, and the count
     moves one slot on.
+
+    Observations come in and go out at the networks' width, the padded state (128) followed by
+    `feature_dim` image features under --obs rgb; a record keeps the first `obs_dim` state dims (the mixture's
+    widest) and the features, so obs is stored `obs_dim + feature_dim` wide.
     """
 
     # (width, dtype) of every per-record tensor; None = one value per record. `obs` / `action` widths are set
@@ -491,14 +713,15 @@ class ReplayBuffer:
     SAMPLING_BYTES = 4  # per record: the int32 cumulative sum of a draw
 
     def __init__(self, num_envs: int, capacity: int, horizon: int, env_tasks, obs_dim: int, action_dim: int,
-                 sampling: str, device: torch.device | str):  # fmt: skip
+                 sampling: str, device: torch.device | str, feature_dim: int = 0):  # fmt: skip
         if sampling not in ("episodes", "windows"):
             raise ValueError(f"unknown sampling '{sampling}'; valid: episodes, windows")
         self.num_envs, self.capacity, self.horizon, self.sampling = num_envs, capacity, horizon, sampling
         self.obs_dim, self.action_dim, self.device = obs_dim, action_dim, torch.device(device)
+        self.feature_dim = feature_dim
         n = num_envs * capacity
         for name, (width, dtype) in self.FIELDS.items():
-            width = {"obs": obs_dim, "action": action_dim}.get(name, width)
+            width = {"obs": obs_dim + feature_dim, "action": action_dim}.get(name, width)
             shape = (n,) if width is None else (n, width)
             setattr(self, name, torch.zeros(shape, dtype=dtype, device=self.device))
         self.env_tasks = torch.as_tensor(np.asarray(env_tasks), dtype=torch.long, device=self.device)
@@ -510,11 +733,11 @@ class ReplayBuffer:
         self.marks_csum = None  # cumulative count of the sampled marks, kept until the buffer changes
 
     @classmethod
-    def nbytes(cls, num_envs: int, capacity: int, obs_dim: int, action_dim: int) -> int:
+    def nbytes(cls, num_envs: int, capacity: int, obs_dim: int, action_dim: int, feature_dim: int = 0) -> int:
         """Bytes of the buffer's tensors (what __init__ allocates)."""
         per_record = 0
         for name, (width, dtype) in cls.FIELDS.items():
-            width = {"obs": obs_dim, "action": action_dim}.get(name, width)
+            width = {"obs": obs_dim + feature_dim, "action": action_dim}.get(name, width)
             per_record += (width or 1) * torch.empty((), dtype=dtype).element_size()
         return num_envs * capacity * per_record
 
@@ -524,7 +747,24 @@ class ReplayBuffer:
         return steps_per_env + -(-steps_per_env // shortest_episode) + 1
 
     def _t(self, x, dtype=torch.float32) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
+        x = x if isinstance(x, torch.Tensor) else np.asarray(x)
+        return torch.as_tensor(x, dtype=dtype, device=self.device)
+
+    def _stored(self, obs, rows: np.ndarray | None = None) -> torch.Tensor:
+        """Network-width observations (an array, or a tensor under --obs rgb) -> the stored columns."""
+        obs = obs if isinstance(obs, torch.Tensor) else np.asarray(obs)
+        if rows is not None:
+            obs = obs[torch.as_tensor(rows) if isinstance(obs, torch.Tensor) else rows]
+        if not self.feature_dim:
+            return self._t(obs[:, : self.obs_dim])
+        obs = self._t(obs)
+        return torch.cat([obs[:, : self.obs_dim], obs[:, envs.MAX_OBS_DIM :]], 1)
+
+    def _widen(self, obs: torch.Tensor) -> torch.Tensor:
+        """Stored observations (..., obs_dim + feature_dim) -> the networks' (..., 128 + feature_dim)."""
+        state = obs[..., : self.obs_dim] if self.feature_dim else obs
+        state = F.pad(state, (0, envs.MAX_OBS_DIM - self.obs_dim))
+        return torch.cat([state, obs[..., self.obs_dim :]], -1) if self.feature_dim else state
 
     def _overwrite(self, slot: torch.Tensor) -> None:
         """The records at `slot` (one per env) are about to be replaced: their window starts leave the buffer.
@@ -545,7 +785,7 @@ class ReplayBuffer:
         self.marks_csum = None
         slot = self._t(self.base + self.pos, torch.long)
         self._overwrite(slot)
-        self.obs[slot] = self._t(np.asarray(obs)[:, : self.obs_dim])
+        self.obs[slot] = self._stored(obs)
         self.action[slot] = self._t(np.asarray(action)[:, : self.action_dim])
         self.reward[slot], self.terminated[slot] = self._t(reward), self._t(terminated, torch.bool)
         self.ep_len += 1
@@ -562,7 +802,7 @@ class ReplayBuffer:
         if len(done):
             final = self._t(self.base[done] + self.pos[done], torch.long)
             self._overwrite(final)
-            self.obs[final] = self._t(np.asarray(final_obs)[done, : self.obs_dim])
+            self.obs[final] = self._stored(final_obs, done)
             self.action[final], self.reward[final], self.terminated[final] = 0.0, 0.0, False
             # the final observation completes the window of start last - (horizon - 1); after a termination
             # the later starts count too (their steps past the end are masked)
@@ -603,13 +843,14 @@ class ReplayBuffer:
         return idx - idx % self.capacity + slot
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-        """Windows at the networks' widths: obs, next_obs (B, 128); action (B, 16); reward, terminated (B, H)"""
+        """Windows at the networks' widths: obs, next_obs (B, 128 + feature_dim); action (B, 16); reward,
+        terminated (B, H)"""
         start = self.sample_starts(batch_size)
         env, slot = start // self.capacity, start % self.capacity
         steps = (slot[:, None] + torch.arange(self.horizon + 1, device=self.device)) % self.capacity
         rows = env[:, None] * self.capacity + steps
         obs = take(self.obs, torch.stack([rows[:, 0], rows[:, -1]]))
-        obs = F.pad(obs, (0, envs.MAX_OBS_DIM - self.obs_dim))
+        obs = self._widen(obs)
         return {
             "obs": obs[0],
             "action": F.pad(take(self.action, start), (0, envs.MAX_ACTION_DIM - self.action_dim)),
@@ -628,7 +869,7 @@ class ReplayBuffer:
         for k in env_task.unique().tolist():
             idx = torch.nonzero(written & (env_task == k)).squeeze(1)
             pick = idx[torch.randperm(len(idx), generator=gen)[:per_task]].to(self.device)
-            obs.append(F.pad(self.obs[pick], (0, envs.MAX_OBS_DIM - self.obs_dim)))
+            obs.append(self._widen(self.obs[pick]))
             task.append(torch.full((len(pick),), k, dtype=torch.long, device=self.device))
         return {"obs": torch.cat(obs), "task": torch.cat(task)}
 
@@ -642,7 +883,7 @@ class ReplayBuffer:
         return dict({k: rows(getattr(self, k)) for k in self.FIELDS}, capacity=self.capacity, **host)
 
     def load_state_dict(self, state: dict) -> None:
-        shape = (self.num_envs, self.capacity, self.obs_dim, self.action_dim)
+        shape = (self.num_envs, self.capacity, self.obs_dim + self.feature_dim, self.action_dim)
         saved = (*state["obs"].shape[:1], state["capacity"], state["obs"].shape[2], state["action"].shape[2])
         if saved != shape:
             raise ValueError(
@@ -657,6 +898,68 @@ class ReplayBuffer:
         for k in ("pos", "ep_len", "ep_first", "count"):
             setattr(self, k, state[k].copy())
         self.marks_csum = None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Pixel observations (--obs rgb) and videos (--capture-video)
+# ----------------------------------------------------------------------------------------------------------
+
+
+class PixelObservations:
+    """--obs rgb for one vector env made with render_size: the networks' observation [s, f] of every env.
+
+    s is the padded state (128) and f the frozen encoder's features of the env's last `frame_stack` frames
+    (envs.FeatureStack), computed on the training device once per env step: this step's frames (infos["rgb"],
+    the next observations) and the finished episodes' last frames (infos["final_rgb"]) in one batch."""
+
+    def __init__(self, encoder, num_envs: int, frame_stack: int, device: torch.device):
+        self.encoder, self.device = encoder, device
+        self.stack = envs.FeatureStack(num_envs, frame_stack, encoder.feature_dim, device)
+
+    def reset(self, obs: np.ndarray, info: dict) -> torch.Tensor:
+        features = self.stack.reset(self.encoder.encode(info["rgb"]))
+        return torch.cat([torch.as_tensor(obs, device=self.device), features], -1)
+
+    def step(
+        self, obs: np.ndarray, infos: dict, done: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(next observations, the finished episodes' last observations (rows flagged by `done`) or None)."""
+        ended = np.flatnonzero(done)
+        frames = infos["rgb"] if not len(ended) else np.concatenate([infos["rgb"], infos["final_rgb"][ended]])
+        encoded = self.encoder.encode(frames)
+        n = len(obs)
+        final = None
+        if len(ended):
+            final = torch.zeros_like(encoded[:n])
+            final[torch.as_tensor(ended, device=self.device)] = encoded[n:]
+        features, final_features = self.stack.step(encoded[:n], torch.as_tensor(done), final)
+        next_obs = torch.cat([torch.as_tensor(obs, device=self.device), features], -1)
+        if final_features is None:
+            return next_obs, None
+        final_obs = torch.as_tensor(infos["final_obs"], device=self.device)
+        return next_obs, torch.cat([final_obs, final_features], -1)
+
+
+def mp4_bytes(frames: np.ndarray) -> bytes:
+    """(T, H, W, 3) uint8 frames as the bytes of an H.264 MP4 (envs.write_video into a temporary file)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        return envs.write_video(Path(folder) / "episode.mp4", frames, fps=VIDEO_FPS).read_bytes()
+
+
+def tensorboard_video_support() -> bool:
+    """SummaryWriter.add_video imports `moviepy.editor`, which only moviepy 1.x has (torch prints and skips
+    otherwise)."""
+    import importlib.util
+
+    try:
+        return (
+            importlib.util.find_spec("moviepy") is not None
+            and importlib.util.find_spec("moviepy.editor") is not None
+        )
+    except (ImportError, ValueError):
+        return False
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -681,9 +984,12 @@ def nstep_target(
     return ret + alive[:, -1] * powers[:, -1] * next_q.min(0).values
 
 
-def two_members(num_q: int, device) -> torch.Tensor | None:
-    """Two distinct random ensemble members (Newt's Q reduction); None (= both) for a twin critic, as MR.Q."""
-    return None if num_q == 2 else torch.randperm(num_q, device=device)[:2]
+def two_members(num_q: int, generator: torch.Generator) -> torch.Tensor | None:
+    """Two distinct random ensemble members (Newt's Q reduction); None (= both) for a twin critic, as MR.Q.
+
+    Drawn from the agent's own generator, seeded from --seed alike on every rank, so that all ranks of a
+    torchrun job evaluate the same two members without a collective (the per-rank global RNGs differ)."""
+    return None if num_q == 2 else torch.randperm(num_q, generator=generator, device=generator.device)[:2]
 
 
 @torch.no_grad()
@@ -704,9 +1010,13 @@ class TD3Agent(nn.Module):
         num_layers: int,
         num_q: int,
         device: torch.device | str = "cpu",
+        dist: Dist | None = None,
+        obs_dim: int = envs.MAX_OBS_DIM,
     ):
         super().__init__()
         self.args, self.num_updates = args, 0
+        self.dist = dist or Dist()
+        self.member_gen = torch.Generator(device=device).manual_seed(args.seed)
         self.register_buffer("task_emb", torch.as_tensor(task_embeddings, dtype=torch.float32))
         self.register_buffer("action_mask", torch.as_tensor(action_masks, dtype=torch.float32))
         self.register_buffer("discount", torch.as_tensor(discounts, dtype=torch.float32))
@@ -714,9 +1024,9 @@ class TD3Agent(nn.Module):
         self.register_buffer("bins", torch.linspace(VMIN, VMAX, NUM_BINS))
         self.register_buffer("quantiles", torch.tensor([0.05, 0.95]))
         task_dim = self.task_emb.shape[1]
-        self.actor = Actor(task_dim, hidden_dim, num_layers)
+        self.actor = Actor(task_dim, hidden_dim, num_layers, obs_dim)
         self.critic = CriticEnsemble(
-            task_dim, hidden_dim, num_layers, num_q, NUM_BINS if args.distributional else 1
+            task_dim, hidden_dim, num_layers, num_q, NUM_BINS if args.distributional else 1, obs_dim
         )
         self.apply(init_weights)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
@@ -725,8 +1035,9 @@ class TD3Agent(nn.Module):
         opt = dict(
             lr=args.lr, weight_decay=args.weight_decay, fused=torch.device(device).type in ("cpu", "cuda")
         )
-        self.actor_opt = torch.optim.AdamW(self.actor.parameters(), **opt)
-        self.critic_opt = torch.optim.AdamW(self.critic.parameters(), **opt)
+        self.actor_params, self.critic_params = list(self.actor.parameters()), list(self.critic.parameters())
+        self.actor_opt = torch.optim.AdamW(self.actor_params, **opt)
+        self.critic_opt = torch.optim.AdamW(self.critic_params, **opt)
         self.act_fn, self.critic_loss_fn, self.actor_loss_fn = self._act, self.critic_loss, self.actor_loss
         if args.compile:
             self.act_fn, self.critic_loss_fn, self.actor_loss_fn = map(
@@ -749,14 +1060,15 @@ class TD3Agent(nn.Module):
     def act(self, obs: torch.Tensor, task: torch.Tensor, explore: bool) -> torch.Tensor:
         return self.act_fn(obs, task, explore)
 
-    def critic_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def critic_loss(
+        self, batch: dict[str, torch.Tensor], members: torch.Tensor | None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         a, task = self.args, batch["task"]
         emb, mask = self.task_emb[task], self.action_mask[task]
         with torch.no_grad():
             next_state = torch.cat([batch["next_obs"], emb], -1)
             mean_action = torch.tanh(self.actor_target(next_state))
             next_action = smoothed_action(mean_action, mask, a.target_policy_noise, a.noise_clip)
-            members = two_members(self.critic.num_q, self.bins.device)
             next_q = self.q_values(self.critic_target(torch.cat([next_state, next_action], -1), members))
             target = nstep_target(batch["reward"], batch["terminated"], self.discount[task], next_q)
         out = self.critic(torch.cat([batch["obs"], emb, batch["action"] * mask], -1))
@@ -766,32 +1078,45 @@ class TD3Agent(nn.Module):
             loss = (out[..., 0] - target).pow(2).mean()
         return loss, {"q_mean": self.q_values(out.detach()).mean(), "target_mean": target.mean()}
 
-    def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def actor_loss(
+        self, batch: dict[str, torch.Tensor], members: torch.Tensor | None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         emb, mask = self.task_emb[batch["task"]], self.action_mask[batch["task"]]
         state = torch.cat([batch["obs"], emb], -1)
         pre = self.actor(state)
-        members = two_members(self.critic.num_q, self.bins.device)
         q = self.q_values(self.critic(torch.cat([state, torch.tanh(pre) * mask], -1), members)).mean(0)
         with torch.no_grad():
-            low, high = torch.quantile(q, self.quantiles)
+            # the two statistics of the global batch this loss reads, in one collective under torchrun: the
+            # P5 / P95 of Q over every rank's share and the number of real action dims in the whole batch
+            world = self.dist.world_size
+            shares = all_ranks(torch.cat([q, mask.sum()[None]]), self.dist).view(world, -1)
+            low, high = torch.quantile(shares[:, :-1].flatten(), self.quantiles)
             q_scale = torch.lerp(self.q_scale, (high - low).clamp(min=1.0), SCALE_TAU)
-        loss = -(q / q_scale).mean() + self.args.pre_activ_weight * (pre.pow(2) * mask).sum() / mask.sum()
+            # the global count over world: the ranks' mean of this loss is then the global batch's loss
+            action_dims = shares[:, -1].sum() / world
+        loss = -(q / q_scale).mean() + self.args.pre_activ_weight * (pre.pow(2) * mask).sum() / action_dims
         return loss, {"q_scale": q_scale}
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """One critic step; every `policy_delay`-th call also one actor step and the target update."""
-        loss, metrics = self.critic_loss_fn(batch)
+        """One critic step; every `policy_delay`-th call also one actor step and the target update.
+
+        Under torchrun `batch` is this rank's equal share of the global batch: the gradients are averaged over
+        the ranks before clipping and stepping, and the actor's batch statistics are reduced (actor_loss), so
+        every rank takes the single-process step on the whole batch. num_updates is the same on every rank, so
+        the ranks take their (delayed) actor steps, and so their actor all-reduce, at the same updates.
+        """
+        loss, metrics = self.critic_loss_fn(batch, two_members(self.critic.num_q, self.member_gen))
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
-        metrics["critic_grad_norm"] = nn.utils.clip_grad_norm_(
-            self.critic.parameters(), self.args.value_grad_clip
-        )
+        average_gradients(self.critic_params, self.dist)
+        metrics["critic_grad_norm"] = nn.utils.clip_grad_norm_(self.critic_params, self.args.value_grad_clip)
         self.critic_opt.step()
         metrics["value_loss"] = loss.detach()
         if self.num_updates % self.args.policy_delay == 0:
-            loss, actor_metrics = self.actor_loss_fn(batch)
+            loss, actor_metrics = self.actor_loss_fn(batch, two_members(self.critic.num_q, self.member_gen))
             self.actor_opt.zero_grad(set_to_none=True)
-            loss.backward(inputs=list(self.actor.parameters()))
+            loss.backward(inputs=self.actor_params)
+            average_gradients(self.actor_params, self.dist)
             self.actor_opt.step()
             self.q_scale.copy_(actor_metrics["q_scale"])
             metrics["policy_loss"] = loss.detach()
@@ -833,32 +1158,62 @@ class TD3Agent(nn.Module):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def evaluate(agent: TD3Agent, env, episodes: int, seed: int) -> list[dict]:
-    """Deterministic episodes until every env has finished `episodes`; one row per task (means over its episodes).
+def evaluate(
+    agent: TD3Agent,
+    env,
+    episodes: int,
+    seed: int,
+    pixels: PixelObservations | None = None,
+    record: bool = False,
+) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """Deterministic episodes until every env has finished `episodes`; one row per task of the env (means over
+    its episodes; under torchrun the env holds this rank's tasks only).
 
-    `success` is NaN (an empty eval.csv cell) for tasks without a success notion.
+    `success` is NaN (an empty eval.csv cell) for tasks without a success notion. With `pixels` the env renders
+    every step (--obs rgb) and the policy sees [s, f]. With `record`, the first episode of every env (one per
+    task) is kept as (T, 224, 224, 3) frames, T = the episode's length: the frames the policy acted on, from
+    the reset frame to the one before the last step (the final state's frame is not included). They are the
+    rgb observations' frames under --obs rgb; state runs render only the recorded episodes, on demand.
     """
     device = agent.bins.device
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=env_seeds(seed, env.task_ids, 1))
+    x = torch.as_tensor(obs, device=device) if pixels is None else pixels.reset(obs, info)
     task = torch.as_tensor(env.task_ids, device=device)
     finished = [[] for _ in range(env.num_envs)]
+    recording = np.full(env.num_envs, record)
+    frames = [[] for _ in range(env.num_envs)]
+
+    def capture(infos: dict) -> None:
+        ids = np.flatnonzero(recording)
+        if len(ids):
+            shots = infos["rgb"][ids] if pixels is not None else env.render_rgb(RENDER_SIZE, ids)
+            for j, shot in zip(ids, shots, strict=True):
+                frames[j].append(shot)
+
+    capture(info)
     while min(len(f) for f in finished) < episodes:
-        action = agent.act(torch.as_tensor(obs, device=device), task, explore=False).cpu().numpy()
-        obs, _, _, _, infos = env.step(action)
+        action = agent.act(x, task, explore=False).cpu().numpy()
+        obs, _, terminated, truncated, infos = env.step(action)
+        done = terminated | truncated
+        recording &= ~done
+        capture(infos)
+        x = torch.as_tensor(obs, device=device) if pixels is None else pixels.step(obs, infos, done)[0]
         if "final_info" in infos:
             info = infos["final_info"]
             for j in np.flatnonzero(info["_score"]):
                 if len(finished[j]) < episodes:
                     finished[j].append((info["episode_return"][j], info["score"][j], info["success"][j]))
     rows = []
-    for i, name in enumerate(env.task_names):
+    for i in np.unique(env.task_ids):
+        name = env.task_names[i]
         ret, score, success = np.mean(
             [e for j in np.flatnonzero(env.task_ids == i) for e in finished[j]], axis=0
         )
         spec = envs.TASKS[name]
         rows.append(dict(task=name, suite=spec.suite, episode_return=ret, score=score,
                          success=success if spec.has_success else float("nan")))  # fmt: skip
-    return rows
+    videos = {env.task_names[env.task_ids[j]]: np.stack(f) for j, f in enumerate(frames) if f}
+    return rows, videos
 
 
 class CSVLog:
@@ -881,7 +1236,9 @@ LOG_COLUMNS = ["step", "wallclock_s", "sps", "avg_score", "updates", "value_loss
                "policy_scale", "target_mean", "critic_grad_norm"]  # fmt: skip
 TRAIN_COLUMNS = LOG_COLUMNS + METRIC_COLUMNS  # metric columns are filled on the one row per evaluation
 EVAL_COLUMNS = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-CONFIG_KEYS = ("model_size", "distributional", "embedding", "task_dim")  # must match to load networks
+# must match to load networks (the observation keys set the networks' input width)
+CONFIG_KEYS = ("model_size", "distributional", "embedding", "task_dim", "obs", "frame_stack", "vision_dim")
+CONFIG_DEFAULTS = {"obs": "state", "frame_stack": 1, "vision_dim": 0}  # of checkpoints written before --obs
 RESUME_KEYS = ("tasks", "q_horizon", "envs_per_task", "buffer_size")  # must also match to resume
 
 
@@ -900,16 +1257,23 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def checkpoint_state(config: dict, agent: TD3Agent, counters: dict, probe: dict | None = None) -> dict:
-    """What step_N.pt holds: networks, optimizers, scale, counters, RNG states, probe (no replay buffer)."""
+def checkpoint_state(
+    config: dict, agent: TD3Agent, counters: dict, probe: dict | None = None, rng: dict | list | None = None
+) -> dict:
+    """What step_N.pt holds: networks, optimizers, scale, counters, RNG states, probe (no replay buffer).
+
+    Everything but `rng` is the same on every rank; `rng` is this process's RNG states, or under torchrun the
+    list of every rank's (gather_to_main)."""
     return {
+        "world_size": agent.dist.world_size,
         "config": config,
         "networks": agent.networks_state(),
         "optimizers": {"actor": agent.actor_opt.state_dict(), "critic": agent.critic_opt.state_dict()},
         "q_scale": agent.q_scale.clone(),
         "num_updates": agent.num_updates,
+        "member_rng": agent.member_gen.get_state(),
         "counters": dict(counters),
-        "rng": rng_state(),
+        "rng": rng_state() if rng is None else rng,
         "probe": None if probe is None else {k: v.cpu() for k, v in probe.items()},
     }
 
@@ -921,6 +1285,8 @@ def restore_checkpoint(state: dict, agent: TD3Agent, buffer: ReplayBuffer) -> di
     agent.critic_opt.load_state_dict(state["optimizers"]["critic"])
     agent.q_scale.copy_(state["q_scale"])
     agent.num_updates = state["num_updates"]
+    if "member_rng" in state:  # not in checkpoints written before the members had their own generator
+        agent.member_gen.set_state(state["member_rng"])
     buffer.load_state_dict(state["buffer"])
     buffer.close_episodes()  # the envs restart their episodes
     set_rng_state(state["rng"])
@@ -933,12 +1299,13 @@ def atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(folder: Path, state: dict, buffer: ReplayBuffer) -> Path:
-    """step_{N}.pt without the replay buffer, then latest.pt with it; each written atomically."""
+def save_checkpoint(folder: Path, state: dict, buffer_state: dict | list) -> Path:
+    """step_{N}.pt without the replay buffer, then latest.pt with it (`buffer.state_dict()`, or under torchrun
+    the list of every rank's); each written atomically."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"step_{state['counters']['global_step']}.pt"
     atomic_save(state, path)
-    atomic_save({**state, "buffer": buffer.state_dict()}, folder / "latest.pt")
+    atomic_save({**state, "buffer": buffer_state}, folder / "latest.pt")
     return path
 
 
@@ -957,21 +1324,32 @@ def load_checkpoint(path: str) -> dict:
     return state
 
 
-def check_checkpoint(state: dict, path: str, config: dict, resume: bool) -> None:
-    """The checkpoint must fit this run's networks (and tasks, envs and buffer, when resuming)."""
+def check_checkpoint(state: dict, path: str, config: dict, resume: bool, world_size: int = 1) -> None:
+    """The checkpoint must fit this run's networks (and tasks, envs, buffer and world size, when resuming)."""
     saved = state["config"]
     for key in CONFIG_KEYS + (RESUME_KEYS if resume else ()):
-        if saved.get(key) != config[key]:
-            flag = "--embedding" if key == "task_dim" else f"--{key.replace('_', '-')}"
+        mine = config.get(key, CONFIG_DEFAULTS.get(key))
+        if saved.get(key, CONFIG_DEFAULTS.get(key)) != mine:
+            flag = {"task_dim": "--embedding", "vision_dim": "--vision-model"}.get(
+                key, f"--{key.replace('_', '-')}"
+            )
             hint = "resume with the same --tasks, or use --finetune" if key == "tasks" else f"pass its {flag}"
             raise ValueError(
-                f"checkpoint '{path}' was made with {key}={saved.get(key)}; this run has {key}={config[key]} "
+                f"checkpoint '{path}' was made with {key}={saved.get(key, CONFIG_DEFAULTS.get(key))}; this run "
+                f"has {key}={mine} "
                 f"({hint})"
             )
     if resume and "buffer" not in state:
         raise ValueError(
             f"checkpoint '{path}' holds no replay buffer (only latest.pt does): resume from latest.pt, "
             "or use --finetune / --eval-only"
+        )
+    saved_world = state.get("world_size", 1)  # checkpoints from before torchrun support: one process
+    if resume and saved_world != world_size:
+        raise ValueError(
+            f"checkpoint '{path}' was written by {saved_world} process(es) and this run has {world_size}: "
+            f"a resume needs the same world size (torchrun --nproc-per-node {saved_world} td3_multitask.py ..."
+            f"{' or no torchrun' if saved_world == 1 else ''}), or use --finetune / --eval-only"
         )
 
 
@@ -1021,15 +1399,17 @@ def free_memory(device: torch.device) -> int | None:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def validate(args: Args) -> list[str]:
+def validate(args: Args, world_size: int = 1) -> list[str]:
     """Raise ValueError with a one-line message for any bad input; return the resolved task list."""
     for name in ("total_timesteps", "learning_starts", "utd", "eval_every", "save_every", "seed"):
         if (getattr(args, name) or 0) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ("batch_size", "buffer_size", "q_horizon", "eval_episodes", "log_every", "policy_delay",
-                 "probe_size", "envs_per_task"):  # fmt: skip
+                 "probe_size", "envs_per_task", "frame_stack", "video_every"):  # fmt: skip
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.dist_timeout > 0:
+        raise ValueError(f"--dist-timeout must be > 0, got {args.dist_timeout}")
     if not 0.0 < args.tau <= 1.0:
         raise ValueError(f"--tau must be in (0, 1], got {args.tau}")
     if (args.finetune or args.eval_only) and not args.checkpoint:
@@ -1044,6 +1424,12 @@ def validate(args: Args) -> list[str]:
         raise ValueError(
             f"--q-horizon must be <= the shortest episode of the tasks ({shortest}), got {args.q_horizon}"
         )
+    if args.batch_size % world_size:
+        raise ValueError(
+            f"--batch-size must be divisible by the {world_size} processes (each samples an equal share), "
+            f"got {args.batch_size}"
+        )
+    envs.shard_tasks(len(tasks), 0, world_size)  # more processes than tasks is a ValueError with its line
     return tasks
 
 
@@ -1076,24 +1462,77 @@ def next_multiple(step: int, every: int) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    try:  # before any process group, env or file: every rank prints the same line
+        tasks = validate(args, env_world_size())
+    except ValueError as e:
+        fail(str(e))
+    dist = init_distributed(args)
     try:
-        tasks = validate(args)
-        resume = bool(args.checkpoint) and not (args.finetune or args.eval_only)
-        ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
-        device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                              args.device.replace("auto", "cpu"))  # fmt: skip
-        num_envs = len(tasks) * args.envs_per_task
+        train(args, tasks, dist)
+    finally:
+        if dist.world_size > 1:
+            tdist.destroy_process_group()
+
+
+def resume_state(ckpt: dict | None, dist: Dist) -> dict:
+    """This rank's view of latest.pt: the shared part from rank 0, its own replay buffer and RNG states.
+
+    Only rank 0 reads the file (no other machine needs it); it broadcasts the networks, optimizers and counters
+    and scatters the per-rank lists."""
+    if dist.world_size == 1:
+        return ckpt
+    per_rank = (
+        [{"buffer": b, "rng": r} for b, r in zip(ckpt["buffer"], ckpt["rng"], strict=True)]
+        if dist.is_main
+        else None
+    )
+    shared = broadcast_object(
+        {k: v for k, v in ckpt.items() if k not in ("buffer", "rng")} if dist.is_main else None, dist
+    )
+    return {**shared, **scatter_from_main(per_rank, dist)}
+
+
+def train(args: Args, tasks: list[str], dist: Dist) -> None:
+    main_rank = dist.is_main  # alone writes files and prints
+    resume = bool(args.checkpoint) and not (args.finetune or args.eval_only)
+    ckpt, error = None, None
+    # only rank 0 reads the checkpoint; the others get from it what they need through collectives
+    if args.checkpoint and main_rank:
+        try:
+            ckpt = load_checkpoint(args.checkpoint)
+        except ValueError as e:
+            error = str(e)
+    fail_on_any_rank(error, dist)
+    saved_config = broadcast_object(None if ckpt is None else ckpt["config"], dist)
+    try:
+        if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
+            device = torch.device("cuda" if dist.world_size == 1 else f"cuda:{dist.local_rank}")
+        else:
+            device = torch.device("cpu")
+        num_envs = len(tasks) * args.envs_per_task  # over all ranks: what a single process steps
+        local_envs = len(envs.shard_tasks(len(tasks), dist.rank, dist.world_size)) * args.envs_per_task
         obs_dim = max(envs.TASKS[t].obs_dim for t in tasks)  # the buffer stores the mixture's widest task
         action_dim = max(envs.TASKS[t].action_dim for t in tasks)
+        vision, feature_dim = None, 0  # the frozen image encoder and the width of f (--obs rgb)
+        if args.obs == "rgb":  # missing weights: envs.NotAvailableError (a ValueError) with its one line
+            dtype = torch.bfloat16 if device.type == "cuda" and args.vision_bf16 else None
+            vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype)
+            feature_dim = vision.feature_dim * args.frame_stack
+        record_bytes = ReplayBuffer.nbytes(1, 1, obs_dim, action_dim, feature_dim)
         buffer_steps, buffer_records, buffer_bytes = None, None, 0
         if not args.eval_only:  # sized and checked before any env is built or stepped
-            saved = ckpt["config"].get("buffer_size") if resume else None
+            saved = saved_config.get("buffer_size") if resume else None
             buffer_steps, buffer_records = buffer_plan(args, tasks, num_envs, saved)
-            buffer_bytes = ReplayBuffer.nbytes(num_envs, buffer_records, obs_dim, action_dim)
-            print(f"replay buffer: {buffer_steps:,} steps ({num_envs} envs x {buffer_records:,} records, "
-                  f"obs {obs_dim}, action {action_dim}) = {buffer_bytes:,} bytes "
-                  f"({buffer_bytes / 2**30:.2f} GiB) on {device}")  # fmt: skip
-            need = buffer_bytes + num_envs * buffer_records * ReplayBuffer.SAMPLING_BYTES
+            # each rank's buffer holds its own envs' rings, of the single-process size
+            buffer_bytes = ReplayBuffer.nbytes(local_envs, buffer_records, obs_dim, action_dim, feature_dim)
+            if main_rank:
+                what = "replay buffer" if dist.world_size == 1 else "replay per rank"
+                local_steps = buffer_steps * local_envs // num_envs
+                width = f"obs {obs_dim}" + (f" + features {feature_dim}" if feature_dim else "")
+                print(f"{what}: {local_steps:,} steps ({local_envs} envs x {buffer_records:,} records, "
+                      f"{width}, action {action_dim}) = {buffer_bytes:,} bytes "
+                      f"({buffer_bytes / 2**30:.2f} GiB) on {device}; {record_bytes:,} bytes per record")  # fmt: skip
+            need = buffer_bytes + local_envs * buffer_records * ReplayBuffer.SAMPLING_BYTES
             free = free_memory(device)
             if free is not None and need > FREE_MEMORY_SHARE * free:
                 raise ValueError(
@@ -1106,30 +1545,38 @@ def main(argv: list[str] | None = None) -> None:
         task_dim = int(task_embeddings.shape[1])
         config = {"tasks": tasks, "model_size": args.model_size, "distributional": args.distributional,
                   "embedding": args.embedding, "task_dim": task_dim, "q_horizon": args.q_horizon,
-                  "envs_per_task": args.envs_per_task, "buffer_size": buffer_steps}  # fmt: skip
+                  "envs_per_task": args.envs_per_task, "buffer_size": buffer_steps, "obs": args.obs,
+                  "frame_stack": args.frame_stack, "vision_dim": vision.feature_dim if vision else 0}  # fmt: skip
         if ckpt is not None:
-            check_checkpoint(ckpt, args.checkpoint, config, resume)
-        if args.track:
+            check_checkpoint(ckpt, args.checkpoint, config, resume, dist.world_size)
+        if args.track and main_rank:
             try:
                 import wandb
             except ImportError:
                 raise ValueError("--track needs Weights & Biases: pip install wandb") from None
-        random.seed(args.seed)
-        np.random.seed(args.seed)
-        torch.manual_seed(args.seed)
-        # the envs' own embeddings are never read: onehot costs nothing
+        random.seed(args.seed + dist.rank)
+        np.random.seed(args.seed + dist.rank)
+        torch.manual_seed(args.seed + dist.rank)
+        # the envs' own embeddings are never read: onehot costs nothing; each rank builds its own tasks' envs
+        # --obs rgb renders inside every step; a state run with --capture-video renders the recorded episodes
+        shard = dict(encoder="onehot", rank=dist.rank, world_size=dist.world_size,
+                     render_size=RENDER_SIZE if args.obs == "rgb" else None)  # fmt: skip
         train_env = None
         if not args.eval_only:
-            train_env = envs.make_multitask_env(tasks, args.seed, envs_per_task=args.envs_per_task,
-                                                encoder="onehot")  # fmt: skip
-        eval_env = envs.make_multitask_env(tasks, args.seed + EVAL_SEED_OFFSET, encoder="onehot")
+            train_env = envs.make_multitask_env(tasks, args.seed, envs_per_task=args.envs_per_task, **shard)
+        eval_env = envs.make_multitask_env(tasks, args.seed + EVAL_SEED_OFFSET, **shard)
+        if args.obs == "rgb" or args.capture_video:  # a domain without a renderer fails here, in one line
+            eval_env.reset(seed=args.seed)
+            eval_env.render_rgb(RENDER_SIZE)
     except ValueError as e:
-        fail(str(e))
+        error = str(e)
+    fail_on_any_rank(error, dist)
 
     torch.set_float32_matmul_precision(args.matmul_precision)
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    print(f"task embedding: {args.embedding} ({task_dim}-d)")
+    if main_rank:
+        print(f"task embedding: {args.embedding} ({task_dim}-d)")
     max_len = max(envs.TASKS[t].episode_length for t in tasks)
     learning_starts = (
         SEEDING_ROUNDS * num_envs * max_len if args.learning_starts is None else args.learning_starts
@@ -1139,30 +1586,43 @@ def main(argv: list[str] | None = None) -> None:
     save_every = 5 * (eval_every or 10_000 * num_envs) if args.save_every is None else args.save_every
     size = MODEL_SIZES[args.model_size]
     env_tables = (task_embeddings, eval_env.action_masks, eval_env.discounts)
-    agent = TD3Agent(*env_tables, args, **size, device=device)
+    agent = TD3Agent(
+        *env_tables, args, **size, device=device, dist=dist, obs_dim=envs.MAX_OBS_DIM + feature_dim
+    )
     actor_params = sum(p.numel() for p in agent.actor.parameters())
     critic_params = sum(p.numel() for p in agent.critic.parameters())
-    mrq_params = mrq_param_count(args.model_size, task_dim)
-    print(
-        f"params ({args.model_size}, task_dim {task_dim}): td3 {actor_params + critic_params:,} "
-        f"(actor {actor_params:,} + {size['num_q']} critics {critic_params:,}) | mrq {mrq_params:,}"
-    )
+    mrq_params = mrq_param_count(args.model_size, task_dim, feature_dim=feature_dim)
+    if main_rank:
+        if vision is not None:
+            print(f"vision encoder: {vision.name} ({vision.num_parameters:,} params, {vision.feature_dim}-d "
+                  f"features x {args.frame_stack} frames, frozen, on {device}"
+                  f"{', bf16 autocast' if vision.autocast else ''})")  # fmt: skip
+        features_note = f", features {feature_dim}" if feature_dim else ""
+        print(
+            f"params ({args.model_size}, task_dim {task_dim}{features_note}): td3 {actor_params + critic_params:,} "
+            f"(actor {actor_params:,} + {size['num_q']} critics {critic_params:,}) | mrq {mrq_params:,}"
+        )
 
     buffer = None
     if not args.eval_only:
-        buffer = ReplayBuffer(num_envs, buffer_records, args.q_horizon, train_env.task_ids, obs_dim,
-                              action_dim, args.sampling, device)  # fmt: skip
-    counters = dict(global_step=0, update_tokens=0.0, next_eval=0, next_save=next_multiple(0, save_every),
-                    next_log=args.log_every, elapsed=0.0)  # fmt: skip
-    probe = None  # fixed probe states {"obs", "task"} for the representation metrics, drawn after seeding
+        buffer = ReplayBuffer(local_envs, buffer_records, args.q_horizon, train_env.task_ids, obs_dim,
+                              action_dim, args.sampling, device, feature_dim)  # fmt: skip
+    counters = dict(global_step=0, update_tokens=0.0, next_eval=next_multiple(0, eval_every),
+                    next_save=next_multiple(0, save_every), next_log=args.log_every, elapsed=0.0)  # fmt: skip
+    probe = None  # fixed probe states {"obs", "task"} of every task (on every rank), drawn after seeding
     if resume:
-        counters = restore_checkpoint(ckpt, agent, buffer)
-        if ckpt.get("probe") is not None:
-            probe = {k: v.to(device) for k, v in ckpt["probe"].items()}
-    elif ckpt is not None:
-        agent.load_networks(ckpt["networks"])
-        counters["global_step"] = ckpt["counters"]["global_step"] if args.eval_only else 0
+        state = resume_state(ckpt, dist)
+        counters = restore_checkpoint(state, agent, buffer)
+        if state.get("probe") is not None:
+            probe = {k: v.to(device) for k, v in state["probe"].items()}
+        del state
+    elif args.checkpoint:
+        if main_rank:  # the other ranks get the weights from the broadcast below
+            agent.load_networks(ckpt["networks"])
+        saved_step = broadcast_object(ckpt["counters"]["global_step"] if main_rank else None, dist)
+        counters["global_step"] = saved_step if args.eval_only else 0
     del ckpt
+    broadcast_state(agent, dist)  # identical weights: each rank initialised its own from its seed
     label = args.suite if not args.tasks else (tasks[0] if len(tasks) == 1 else f"{len(tasks)}tasks")
     if args.run_dir:
         run_dir = Path(args.run_dir)
@@ -1170,35 +1630,86 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = Path(args.checkpoint).resolve().parent.parent
     else:
         run_dir = Path("runs") / f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    resolved = dict(tasks=tasks, num_envs=num_envs, learning_starts=learning_starts, eval_every=eval_every,
-                    save_every=save_every, device=str(device), embedding=args.embedding, task_dim=task_dim,
-                    **size, td3_params=actor_params + critic_params, mrq_params=mrq_params,
+    resolved = dict(tasks=tasks, num_envs=num_envs, world_size=dist.world_size, learning_starts=learning_starts,
+                    eval_every=eval_every, save_every=save_every, device=str(device), embedding=args.embedding,
+                    task_dim=task_dim, **size, td3_params=actor_params + critic_params, mrq_params=mrq_params,
                     buffer_size=buffer_steps, buffer_records_per_env=buffer_records, buffer_bytes=buffer_bytes,
-                    buffer_obs_dim=obs_dim, buffer_action_dim=action_dim, run_dir=str(run_dir),
+                    buffer_obs_dim=obs_dim, buffer_action_dim=action_dim, buffer_feature_dim=feature_dim,
+                    buffer_bytes_per_record=record_bytes, network_obs_dim=envs.MAX_OBS_DIM + feature_dim,
+                    obs=args.obs, vision_model=vision.name if vision else None,
+                    vision_params=vision.num_parameters if vision else None,
+                    vision_feature_dim=vision.feature_dim if vision else None,
+                    frame_stack=args.frame_stack if vision else None, run_dir=str(run_dir),
                     resumed_from=args.checkpoint if resume else None)  # fmt: skip
     meta = dict(args=asdict(args), resolved=resolved, versions=package_versions(), git_commit=git_commit())
-    (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+    writer = eval_log = train_log = None
+    if main_rank:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
 
-    from torch.utils.tensorboard import SummaryWriter  # slow import, after input checks
+        from torch.utils.tensorboard import SummaryWriter  # slow import, after input checks
 
-    if args.track:
-        wandb.init(
-            project=args.wandb_project,
-            name=run_dir.name,
-            config=meta,
-            sync_tensorboard=True,
-            dir=str(run_dir),
-        )
-    writer = SummaryWriter(str(run_dir))
-    eval_log = CSVLog(run_dir / "eval.csv", EVAL_COLUMNS)
+        if args.track:
+            wandb.init(
+                project=args.wandb_project,
+                name=run_dir.name,
+                config=meta,
+                sync_tensorboard=True,
+                dir=str(run_dir),
+            )
+        writer = SummaryWriter(str(run_dir))
+        if args.capture_video and not tensorboard_video_support():
+            print("--capture-video: MP4s under videos/ only; TensorBoard's add_video needs moviepy 1.x "
+                  "(pip install moviepy==1.0.3), so no videos go to TensorBoard")  # fmt: skip
+        eval_log = CSVLog(run_dir / "eval.csv", EVAL_COLUMNS)
+        if not args.eval_only:
+            train_log = CSVLog(run_dir / "train.csv", TRAIN_COLUMNS)
     start_time, elapsed0 = time.time(), counters["elapsed"]
     avg_score = float("nan")
     features = None  # probe features of the latest evaluation (for --save-features)
-    train_log = None if args.eval_only else CSVLog(run_dir / "train.csv", TRAIN_COLUMNS)
+    eval_pixels = (
+        None if vision is None else PixelObservations(vision, eval_env.num_envs, args.frame_stack, device)
+    )
+    tb_video = main_rank and args.capture_video and tensorboard_video_support()
+
+    def write_videos(step: int, videos: dict[str, bytes] | list[dict[str, bytes]]) -> None:
+        """Rank 0 writes videos/<task>/step_N.mp4 of every rank's recorded tasks, and logs them when it can."""
+        if dist.world_size > 1:
+            videos = {k: v for rank_videos in videos for k, v in rank_videos.items()}
+        for name in sorted(videos, key=tasks.index):
+            path = run_dir / "videos" / name / f"step_{step}.mp4"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(videos[name])
+            if tb_video:  # read back: the MP4 is what every rank sent (N, T, C, H, W)
+                import imageio
+
+                clip = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+                writer.add_video(f"videos/{name}", clip.transpose(0, 3, 1, 2)[None], step, fps=VIDEO_FPS)
+            if args.track:
+                wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
 
     def run_evaluation(step: int) -> float:
-        rows = evaluate(agent, eval_env, args.eval_episodes, args.seed + EVAL_SEED_OFFSET + step)
+        """Every rank evaluates its own tasks; rank 0 writes the rows of all and returns their mean score.
+
+        With --capture-video every rank records its own tasks' first episode of every `video_every`-th
+        evaluation and sends their MP4 bytes (a few hundred kB a task) to rank 0, which writes all files."""
+        evaluations = counters.get("evaluations", 0)
+        counters["evaluations"] = evaluations + 1
+        record = args.capture_video and evaluations % args.video_every == 0
+        seed = args.seed + EVAL_SEED_OFFSET + step
+        rows, videos = evaluate(agent, eval_env, args.eval_episodes, seed, eval_pixels, record)
+        rows = gather_to_main(rows, dist)
+        if record:
+            videos = gather_to_main({name: mp4_bytes(frames) for name, frames in videos.items()}, dist)
+            if main_rank:
+                write_videos(step, videos)
+        nonlocal probe, features
+        if probe is None and buffer is not None and step >= learning_starts:
+            probe = gather_probe(buffer.probe(args.probe_size, args.seed + dist.rank), dist)
+        if not main_rank:
+            return float("nan")
+        if dist.world_size > 1:  # in the whole task list's order, as a single process writes them
+            rows = sorted((r for rank_rows in rows for r in rank_rows), key=lambda r: tasks.index(r["task"]))
         wall = round(elapsed0 + time.time() - start_time, 2)
         for row in rows:
             eval_log.write(dict(step=step, wallclock_s=wall, **row))
@@ -1210,9 +1721,6 @@ def main(argv: list[str] | None = None) -> None:
             )
         score = float(np.mean([r["score"] for r in rows]))
         writer.add_scalar("eval/avg_score", score, step)
-        nonlocal probe, features
-        if probe is None and buffer is not None and step >= learning_starts:
-            probe = buffer.probe(args.probe_size, args.seed)
         if probe is not None and not args.eval_only:
             metrics, features = agent.probe_metrics(probe["obs"], probe["task"])
             train_log.write(dict(step=step, wallclock_s=wall, **metrics))
@@ -1222,18 +1730,27 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.eval_only:
         avg_score = run_evaluation(counters["global_step"])
-        writer.close()
         eval_env.close()
-        print(f"final: step={counters['global_step']} avg_score={avg_score:.3f}")
+        if main_rank:
+            writer.close()
+            print(f"final: step={counters['global_step']} avg_score={avg_score:.3f}")
         return
+
+    def save(step: int) -> None:
+        """Rank 0 writes step_N.pt and latest.pt, the latter with every rank's buffer and RNG states."""
+        counters.update(global_step=step, elapsed=elapsed0 + time.time() - start_time)
+        state = checkpoint_state(config, agent, counters, probe, rng=gather_to_main(rng_state(), dist))
+        buffer_state = gather_to_main(buffer.state_dict(), dist)
+        if main_rank:
+            save_checkpoint(run_dir / "checkpoints", state, buffer_state)
 
     task_t = torch.as_tensor(train_env.task_ids, device=device)
     masks = train_env.action_masks[train_env.task_ids]
+    pixels = None if vision is None else PixelObservations(vision, local_envs, args.frame_stack, device)
     global_step = counters["global_step"]
-    if global_step == 0:  # a resumed run has evaluated this step already
-        avg_score = run_evaluation(0)
-        counters["next_eval"] = next_multiple(0, eval_every)
-    last_eval_step = 0 if global_step == 0 else None
+    last_eval_step = None
+    if global_step == 0 and eval_every > 0:  # as mrq_multitask.py: --eval-every 0 evaluates at the end only
+        avg_score, last_eval_step = run_evaluation(0), 0
     sums, counts, train_scores = {}, {}, []
     log_time, log_step = time.time(), global_step
 
@@ -1244,27 +1761,36 @@ def main(argv: list[str] | None = None) -> None:
         initial=min(global_step, args.total_timesteps),
         unit="step",
         dynamic_ncols=True,
+        disable=not main_rank,
     )
-    obs, _ = train_env.reset(seed=args.seed + global_step)
+    obs, info = train_env.reset(
+        seed=env_seeds(args.seed + global_step, train_env.task_ids, args.envs_per_task)
+    )
+    if pixels is not None:  # the networks' observation [s, f], a device tensor (an array of s in state runs)
+        obs = pixels.reset(obs, info)
     while global_step < args.total_timesteps:
         if global_step < learning_starts:
-            action = np.random.uniform(-1.0, 1.0, (num_envs, envs.MAX_ACTION_DIM)).astype(np.float32)
+            action = np.random.uniform(-1.0, 1.0, (local_envs, envs.MAX_ACTION_DIM)).astype(np.float32)
         else:
             action = agent.act(torch.as_tensor(obs, device=device), task_t, explore=True).cpu().numpy()
         next_obs, reward, terminated, truncated, infos = train_env.step(action)
         if "final_info" in infos:
             info = infos["final_info"]
             train_scores += [float(info["score"][j]) for j in np.flatnonzero(info["_score"])]
-        buffer.add(obs, action * masks, reward, terminated, truncated, infos.get("final_obs"))
+        final_obs = infos.get("final_obs")
+        if pixels is not None:
+            next_obs, final_obs = pixels.step(next_obs, infos, terminated | truncated)
+        buffer.add(obs, action * masks, reward, terminated, truncated, final_obs)
         obs = next_obs
-        global_step += num_envs
+        global_step += num_envs  # every rank counts the steps of all ranks' envs
         bar.update(num_envs)
 
         if global_step >= learning_starts:
             counters["update_tokens"] += num_envs * args.utd
             while counters["update_tokens"] >= 1.0:
                 counters["update_tokens"] -= 1.0
-                for k, v in agent.update(buffer.sample(args.batch_size)).items():
+                batch = buffer.sample(args.batch_size // dist.world_size)  # this rank's share of the batch
+                for k, v in agent.update(batch).items():
                     sums[k] = sums[k] + v if k in sums else v
                     counts[k] = counts.get(k, 0) + 1
 
@@ -1272,19 +1798,24 @@ def main(argv: list[str] | None = None) -> None:
             counters["next_log"] = next_multiple(global_step, args.log_every)
             sps = (global_step - log_step) / max(time.time() - log_time, 1e-9)
             log_time, log_step = time.time(), global_step
-            means = torch.stack([sums[k] / counts[k] for k in sums]).tolist() if sums else []
-            values = dict(zip(sums, means, strict=True))
-            train_score = float(np.mean(train_scores)) if train_scores else float("nan")
-            row = dict(step=global_step, wallclock_s=round(elapsed0 + time.time() - start_time, 2), sps=round(sps, 1),
-                       avg_score=train_score, updates=agent.num_updates, policy_scale=agent.q_scale.item())  # fmt: skip
-            row.update({k: values.get(k, float("nan")) for k in LOG_COLUMNS if k not in row})
-            train_log.write(row)
-            for k in LOG_COLUMNS[2:]:
-                if not math.isnan(row[k]):
-                    group = "losses" if k.endswith(("loss", "norm")) else "charts"
-                    writer.add_scalar(f"{group}/{k}", row[k], global_step)
-            sums, counts, train_scores = {}, {}, []
-            bar.set_postfix(sps=f"{sps:.0f}", score=f"{avg_score:.3f}")
+            means = torch.stack([sums[k] / counts[k] for k in sums]) if sums else None
+            if means is not None and dist.world_size > 1:  # the mean over ranks, in one collective
+                tdist.all_reduce(means)
+                means /= dist.world_size
+            values = dict(zip(sums, means.tolist() if sums else [], strict=True))
+            sums, counts = {}, {}
+            if main_rank:
+                train_score = float(np.mean(train_scores)) if train_scores else float("nan")
+                row = dict(step=global_step, wallclock_s=round(elapsed0 + time.time() - start_time, 2), sps=round(sps, 1),
+                           avg_score=train_score, updates=agent.num_updates, policy_scale=agent.q_scale.item())  # fmt: skip
+                row.update({k: values.get(k, float("nan")) for k in LOG_COLUMNS if k not in row})
+                train_log.write(row)
+                for k in LOG_COLUMNS[2:]:
+                    if not math.isnan(row[k]):
+                        group = "losses" if k.endswith(("loss", "norm")) else "charts"
+                        writer.add_scalar(f"{group}/{k}", row[k], global_step)
+                bar.set_postfix(sps=f"{sps:.0f}", score=f"{avg_score:.3f}")
+            train_scores = []
 
         if global_step >= counters["next_eval"]:
             counters["next_eval"] = next_multiple(global_step, eval_every)
@@ -1292,14 +1823,20 @@ def main(argv: list[str] | None = None) -> None:
             bar.set_postfix(score=f"{avg_score:.3f}")
         if global_step >= counters["next_save"] and global_step < args.total_timesteps:
             counters["next_save"] = next_multiple(global_step, save_every)
-            counters.update(global_step=global_step, elapsed=elapsed0 + time.time() - start_time)
-            save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, counters, probe), buffer)
+            save(global_step)
     bar.close()
 
     if last_eval_step != global_step:
         avg_score = run_evaluation(global_step)
-    counters.update(global_step=global_step, elapsed=elapsed0 + time.time() - start_time)
-    save_checkpoint(run_dir / "checkpoints", checkpoint_state(config, agent, counters, probe), buffer)
+    save(global_step)
+    if not weights_identical(agent, dist):
+        raise SystemExit(
+            f"{Path(__file__).name}: error: the {dist.world_size} ranks' network weights diverged"
+        )
+    train_env.close()
+    eval_env.close()
+    if not main_rank:
+        return
     if args.save_features:
         if features is None:
             print("--save-features: no probe set yet (the run ended in the seeding phase); nothing written")
@@ -1307,10 +1844,10 @@ def main(argv: list[str] | None = None) -> None:
             np.savez(run_dir / "features.npz", **{k: v.float().cpu().numpy() for k, v in features.items()},
                      task_ids=probe["task"].cpu().numpy().astype(np.int64), task_names=np.array(tasks, dtype=str))  # fmt: skip
     writer.close()
-    train_env.close()
-    eval_env.close()
     if args.track:
         wandb.finish()
+    if dist.world_size > 1:
+        print(f"weights identical on all {dist.world_size} ranks")
     print(f"final: step={global_step} avg_score={avg_score:.3f}")
 
 

@@ -318,7 +318,7 @@ def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
         )
     agent.train_step(buf)  # optimiser states exist, as in any checkpoint after the seeding phase
     buf.count[:] = buf.capacity  # a full ring (the contents do not change the sizes)
-    step_state, latest_state = mrq.checkpoint_states(agent, buf, global_step=8)
+    step_state, latest_state = mrq.checkpoint_states(agent, buf.state_dict(), global_step=8)
     torch.save(step_state, tmp_path / "step_8.pt")
     torch.save(latest_state, tmp_path / "latest.pt")
     step_bytes, latest_bytes = (os.path.getsize(tmp_path / f) for f in ("step_8.pt", "latest.pt"))
@@ -565,18 +565,18 @@ def test_dormant_fraction_of_ensemble_counts_member_units():
 
 def test_probe_draw_and_metrics():
     agent, buf = two_task_agent()
-    probe = mrq.draw_probe(buf, 2, 50, seed=0)
+    probe = mrq.draw_probe(buf, 50, seed=0)
     assert probe["obs"].shape == (100, 20) and probe["task"].tolist() == [0] * 50 + [1] * 50
-    again = mrq.draw_probe(buf, 2, 50, seed=0)
+    again = mrq.draw_probe(buf, 50, seed=0)
     assert torch.equal(probe["obs"], again["obs"])
-    assert mrq.draw_probe(buf, 2, 10_000, seed=0)["obs"].shape[0] == int(buf.count.sum())  # takes what it has
+    assert mrq.draw_probe(buf, 10_000, seed=0)["obs"].shape[0] == int(buf.count.sum())  # takes what it has
     rng = torch.get_rng_state()
     metrics, zs = mrq.probe_metrics(agent, probe)
     assert torch.equal(rng, torch.get_rng_state())
     assert set(metrics) == set(mrq.REPR_METRICS) and zs.shape == (100, agent.dims["zs_dim"])
     assert 1 <= metrics["srank_zs"] <= 100 and all(0 <= metrics[k] <= 1 for k in metrics if "dormant" in k)
     empty = mrq.ReplayBuffer(2, 50, 5, np.array([0, 1]), 20, 4, False, "episodes", CPU)
-    assert mrq.draw_probe(empty, 2, 50, seed=0) is None
+    assert mrq.draw_probe(empty, 50, seed=0) is None
 
 
 def test_task_linear_equals_linear_on_concatenation():
@@ -722,6 +722,9 @@ def test_original_preset_values_in_config(tmp_path):
             "--sampling windows",
         ),  # LAP goes with windows only
         (["--tasks", "walker-walk", "--buffer-size", "400"], "less than one episode"),
+        (["--obs", "pixels"], "state, rgb"),
+        (["--tasks", "cartpole-balance", "--obs", "rgb", "--native-shapes", "True"], "--native-shapes False"),
+        (["--tasks", "cartpole-balance", "--frame-stack", "0"], "--frame-stack"),
     ],
 )
 def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
@@ -811,3 +814,359 @@ def test_q_ensemble_members_subset():
     x = torch.randn(7, agent.dims["zs_dim"])
     pair = torch.tensor([2, 0])
     assert torch.allclose(agent.value(x, pair), agent.value(x)[pair], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# several processes (torchrun)
+# ---------------------------------------------------------------------------------------------------------------
+
+DDP_TASKS = ["cartpole-balance", "pendulum-swingup"]
+
+
+def run_torchrun(*flags: str, nproc: int = 2, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
+           str(ROOT / "mrq_multitask.py"), "--device", "cpu", *flags]  # fmt: skip
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, capsys):
+    run = tmp_path / "run"
+    flags = [*TINY, "--log-every", "200", "--learning-starts", "200", "--utd", "0.1", "--run-dir", str(run),
+             "--seed", "3", "--probe-size", "32"]  # fmt: skip
+    p = run_torchrun("--tasks", *DDP_TASKS, *flags, "--total-timesteps", "400", "--eval-every", "400",
+                     "--save-features")  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = p.stdout.strip().splitlines()
+    assert out[-2:] == ["weights identical on all 2 ranks", out[-1]] and out[-1].startswith("final: step=400")
+    assert sum(line.startswith("final:") for line in out) == 1  # rank 0 alone prints
+    assert any(line.startswith("replay per rank: 1 envs x") for line in out)
+    rows = read_csv(run / "eval.csv")
+    assert [(r["step"], r["task"]) for r in rows] == [(s, t) for s in ("0", "400") for t in DDP_TASKS]
+    assert abs(np.mean([float(r["score"]) for r in rows[-2:]]) - float(out[-1].split("avg_score=")[1])) < 1e-3
+    assert json.loads((run / "config.json").read_text())["world_size"] == 2
+    assert sorted(f for f in os.listdir(run) if not f.startswith("events.out")) == [
+        "checkpoints", "config.json", "eval.csv", "features.npz", "train.csv"]  # fmt: skip
+    assert len([f for f in os.listdir(run) if f.startswith("events.out")]) == 1
+    train = read_csv(run / "train.csv")
+    assert [r["step"] for r in train if r["srank_zs"] != ""] == ["400"]  # the probe covers both ranks' tasks
+    assert (
+        float([r for r in train if r["updates"] != ""][-1]["updates"]) == 20
+    )  # 0.1 x (400 - 200), all ranks
+    feats = np.load(run / "features.npz")
+    assert np.bincount(feats["task_ids"]).tolist() == [32, 32] and feats["task_names"].tolist() == DDP_TASKS
+    latest = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
+    step = torch.load(run / "checkpoints" / "step_400.pt", weights_only=False)
+    assert latest["world_size"] == step["world_size"] == 2 and "buffer" not in step
+    assert isinstance(latest["buffer"], list) and len(latest["buffer"]) == len(latest["rng"]) == 2
+    assert [b["obs"].shape[0] for b in latest["buffer"]] == [1, 1]  # one env per rank
+    # resume under 2 processes: continues the counters and appends to the same files
+    p = run_torchrun("--checkpoint", str(run / "checkpoints" / "latest.pt"), *flags, "--total-timesteps", "600",
+                     "--eval-every", "0")  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.strip().splitlines()[-1].startswith("final: step=600")
+    assert [(r["step"], r["task"]) for r in read_csv(run / "eval.csv")][-2:] == [
+        ("600", t) for t in DDP_TASKS
+    ]
+    assert torch.load(run / "checkpoints" / "latest.pt", weights_only=False)["agent"]["updates"] == 40
+    # a single process cannot resume it: one line naming the world size and the torchrun to use
+    with pytest.raises(SystemExit) as e:
+        mrq.main(["--checkpoint", str(run / "checkpoints" / "latest.pt"), *TINY])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(lines) == 1 and "torchrun --nproc-per-node 2" in lines[0], lines
+    # but it evaluates the distributed step_N.pt
+    p = run_script("--checkpoint", str(run / "checkpoints" / "step_400.pt"), "--eval-only", *TINY,
+                   "--run-dir", str(tmp_path / "ev"))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert [r["task"] for r in read_csv(tmp_path / "ev" / "eval.csv")] == DDP_TASKS
+
+
+def test_batch_size_must_divide_among_the_processes():
+    args = make_args("--tasks", *DDP_TASKS, "--batch-size", "33")
+    with pytest.raises(ValueError, match="--batch-size must be divisible by the 2 processes"):
+        mrq.validate(args, mrq.Dist(world_size=2))
+
+
+def equivalence_setup(flags: tuple[str, ...], rank: int | None):
+    """The same agent on every process, and the replay of two envs (task 0 small rewards and no termination,
+    task 1 five times larger rewards and terminations): rank r holds env r, the single process (rank None) both.
+    The fixed global batch is 16 windows of env 0 then 16 of env 1; rank r's share is env r's 16."""
+    torch.manual_seed(0)
+    args = make_args("--target-policy-noise", "0", *flags)  # no per-sample noise: the same targets everywhere
+    masks = np.zeros((2, 16), np.float32)
+    masks[0, :1], masks[1, :4] = 1, 1
+    emb = np.random.default_rng(0).standard_normal((2, 24)).astype(np.float32)
+    dist = mrq.Dist() if rank is None else mrq.Dist(rank, 2, rank, torch.distributed.group.WORLD)
+    agent = mrq.MRQAgent(args, emb, masks, np.array([0.99, 0.95], np.float32), 20, CPU, dist)
+    agent.member_gen = torch.Generator().manual_seed(args.seed)  # as every rank's (a single process: None)
+    # Adam's first step is lr * g / (|g| + eps), about lr * sign(g): at the default eps the float noise of a
+    # near-zero gradient (another summation order) flips whole steps; a larger eps keeps the step continuous
+    for opt in (agent.encoder_opt, agent.value_opt, agent.policy_opt):
+        for group in opt.param_groups:
+            group["eps"] = 1e-2
+    with (
+        torch.no_grad()
+    ):  # Q values spread over several units: the running scale's P95 - P5 exceeds its floor 1
+        agent.value.weights[-1].mul_(30.0)
+    envs_here = [0, 1] if rank is None else [rank]
+    horizon = max(args.enc_horizon, args.q_horizon)
+    buf = mrq.ReplayBuffer(len(envs_here), 400, horizon, np.array(envs_here), 20, 4, args.prioritized,
+                           args.sampling, CPU)  # fmt: skip
+    rng = np.random.default_rng(1)
+    for t in range(300):
+        obs = np.zeros((2, 128), np.float32)
+        obs[:, :20] = rng.standard_normal((2, 20))
+        act = rng.uniform(-1, 1, (2, 16)).astype(np.float32) * masks
+        reward = rng.random(2) * np.array([1.0, 5.0])
+        term = np.array([False, t % 70 == 69])
+        trunc = np.array([t % 100 == 99, False])
+        buf.add(obs[envs_here], act[envs_here], reward[envs_here], term[envs_here], trunc[envs_here],
+                obs[envs_here])  # fmt: skip
+    starts = []
+    for local, env in enumerate(envs_here):  # env e's windows: the same draws wherever env e is
+        valid = torch.nonzero(buf.valid.view(len(envs_here), 400)[local]).squeeze(1)
+        pick = valid[torch.randperm(len(valid), generator=torch.Generator().manual_seed(2 + env))[:16]]
+        starts.append(pick + local * 400)
+    return agent, buf, buf.gather(torch.cat(starts), horizon)
+
+
+def equivalence_update(flags: tuple[str, ...], rank: int | None) -> dict:
+    """ONE update through the script's own code on the fixed batch: the period start's reward-scale refresh
+    (every buffer's mean |r|), one burst encoder step and the RL update (both read the termination flag of every
+    buffer), LAP's priorities and running max. Returns the parameters, scales and max priority."""
+    agent, buf, b = equivalence_setup(flags, rank)
+    terminates = mrq.all_reduce(buf.terminates, agent.dist, "max")
+    if agent.args.value_norm == "mrq":
+        agent.refresh_reward_scale(buf.reward_scale(agent.dist))
+    agent.update_encoder(b, terminates)
+    td = agent.update(b, terminates)
+    if agent.args.prioritized:
+        buf.update_priority(b.start, mrq.lap_priority(td, 0.0, 1.0), agent.dist)
+    return dict(tensors=[t.detach().clone() for t in agent.state_tensors()], max_priority=buf.max_priority)
+
+
+EQUIVALENCE_CASES = {
+    "mmbench": (),  # running scale from the global batch's Q percentiles, EMA targets, 3 members
+    "original": ("--preset", "original", "--batch-size", "32"),  # reward scale, LAP, twin Q with Huber loss
+}
+
+
+def _equivalence_worker(rank: int, folder: str):
+    torch.set_num_threads(1)
+    torch.distributed.init_process_group(
+        "gloo", init_method=f"file://{folder}/store", rank=rank, world_size=2
+    )
+    try:
+        for name, flags in EQUIVALENCE_CASES.items():
+            torch.save(equivalence_update(flags, rank), f"{folder}/{name}_{rank}.pt")
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_distributed_update_equals_single_process_update(tmp_path):
+    torch.multiprocessing.spawn(_equivalence_worker, args=(str(tmp_path),), nprocs=2, join=True)
+    for name, flags in EQUIVALENCE_CASES.items():
+        single = equivalence_update(flags, None)
+        ranks = [torch.load(tmp_path / f"{name}_{r}.pt") for r in range(2)]
+        before = equivalence_setup(flags, None)[0].state_tensors()
+        assert any(
+            not torch.equal(x, y) for x, y in zip(single["tensors"], before, strict=True)
+        )  # it updated
+        for a, b in zip(ranks[0]["tensors"], ranks[1]["tensors"], strict=True):
+            assert torch.equal(a, b), name
+        for a, s in zip(ranks[0]["tensors"], single["tensors"], strict=True):
+            assert torch.allclose(a, s, atol=1e-6, rtol=1e-5), (name, (a - s).abs().max())
+        assert all(torch.allclose(r["max_priority"], single["max_priority"]) for r in ranks), name
+    # the statistics the test exercises differ per buffer: a missing reduction would change the update
+    _, buf, _ = equivalence_setup(EQUIVALENCE_CASES["original"], 0)
+    _, both, _ = equivalence_setup(EQUIVALENCE_CASES["original"], None)
+    assert buf.terminates == 0 and both.terminates == 1
+    assert not torch.isclose(buf.reward_scale(), both.reward_scale(), rtol=0.1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# pixels (--obs rgb) and videos (--capture-video)
+# ---------------------------------------------------------------------------------------------------------------
+
+RGB_TASKS = ["pygame-landing", "pygame-reacher-easy"]  # fast renderers, 200-step episodes, obs 7 and 6
+
+
+@pytest.fixture(scope="module")
+def tiny_dinov2(tmp_path_factory):
+    """A tiny random DINOv2 (32-d CLS features) saved like a Hugging Face snapshot, loaded through --vision-model."""
+    pytest.importorskip("transformers")
+    return envs.make_tiny_dinov2(tmp_path_factory.mktemp("tiny_dinov2"))
+
+
+def test_feature_columns_equal_a_linear_on_the_padded_concatenation():
+    """f's first layer on [state (the run's width), features]: the columns of the padded 128-d state, then those of
+    the features, then the task embedding's, as a Linear on [state zero-padded to 128, features, e]."""
+    torch.manual_seed(0)
+    mlp = mrq.MLP(128 + 32, [16], 8, "mish", True, "trunc_normal", task_dim=6, feature_dim=32)
+    state, feats, emb, task = (
+        torch.randn(5, 7),
+        torch.randn(5, 32),
+        torch.randn(3, 6),
+        torch.tensor([0, 2, 1, 1, 0]),
+    )
+    padded = torch.cat([state, torch.zeros(5, 121), feats, emb[task]], -1)
+    ref = mlp.linears[0](padded)
+    got = (
+        mlp._features_linear(torch.cat([state, feats], -1))
+        + torch.nn.functional.linear(emb, mlp.linears[0].weight[:, 160:], mlp.linears[0].bias)[task]
+    )
+    assert torch.allclose(ref, got, atol=1e-6)
+    # the whole network (no task input) equals the plain MLP on the zero-padded concatenation
+    full = mrq.MLP(128 + 32, [16], 8, "mish", True, "trunc_normal", feature_dim=32)
+    plain = mrq.MLP(128 + 32, [16], 8, "mish", True, "trunc_normal")
+    plain.load_state_dict(full.state_dict())
+    x = torch.cat([state, feats], -1)
+    assert torch.allclose(full(x), plain(torch.cat([state, torch.zeros(5, 121), feats], -1)), atol=1e-6)
+
+
+class FakeEncoder:
+    """Features = the mean of each colour channel of a frame (3-d), to follow frames through the stacks."""
+
+    feature_dim = 3
+
+    def encode(self, frames):
+        return torch.as_tensor(np.asarray(frames), dtype=torch.float32).mean((1, 2))
+
+
+def test_pixel_observations_stack_and_final_features():
+    px = mrq.PixelObservations(FakeEncoder(), num_envs=2, frame_stack=2, obs_dim=3, device=CPU)
+
+    def frames(*values):
+        return np.stack([np.full((4, 4, 3), v, np.uint8) for v in values])
+
+    state = np.arange(2 * 128, dtype=np.float32).reshape(2, 128)
+    obs = px.reset(state, {"rgb": frames(1, 2)})
+    assert obs.shape == (2, 3 + 6) and torch.equal(obs[:, :3], torch.as_tensor(state[:, :3]))
+    assert obs[0, 3:].tolist() == [1.0] * 6 and obs[1, 3:].tolist() == [2.0] * 6
+    obs, final = px.step(state, {"rgb": frames(3, 4)}, np.array([False, False]))
+    assert final is None and obs[0, 3:].tolist() == [1.0] * 3 + [3.0] * 3
+    # env 1 finished: its next observation starts a new stack, its final one ends the old history
+    finals = {"rgb": frames(5, 9), "final_rgb": frames(0, 6), "final_obs": state + 1000}
+    obs, final = px.step(state, finals, np.array([False, True]))
+    assert obs[0, 3:].tolist() == [3.0] * 3 + [5.0] * 3 and obs[1, 3:].tolist() == [9.0] * 6
+    assert (
+        final[1, :3].tolist() == (state[1, :3] + 1000).tolist()
+        and final[1, 3:].tolist() == [4.0] * 3 + [6.0] * 3
+    )
+
+
+def test_rgb_run_video_replay_width_and_frozen_encoder(tiny_dinov2, tmp_path, monkeypatch, capsys):
+    """The real path in this process: a 2-task --obs rgb run with --capture-video through --vision-model."""
+    loaded = []
+    real_load = mrq.load_vision
+    monkeypatch.setattr(mrq, "load_vision", lambda *a: loaded.append(real_load(*a)) or loaded[-1])
+    run, threads = tmp_path / "run", torch.get_num_threads()
+    try:
+        mrq.main(["--tasks", *RGB_TASKS, "--obs", "rgb", "--vision-model", str(tiny_dinov2), *TINY, "--device", "cpu",
+                  "--torch-threads", "1", "--total-timesteps", "420", "--learning-starts", "200", "--utd", "0.1",
+                  "--eval-every", "0", "--capture-video", "--seed", "3", "--probe-size", "16", "--run-dir", str(run)])  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].startswith("final: step=420 avg_score=")
+    width = 7 + 32  # the widest state (pygame-landing) + the tiny DINOv2's 32-d features (1 frame)
+    record = 4 * (width + 2 + 1) + 3
+    assert any(
+        line.startswith("replay buffer: 2 envs x") and f"records of {record} B" in line for line in out
+    )
+    assert any(line.startswith(f"vision: {tiny_dinov2} frozen (") for line in out)
+    rows = read_csv(run / "eval.csv")
+    assert [(r["step"], r["task"]) for r in rows] == [("420", t) for t in RGB_TASKS]
+    config = json.loads((run / "config.json").read_text())
+    encoder = loaded[0]
+    assert config["vision"] == dict(model=str(tiny_dinov2), parameters=encoder.num_parameters, feature_dim=32,
+                                    frame_stack=1, input_dim=32, dtype="float32")  # fmt: skip
+    assert config["network_io"] == {"obs": 128, "action": 16, "task": 512, "rgb": 32}
+    assert config["replay"]["obs_width"] == width and config["replay"]["record_bytes"] == record
+    # the replay stores features, not pixels: [state, features] per record, the first one the reset frame's
+    buffer = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)["buffer"]
+    assert buffer["obs"].shape[0] == 2 and buffer["obs"].shape[-1] == width
+    vec = envs.make_multitask_env(
+        RGB_TASKS, seed=3, encoder="onehot", render_size=envs.RENDER_SIZE, mode="sync"
+    )
+    state, infos = vec.reset(seed=mrq.env_seeds(3, vec.task_ids, 1))
+    vec.close()
+    first = buffer["obs"][:, 0]
+    assert torch.equal(first[:, :7], torch.as_tensor(state[:, :7]))
+    assert torch.allclose(first[:, 7:], encoder.encode(infos["rgb"]), atol=1e-5)
+    # each env's first episode ended after 200 steps: its final record holds the last frame's features
+    assert not buffer["is_step"][:, 200].any() and buffer["is_step"][:, :200].all()
+    assert (buffer["obs"][:, 200, 7:].abs().sum(-1) > 0).all()
+    # the frozen encoder: no gradients, eval mode, weights equal to the saved model's after the updates
+    assert len(loaded) == 1 and not encoder.model.training
+    assert all(not q.requires_grad for q in encoder.parameters())
+    fresh = envs.VisionEncoder(str(tiny_dinov2))
+    for a, b in zip(encoder.model.parameters(), fresh.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    # one MP4 per task, of its first evaluation episode: 200 frames (reset frame first, no frame after the last
+    # action), 224 x 224 RGB
+    import imageio
+
+    assert sorted(os.listdir(run / "videos")) == sorted(RGB_TASKS)
+    for task in RGB_TASKS:
+        assert os.listdir(run / "videos" / task) == ["step_420.mp4"]
+        frames = np.stack(
+            imageio.v2.mimread(run / "videos" / task / "step_420.mp4", format="FFMPEG", memtest=False)
+        )
+        assert frames.shape == (envs.TASKS[task].episode_length, 224, 224, 3) and frames.dtype == np.uint8
+        assert frames.std() > 0
+    if not mrq.tensorboard_video_ok():
+        assert any(line.startswith("--capture-video: TensorBoard's add_video needs moviepy") for line in out)
+
+
+def test_state_run_capture_video_every_second_evaluation(tmp_path):
+    """A state run renders only the recorded episodes: evaluations 0, 1, 2 at steps 0, 100, 200 with
+    --video-every 2 record at 0 and 200 (the last one always)."""
+    threads = torch.get_num_threads()
+    try:
+        mrq.main(["--tasks", "pygame-landing", *TINY, "--device", "cpu", "--torch-threads", "1", "--total-timesteps",
+                  "200", "--learning-starts", "100", "--utd", "0.05", "--eval-every", "100", "--capture-video",
+                  "--video-every", "2", "--run-dir", str(tmp_path)])  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
+    assert sorted(os.listdir(tmp_path / "videos" / "pygame-landing")) == ["step_0.mp4", "step_200.mp4"]
+    assert [r["step"] for r in read_csv(tmp_path / "eval.csv")] == ["0", "100", "200"]
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert (
+        config["vision"] is None and "rgb" not in config["network_io"] and config["replay"]["obs_width"] == 7
+    )
+    import imageio
+
+    frames = imageio.v2.mimread(tmp_path / "videos" / "pygame-landing" / "step_0.mp4", format="FFMPEG")
+    assert len(frames) == 200 and frames[0].shape == (224, 224, 3)
+
+
+def test_missing_vision_weights_exit_2_with_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(mrq.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    for model, needle in [("facebook/dinov2-nonexistent-for-test", "hf download facebook/dinov2-nonexistent-for-test"),
+                          (str(tmp_path), "config.json")]:  # fmt: skip
+        with pytest.raises(SystemExit) as e:
+            mrq.main(["--tasks", "pygame-landing", "--obs", "rgb", "--vision-model", model, "--device", "cpu",
+                      "--run-dir", str(tmp_path / "run")])  # fmt: skip
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(lines) == 1 and needle in lines[0], lines
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow  # about a minute on 2 CPU cores: two processes each load torch, transformers and their envs
+def test_torchrun_rgb_run_with_videos(tiny_dinov2, tmp_path):
+    """Each rank renders and encodes its own task's frames; rank 0 writes both tasks' videos (sent as MP4 bytes)."""
+    run = tmp_path / "run"
+    p = run_torchrun("--tasks", *RGB_TASKS, "--obs", "rgb", "--vision-model", str(tiny_dinov2), *TINY,
+                     "--total-timesteps", "420", "--learning-starts", "200", "--utd", "0.1", "--eval-every", "0",
+                     "--capture-video", "--run-dir", str(run))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = p.stdout.strip().splitlines()
+    assert out[-2] == "weights identical on all 2 ranks" and out[-1].startswith("final: step=420")
+    assert [r["task"] for r in read_csv(run / "eval.csv")] == RGB_TASKS
+    for task in RGB_TASKS:
+        assert os.listdir(run / "videos" / task) == ["step_420.mp4"]
+    latest = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
+    assert [b["obs"].shape[-1] for b in latest["buffer"]] == [7 + 32] * 2  # every rank stores the run's width

@@ -1,5 +1,6 @@
 """Tests of newt_multitask.py: building blocks, MPPI on a hand-made model, update, checkpoints, CLI smoke runs."""
 
+import contextlib
 import csv
 import io
 import json
@@ -363,13 +364,13 @@ def test_probe_metrics_on_replay():
     task_ids, lengths = np.array([0, 1]), np.array([10, 10])
     buffer = nm.EpisodeReplay(100, task_ids, lengths, 20, 4, 3, torch.device("cpu"))
     buffer.start(np.array([[0.0], [1.0]], np.float32) * np.eye(1, nm.envs.MAX_OBS_DIM, dtype=np.float32))
-    assert nm.draw_probe(buffer, task_ids, 2, 8, 0) is None
+    assert nm.draw_probe(buffer, task_ids, 8, 0) is None
     for t in range(10):
         obs = np.zeros((2, nm.envs.MAX_OBS_DIM), np.float32)
         obs[:, :20] = np.random.randn(2, 20)
         obs[:, 0] = [0, 1]  # which env wrote it
         buffer.add(obs, np.zeros((2, A), np.float32), np.zeros(2), np.full(2, t == 9), obs)
-    obs, task = nm.draw_probe(buffer, task_ids, 2, 8, 0)
+    obs, task = nm.draw_probe(buffer, task_ids, 8, 0)
     assert obs.shape == (16, nm.envs.MAX_OBS_DIM) and task.tolist() == [0] * 8 + [1] * 8
     assert torch.equal(obs[:, 0], task.float())  # each state comes from its task's env
     values, z = nm.probe_metrics(agent.model, obs, task)
@@ -416,7 +417,8 @@ def test_replay_windows_stay_inside_episodes(sampling):
 @pytest.mark.parametrize("capacity", [10_000, 200])  # nothing overwritten / both rings wrapped
 def test_replay_task_shares_follow_the_sampling_rule(capacity):
     """SliceSampler's rule (episode uniformly, then a window in it) vs uniform windows, on episodes of 10 and 30
-    steps: the measured task share of 20k windows is within 2 points of the exact value."""
+    steps, the episode being written counting as one more: the measured task share of 20k windows is within 2
+    points of the exact value, and an open episode is sampled only up to its last written record."""
     lengths, horizon = np.array([10, 30]), 3
     for sampling in ("episodes", "windows"):
         torch.manual_seed(0)
@@ -424,18 +426,37 @@ def test_replay_task_shares_follow_the_sampling_rule(capacity):
             capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"), sampling
         )
         buf.start(np.zeros((2, 128), np.float32))
+        fill_replay(buf, lengths, horizon - 1)
+        assert not buf.ready  # no window yet: the open episodes hold H - 1 steps
+        fill_replay(buf, lengths, 1)
+        assert buf.ready  # the open episodes' first windows
+        buf = nm.EpisodeReplay(
+            capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"), sampling
+        )
+        buf.start(np.zeros((2, 128), np.float32))
         fill_replay(buf, lengths, 305)  # 30 and 10 finished episodes, and 5 steps of the ones in progress
-        finished = np.array([30, 10])
+        finished, open_steps = np.array([30, 10]), 5
         stored = np.minimum(finished, buf.slots - 1)
         assert capacity > 1000 or (stored < finished).all()
-        weights = stored * (1 if sampling == "episodes" else lengths - horizon + 1)
-        expected = weights[0] / weights.sum()  # 0.75 / 0.714 (episodes), 0.462 / 0.417 (windows)
+        open_windows = open_steps - horizon + 1
+        if sampling == "episodes":
+            weights = stored + 1
+        else:
+            weights = stored * (lengths - horizon + 1) + open_windows
+        expected = weights[0] / weights.sum()  # 0.756 / 0.727 (episodes), 0.463 / 0.420 (windows)
         obs, _, _, task = buf.sample(20_000)
         assert abs((task == 0).float().mean().item() - expected) < 0.02, (sampling, capacity, expected)
         episode = obs[:, 0, 1].long()
         finished_t, stored_t = torch.as_tensor(finished)[task], torch.as_tensor(stored)[task]
-        assert (episode < finished_t).all()  # never the episode still being collected (Newt adds at its end)
-        assert (episode >= finished_t - stored_t).all()  # only the episodes the ring still holds
+        assert (episode <= finished_t).all() and (
+            episode >= finished_t - stored_t
+        ).all()  # the ring's episodes
+        in_open = episode == finished_t
+        share_open = in_open[task == 0].float().mean().item()  # open episode's share inside task 0
+        exact_open = 1 / weights[0] if sampling == "episodes" else open_windows / weights[0]
+        assert abs(share_open - exact_open) < 0.02, (sampling, capacity, share_open, exact_open)
+        assert (obs[in_open, -1, 0] <= open_steps).all()  # never past the open episode's last record
+        assert (obs[in_open, -1, 0] == open_steps).any()
 
 
 def test_replay_stores_native_dims_pads_at_sampling_and_round_trips():
@@ -469,6 +490,9 @@ def test_replay_stores_native_dims_pads_at_sampling_and_round_trips():
     state = buf.state_dict()
     restored = nm.EpisodeReplay(100, np.array([0, 1]), lengths, obs_dim, action_dim, 3, torch.device("cpu"))
     restored.load_state_dict(state)
+    reset = padded_obs()  # a resume restarts the envs: the open episodes are dropped in both
+    buf.start(reset)
+    restored.start(reset)
     torch.manual_seed(3)
     a = buf.sample(64)
     torch.manual_seed(3)
@@ -477,6 +501,27 @@ def test_replay_stores_native_dims_pads_at_sampling_and_round_trips():
     other = nm.EpisodeReplay(400, np.array([0, 1]), lengths, obs_dim, action_dim, 3, torch.device("cpu"))
     with pytest.raises(ValueError, match="layout"):
         other.load_state_dict(state)
+
+
+def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
+    """At a fill of 21 DMC-sized envs and 500k transitions (1/20 of the default 10M) the periodic checkpoint,
+    without the replay, is a small fraction of latest.pt; a tiny run's replay is smaller than the networks."""
+    torch.manual_seed(0)
+    lengths = np.full(21, 500)
+    agent = nm.Agent(small_args(), fake_vec(21, (12,) * 21, 512), torch.device("cpu"))
+    buf = nm.EpisodeReplay(500_000, np.arange(21), lengths, 78, 12, 3, torch.device("cpu"))
+    buf.start(np.ones((21, 128), np.float32))
+    fill_replay(buf, lengths, 4, num_envs=21)
+    agent.update(*buf.sample(32))  # optimizer states exist, as in any checkpoint after the seeding phase
+    buf.episodes[:] = buf.slots  # full rings (the contents do not change the sizes)
+    state = {"global_step": 8, "num_updates": 1}
+    step_state, latest_state = nm.checkpoint_states(agent, buf, state, {"train_scores": []})
+    torch.save(step_state, tmp_path / "step_8.pt")
+    torch.save(latest_state, tmp_path / "latest.pt")
+    step_bytes, latest_bytes = (os.path.getsize(tmp_path / f) for f in ("step_8.pt", "latest.pt"))
+    assert "buffer" not in step_state and "train_scores" not in step_state
+    assert latest_bytes - step_bytes >= buf.nbytes
+    assert step_bytes < 0.2 * latest_bytes, (step_bytes, latest_bytes)
 
 
 def test_replay_bytes_of_a_suite():
@@ -533,6 +578,91 @@ def test_checkpoint_round_trip(tmp_path):
     assert torch.allclose(m1["total_loss"], m2["total_loss"]) and torch.allclose(
         m1["policy_loss"], m2["policy_loss"]
     )
+
+
+@contextlib.contextmanager
+def global_batch_noise(rows: slice, batch: int):
+    """torch.randn_like (the policy's sampling noise, twice per update) drawn for the whole global batch from one
+    fixed generator and sliced to `rows`: a rank's share of the batch then sees the noise the single-process update
+    gives those rows, so the two updates can be compared to float tolerance."""
+    original, generator = torch.randn_like, torch.Generator().manual_seed(123)
+
+    def randn_like(x, **kwargs):
+        return torch.randn((batch, *x.shape[1:]), generator=generator, dtype=x.dtype)[rows].to(x.device)
+
+    torch.randn_like = randn_like
+    try:
+        yield
+    finally:
+        torch.randn_like = original
+
+
+EQUIVALENCE_BATCH = 32
+
+
+def equivalence_agent(dist):
+    """The agent of the equivalence test: tau 0.5 so the running scale moves far in one update, and a random Q
+    output layer (TD-MPC2 zero-initialises it, which makes every Q, and so the scale's percentiles, zero)."""
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(tau=0.5), fake_vec(), torch.device("cpu"), dist)
+    torch.manual_seed(0)  # every rank, and the single process, the same Q head
+    with torch.no_grad():
+        torch.nn.init.normal_(agent.model.qs.weights[-1], std=0.1)
+        agent.model.target_qs.load_state_dict(agent.model.qs.state_dict())
+    nm.broadcast_state(agent.tensors(), dist)
+    torch.manual_seed(1 + dist.rank)  # each rank's own global RNG stream, as the script's seed + rank
+    return agent
+
+
+def agent_result(agent) -> dict:
+    return {
+        "model": {k: v.clone() for k, v in agent.model.state_dict().items()},
+        "scale": agent.scale.clone(),
+    }
+
+
+def _ddp_update_worker(rank: int, store: str, out_dir: str):
+    """One rank of the equivalence test: its half of the fixed global batch, one update through Agent.update."""
+    import torch.distributed as torch_dist
+
+    torch.set_num_threads(1)
+    torch_dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    try:
+        dist = nm.Dist(rank, 2, 0, torch_dist.group.WORLD)
+        agent = equivalence_agent(dist)
+        share = EQUIVALENCE_BATCH // 2
+        rows = slice(rank * share, (rank + 1) * share)
+        with global_batch_noise(rows, EQUIVALENCE_BATCH):
+            agent.update(*[x[rows] for x in fixed_batch(EQUIVALENCE_BATCH)])
+        torch.save(agent_result(agent), Path(out_dir) / f"rank{rank}.pt")
+    finally:
+        torch_dist.destroy_process_group()
+
+
+def test_distributed_update_equals_single_process_update(tmp_path):
+    """Two gloo ranks, each with half of one fixed global batch, make the single-process update of the whole batch:
+    gradients averaged, the running scale from the percentiles of Q over the gathered batch, the ensemble members
+    from the shared update generator. The ranks agree bit for bit."""
+    import torch.multiprocessing as mp
+
+    mp.spawn(_ddp_update_worker, args=(str(tmp_path / "store"), str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in range(2)]
+
+    single = equivalence_agent(nm.SINGLE_PROCESS)
+    single.update_rng = torch.Generator().manual_seed(single.args.seed)  # the members the ranks draw
+    before = agent_result(single)["model"]
+    rows = slice(0, EQUIVALENCE_BATCH)
+    with global_batch_noise(rows, EQUIVALENCE_BATCH):
+        single.update(*fixed_batch(EQUIVALENCE_BATCH))
+    expected = agent_result(single)
+    assert expected["scale"].item() > 1.1  # the scale moved: its percentiles are tested below
+    assert any(not torch.equal(before[k], expected["model"][k]) for k in before)
+    for got in ranks:
+        assert torch.allclose(got["scale"], expected["scale"], atol=1e-6, rtol=1e-5), (got["scale"], expected)
+        for k, v in expected["model"].items():
+            assert torch.allclose(got["model"][k], v, atol=1e-6, rtol=1e-5), k
+    assert torch.equal(ranks[0]["scale"], ranks[1]["scale"])
+    assert all(torch.equal(v, ranks[1]["model"][k]) for k, v in ranks[0]["model"].items())
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -687,6 +817,94 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
         )
 
 
+def run_torchrun(*argv, timeout=600):
+    """Two CPU processes under torchrun (gloo), one thread each."""
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+         "newt_multitask.py", "--device", "cpu", *argv],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+# planning off (MPPI dominates a CPU run); two evaluations (0 and 1000) and a save at 500
+TORCHRUN = ["--utd", "0.05", "--eval-every", "1000", "--save-every", "500", "--no-mpc", *TINY]
+
+
+@pytest.fixture(scope="module")
+def torchrun_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("newt_ddp") / "run"
+    tasks = ["cartpole-balance", "pendulum-swingup"]
+    res = run_torchrun(
+        "--tasks", *tasks, "--total-timesteps", "1000", "--learning-starts", "200", "--run-dir", str(run_dir),
+        "--save-features", "--probe-size", "32", *TORCHRUN,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    return run_dir, tasks, res
+
+
+def test_torchrun_two_processes(torchrun_run):
+    """Each rank steps one task with its own replay; rank 0 alone writes one set of files with every task's eval rows,
+    the gathered probe and the per-rank replay and RNG states; the ranks end with bit-identical weights."""
+    run_dir, tasks, res = torchrun_run
+    lines = res.stdout.strip().splitlines()
+    assert lines[-2] == "weights identical on all 2 ranks" and lines[-1].startswith(
+        "final: step=1000 avg_score="
+    )
+    assert sum(line.startswith("newt: ") for line in lines) == 1  # the other rank prints nothing
+    assert "replay per rank: 500 of 1,000 transitions on rank 0 (1 of 2 envs)" in res.stdout
+    rows = read_csv(run_dir / "eval.csv")
+    assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in (0, 1000) for t in tasks]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["world_size"] == 2 and config["learning_starts"] == 200
+    train = read_csv(run_dir / "train.csv")
+    assert any(r["value_loss"] for r in train) and [int(r["step"]) for r in train if r["srank_z"]] == [1000]
+    files = sorted(f.name for f in run_dir.iterdir())
+    assert [f for f in files if not f.startswith("events.out")] == [
+        "checkpoints", "config.json", "eval.csv", "features.npz", "train.csv"
+    ] and len(files) == 6  # fmt: skip
+    assert sorted(f.name for f in (run_dir / "checkpoints").iterdir()) == [
+        "latest.pt",
+        "step_1000.pt",
+        "step_500.pt",
+    ]
+    features = np.load(run_dir / "features.npz")
+    assert features["task_ids"].tolist() == [0] * 32 + [1] * 32  # both ranks' tasks, in task order
+    latest = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    step = torch.load(run_dir / "checkpoints" / "step_1000.pt", weights_only=False)
+    assert latest["world_size"] == step["world_size"] == 2 and "buffer" not in step
+    assert len(latest["buffer"]) == len(latest["rng"]) == 2
+    assert [b["layout"]["T"] for b in latest["buffer"]] == [[500], [500]]  # one env per rank
+    assert latest["probe"][0].shape[0] == 64 and "update_rng" in latest["agent"]
+
+
+def test_torchrun_resume_and_single_process_use(torchrun_run, tmp_path, capsys):
+    """Resume under two processes appends to the same files; a single-process resume of the distributed latest.pt
+    is refused naming its world size (the entry point prints it as one line, exit 2); --eval-only from its
+    step_N.pt works in a single process (both in this process: no interpreter start-up)."""
+    run_dir, tasks, _ = torchrun_run
+    ckpt = str(run_dir / "checkpoints" / "latest.pt")
+    res = run_torchrun("--tasks", *tasks, "--checkpoint", ckpt, "--total-timesteps", "1100", *TORCHRUN)
+    assert res.returncode == 0, res.stderr[-3000:]
+    lines = res.stdout.strip().splitlines()
+    assert lines[-2] == "weights identical on all 2 ranks" and lines[-1].startswith("final: step=1100")
+    assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [0, 0, 1000, 1000, 1100, 1100]
+    assert torch.load(ckpt, weights_only=False)["global_step"] == 1100
+
+    argv = ["--tasks", *tasks, "--checkpoint", ckpt, "--total-timesteps", "2000", *TORCHRUN]
+    with pytest.raises(ValueError, match="world size 2 .* --nproc-per-node 2") as refused:
+        nm.main(nm.tyro_cli(argv))
+    assert "\n" not in str(refused.value)
+
+    eval_dir = tmp_path / "eval"
+    step_ckpt = str(run_dir / "checkpoints" / "step_1000.pt")
+    capsys.readouterr()
+    nm.main(nm.tyro_cli(["--tasks", *tasks, "--checkpoint", step_ckpt, "--eval-only", "--run-dir", str(eval_dir),
+                         *TORCHRUN]))  # fmt: skip
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("final: step=1000")
+    assert [r["task"] for r in read_csv(eval_dir / "eval.csv")] == tasks
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
@@ -780,3 +998,155 @@ def test_learns_cartpole_balance(tmp_path):
     score = float(res.stdout.strip().splitlines()[-1].split("avg_score=")[1])
     print(f"cartpole-balance score after 20k steps: {score:.3f}")
     assert score >= 0.7
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pixels (--obs rgb) and --capture-video: a tiny random DINOv2 (envs.make_tiny_dinov2) through --vision-model
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_dinov2(tmp_path_factory):
+    return nm.envs.make_tiny_dinov2(tmp_path_factory.mktemp("tiny_dinov2"))  # 224 x 224 frames, 32-d CLS
+
+
+def test_observer_state_and_rgb_inputs(tiny_dinov2):
+    """State: the padded state (final obs where done). RGB: [state, stacked CLS features]; a finished env's last
+    input holds its final state and the features of its final frame, its next input the new episode's."""
+    rng = np.random.default_rng(0)
+    obs, final_obs = rng.normal(size=(2, 2, 128)).astype(np.float32)
+    frames = rng.integers(0, 256, (3, 2, 56, 56, 3), dtype=np.uint8)  # reset, step, final frames
+    done = np.array([False, True])
+    infos = {"rgb": frames[1], "final_rgb": frames[2], "final_obs": final_obs}
+    state = nm.Observer(torch.device("cpu"))
+    assert state.feature_dim == 0
+    nxt, last = state.step(obs, infos, done)
+    torch.testing.assert_close(nxt, torch.as_tensor(obs))
+    torch.testing.assert_close(last, torch.as_tensor(np.where(done[:, None], final_obs, obs)))
+
+    encoder = nm.envs.VisionEncoder(str(tiny_dinov2), device="cpu")
+    rgb = nm.Observer(torch.device("cpu"), encoder, num_envs=2, frame_stack=2)
+    assert rgb.feature_dim == 64
+    first = rgb.reset(obs, {"rgb": frames[0]})
+    assert first.shape == (2, 128 + 64)
+    nxt, last = rgb.step(obs, infos, done)
+    f_reset, f_step, f_final = (encoder.encode(f) for f in frames)
+    torch.testing.assert_close(nxt[:, :128], torch.as_tensor(obs))
+    torch.testing.assert_close(nxt[0, 128:], torch.cat([f_reset[0], f_step[0]]))  # oldest first
+    torch.testing.assert_close(nxt[1, 128:], torch.cat([f_step[1], f_step[1]]))  # new episode: repeated
+    torch.testing.assert_close(last[0], nxt[0])
+    torch.testing.assert_close(last[1, :128], torch.as_tensor(final_obs[1]))
+    torch.testing.assert_close(last[1, 128:], torch.cat([f_reset[1], f_final[1]]))
+    assert rgb.step(obs, infos, done, with_last=False)[1] is None
+
+
+def test_replay_stores_features_after_the_native_state():
+    lengths, obs_dim, action_dim, feature_dim = np.array([5, 8]), 3, 2, 6
+    buf = nm.EpisodeReplay(100, np.array([0, 1]), lengths, obs_dim, action_dim, 2, torch.device("cpu"),
+                           feature_dim=feature_dim)  # fmt: skip
+    assert buf.obs.shape[1] == obs_dim + feature_dim
+    assert buf.nbytes == nm.replay_bytes(100, lengths, obs_dim + feature_dim, action_dim)
+    assert buf._layout()["dims"] == [obs_dim, action_dim, feature_dim]
+
+    def full(value):  # [padded state, features] as the Observer gives them
+        x = torch.zeros(2, 128 + feature_dim)
+        x[:, :obs_dim], x[:, 128:] = value, -value
+        return x
+
+    buf.start(full(1.0))
+    for t in range(4):
+        buf.add(full(t + 2.0), np.zeros((2, A), np.float32), np.zeros(2), np.zeros(2, bool), full(0.0))
+    obs = buf.sample(16)[0]
+    assert obs.shape == (16, 3, 128 + feature_dim)
+    assert (obs[..., obs_dim:128] == 0).all() and torch.equal(
+        obs[..., :obs_dim].mean(-1), -obs[..., 128:].mean(-1)
+    )
+    assert (obs[..., 0] >= 1).all()
+
+
+@pytest.fixture(scope="module")
+def rgb_run(tiny_dinov2, tmp_path_factory):
+    """An --obs rgb run in this process (no interpreter start-up): mujoco-reacher (50-step episodes, fast
+    rendering), tiny planning, evaluations at 0, 100, 200 and videos at every second one (0 and 200)."""
+    run_dir = tmp_path_factory.mktemp("newt_rgb") / "run"
+    encoders = []
+    load = nm.load_vision_encoder
+    out = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
+        mp.setattr(nm, "load_vision_encoder", lambda *a: encoders.append(load(*a)) or encoders[-1])
+        nm.main(nm.tyro_cli([
+            "--obs", "rgb", "--vision-model", str(tiny_dinov2), "--tasks", "mujoco-reacher",
+            "--total-timesteps", "200", "--learning-starts", "100", "--utd", "0.1", "--eval-every", "100",
+            "--capture-video", "--video-every", "2", "--run-dir", str(run_dir), *TINY, "--log-every", "100",
+        ]))  # fmt: skip
+    return run_dir, out.getvalue(), encoders[0]
+
+
+def test_rgb_smoke_run(rgb_run, tiny_dinov2):
+    run_dir, stdout, encoder = rgb_run
+    assert stdout.strip().splitlines()[-1].startswith("final: step=200 avg_score=")
+    assert "observations: rgb: state (11 of 128 dims) + 1 x 32-d CLS features" in stdout
+    # reacher: 11 state floats + 32 feature floats, 2 action dims, 1 reward -> 46 floats per transition
+    assert "184 bytes per transition (43 observation floats, 32 of them image features)" in stdout
+    rows = read_csv(run_dir / "eval.csv")
+    assert [int(r["step"]) for r in rows] == [0, 100, 200] and all(0 <= float(r["score"]) <= 1 for r in rows)
+    assert any(r["value_loss"] for r in read_csv(run_dir / "train.csv"))  # updates happened
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["obs"] == "rgb" and config["vision_model_name"] == str(tiny_dinov2)
+    assert (
+        config["vision_feature_dim"] == 32 and config["vision_num_parameters"] == encoder.num_parameters > 0
+    )
+    assert config["bytes_per_transition"] == 184
+    # the replay stores features, not pixels
+    latest = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    assert latest["buffer"]["obs"].shape[1] == 43 and latest["buffer"]["layout"]["dims"] == [11, 2, 32]
+    assert latest["config"]["vision_feature_dim"] == 32
+    # the frozen encoder's weights are those of the folder after the updates
+    fresh = nm.envs.VisionEncoder(str(tiny_dinov2), device="cpu")
+    for a, b in zip(encoder.model.parameters(), fresh.model.parameters(), strict=True):
+        assert not a.requires_grad and torch.equal(a, b)
+    # --video-every 2: the first and third evaluations; 50 frames (the reset frame first, the final state not)
+    import imageio
+
+    videos = sorted(p.name for p in (run_dir / "videos" / "mujoco-reacher").iterdir())
+    assert videos == ["step_0.mp4", "step_200.mp4"]
+    frames = np.stack(
+        imageio.mimread(str(run_dir / "videos" / "mujoco-reacher" / "step_200.mp4"), format="FFMPEG")
+    )
+    assert frames.shape == (50, 224, 224, 3) and frames.std() > 0
+    # a checkpoint of an rgb run refuses a state run (one line, before any env)
+    with pytest.raises(ValueError, match="checkpoint has obs='rgb', this run 'state'; pass --obs rgb"):
+        nm.main(nm.tyro_cli(["--tasks", "mujoco-reacher", "--checkpoint", str(run_dir / "checkpoints" / "latest.pt"),
+                             *TINY]))  # fmt: skip
+
+
+def test_capture_video_of_a_state_run(tmp_path, capsys):
+    """One MP4 per task (rendered on demand during the recorded episode only), the episode's length in frames."""
+    import imageio
+
+    run_dir = tmp_path / "run"
+    nm.main(nm.tyro_cli(["--tasks", "mujoco-reacher", "pygame-landing", "--total-timesteps", "0", "--no-mpc",
+                         "--capture-video", "--run-dir", str(run_dir), *TINY]))  # fmt: skip
+    out = capsys.readouterr().out
+    assert out.strip().splitlines()[-1].startswith("final: step=0")
+    assert ("TensorBoard's add_video needs moviepy" in out) != nm.tensorboard_video_available()
+    assert "image features" not in out and "observations: rgb" not in out
+    for task, length in [("mujoco-reacher", 50), ("pygame-landing", 200)]:
+        assert [p.name for p in (run_dir / "videos" / task).iterdir()] == ["step_0.mp4"]
+        frames = np.stack(imageio.mimread(str(run_dir / "videos" / task / "step_0.mp4"), format="FFMPEG"))
+        assert frames.shape == (length, 224, 224, 3)
+    assert json.loads((run_dir / "config.json").read_text())["vision_model_name"] is None
+    if nm.tensorboard_video_available():  # the same episode as a TensorBoard video (a GIF image summary)
+        from tensorboard.backend.event_processing import event_accumulator
+
+        events = event_accumulator.EventAccumulator(str(run_dir), size_guidance={"images": 0})
+        events.Reload()
+        assert {"videos/mujoco-reacher", "videos/pygame-landing"} <= set(events.Tags()["images"])
+
+
+def test_missing_vision_weights_exit_2_before_training(tmp_path):
+    run_dir = tmp_path / "run"
+    res = run_script("--tasks", "mujoco-reacher", "--obs", "rgb", "--vision-model", str(tmp_path / "no-dinov2"),
+                     "--run-dir", str(run_dir), timeout=300, HF_HUB_OFFLINE="1")  # fmt: skip
+    one_line_error(res, "hf download")
+    assert not run_dir.exists()

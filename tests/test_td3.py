@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import envs  # noqa: E402
 import td3_multitask as td3  # noqa: E402
 
 ACTION_DIMS = (1, 3)  # two tasks with 1 and 3 real action dims
@@ -97,10 +98,15 @@ def test_nstep_clipped_double_q_target_hand_computed():
 
 
 def test_two_members_are_distinct_or_both_for_a_twin_critic():
-    for _ in range(20):
-        m = td3.two_members(5, "cpu")
+    gen = torch.Generator().manual_seed(0)
+    draws = [td3.two_members(5, gen) for _ in range(20)]
+    for m in draws:
         assert m.shape == (2,) and m[0] != m[1] and 0 <= m.min() and m.max() < 5
-    assert td3.two_members(2, "cpu") is None  # as mrq_multitask.py: a twin critic uses both
+    assert td3.two_members(2, gen) is None  # as mrq_multitask.py: a twin critic uses both
+    # the same seed gives the same members whatever the global RNG does (what keeps torchrun ranks agreeing)
+    torch.manual_seed(123)
+    again = torch.Generator().manual_seed(0)
+    assert all(torch.equal(m, td3.two_members(5, again)) for m in draws)
 
 
 def test_critic_members_are_the_full_ensembles_rows():
@@ -188,13 +194,14 @@ def test_one_update_on_fixed_batch_lowers_critic_loss(distributional):
     torch.manual_seed(0)
     agent = make_agent(distributional=distributional, lr=1e-3)
     batch = make_batch(batch=256)
+    members = torch.tensor([0, 2])
     torch.manual_seed(1)
-    before = agent.critic_loss(batch)[0].item()
+    before = agent.critic_loss(batch, members)[0].item()
     agent.update(batch)
     torch.manual_seed(
         1
     )  # same target noise and members; only the critic weights differ (targets move by tau)
-    after = agent.critic_loss(batch)[0].item()
+    after = agent.critic_loss(batch, members)[0].item()
     assert after < before
 
 
@@ -322,7 +329,7 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     config = {"tasks": ["a", "b"], "model_size": "base", "distributional": True, "embedding": "mmbench",
               "task_dim": 8, "q_horizon": 3, "envs_per_task": 1, "buffer_size": 9000}  # fmt: skip
     counters = dict(global_step=80, update_tokens=0.5, next_eval=100, next_save=100, next_log=90, elapsed=1.0)
-    path = td3.save_checkpoint(tmp_path, td3.checkpoint_state(config, agent, counters), buf)
+    path = td3.save_checkpoint(tmp_path, td3.checkpoint_state(config, agent, counters), buf.state_dict())
     latest = tmp_path / "latest.pt"
     assert path.name == "step_80.pt" and latest.is_file() and not list(tmp_path.glob(".*tmp"))
     assert path.stat().st_size < 0.05 * latest.stat().st_size  # the networks are tiny, the buffer is not
@@ -345,7 +352,8 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     td3.check_checkpoint(step_state, "step_80.pt", config, resume=False)  # finetune / eval-only: fine
     with pytest.raises(ValueError, match="no replay buffer.*latest.pt"):
         td3.check_checkpoint(step_state, "step_80.pt", config, resume=True)
-    for key, value in (("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384)):
+    for key, value in (("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384), ("obs", "rgb"),
+                       ("frame_stack", 2), ("vision_dim", 768)):  # fmt: skip
         with pytest.raises(ValueError, match=key):
             td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resume=False)
     for key, value in (("tasks", ["a"]), ("envs_per_task", 2), ("buffer_size", 1000)):
@@ -479,7 +487,8 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
         f"replay buffer: 30,000 steps (3 envs x {records:,} records, obs 11, action 2) = {nbytes:,} bytes"
         in proc.stdout
     )
-    assert "on cpu" in proc.stdout
+    assert f"on cpu; {td3.ReplayBuffer.nbytes(1, 1, 11, 2)} bytes per record" in proc.stdout
+    assert "vision encoder" not in proc.stdout and not (run_dir / "videos").exists()
     rows = read_csv(run_dir / "eval.csv")
     assert list(rows[0]) == td3.EVAL_COLUMNS
     assert sorted({(int(r["step"]), r["task"]) for r in rows}) == sorted(
@@ -524,6 +533,9 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     assert (resolved["embedding"], resolved["task_dim"]) == ("mmbench", 512)
     assert resolved["buffer_size"] == 30_000 and resolved["buffer_bytes"] == nbytes
     assert resolved["td3_params"] == 1_534_687 and resolved["mrq_params"] == 1_528_229
+    assert (
+        resolved["obs"] == "state" and resolved["network_obs_dim"] == 128 and resolved["vision_model"] is None
+    )
     files = {p.name: p.stat().st_size for p in (run_dir / "checkpoints").iterdir()}
     assert set(files) == {"step_1500.pt", "step_3000.pt", "latest.pt"}
     step_ckpt = torch.load(run_dir / "checkpoints" / "step_3000.pt", map_location="cpu", weights_only=False)
@@ -568,7 +580,8 @@ def test_smoke_eval_only_and_finetune_from_either_checkpoint(smoke_run, tmp_path
                       "--run-dir", str(tmp_path / "ft"))  # fmt: skip
     assert final_line(proc)[0] == 600
     rows = read_csv(tmp_path / "ft" / "eval.csv")
-    assert [(r["step"], r["task"]) for r in rows] == [("0", "pendulum-swingup"), ("600", "pendulum-swingup")]
+    # --eval-every 0: only the evaluation at the end, as in mrq_multitask.py
+    assert [(r["step"], r["task"]) for r in rows] == [("600", "pendulum-swingup")]
     assert int([r for r in read_csv(tmp_path / "ft" / "train.csv") if r["sps"]][-1]["updates"]) == int(
         100 * 0.075
     )
@@ -652,6 +665,296 @@ def test_smoke_cuda(tmp_path, compile_flag):
     assert re.search(r"replay buffer: .* on cuda", proc.stdout)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["resolved"]["device"].startswith("cuda")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Several processes (torchrun, gloo on CPU)
+# ------------------------------------------------------------------------------------------------------------
+
+
+def equivalence_agent(dist: "td3.Dist | None" = None) -> td3.TD3Agent:
+    """One fixed agent whose update reads both reduced statistics: a Q spread above 1 (the running scale moves)
+    and a heavy pre-activation penalty (its divisor is the batch's number of real action dims). No target
+    noise: it is drawn per sample on each rank and so is the one thing a rank's share does not reproduce."""
+    torch.manual_seed(0)
+    agent = make_agent(target_policy_noise=0.0, pre_activ_weight=1.0, seed=7)
+    with torch.no_grad():
+        agent.critic.weights[-1].mul_(20.0)
+        agent.critic_target.weights[-1].mul_(20.0)
+    agent.dist = dist or td3.Dist()
+    return agent
+
+
+def updated_state(agent: td3.TD3Agent) -> dict[str, torch.Tensor]:
+    """Parameters, buffers (the running scale) and the optimizers' moments (which hold the gradients)."""
+    out = {k: v.detach().clone() for k, v in agent.state_dict().items()}
+    for name, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
+        for i, p in enumerate(opt.param_groups[0]["params"]):
+            for k in ("exp_avg", "exp_avg_sq"):
+                out[f"{name}_opt.{i}.{k}"] = opt.state[p][k].clone()
+    return out
+
+
+def _equivalence_worker(rank: int, store: str, out: str) -> None:
+    import torch.distributed as tdist
+
+    torch.set_num_threads(1)
+    tdist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    try:
+        agent = equivalence_agent(td3.Dist(rank, 2, 0, tdist.group.WORLD))
+        share = {k: v.chunk(2)[rank] for k, v in make_batch(batch=64).items()}
+        agent.update(share)
+        torch.save(updated_state(agent), f"{out}/rank{rank}.pt")
+    finally:
+        tdist.destroy_process_group()
+
+
+def test_distributed_update_equals_single_process_update(tmp_path):
+    import torch.multiprocessing as mp
+
+    mp.spawn(_equivalence_worker, args=(str(tmp_path / "store"), str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    agent = equivalence_agent()
+    batch = make_batch(batch=64)
+    mask_sums = [agent.action_mask[t].sum() for t in batch["task"].chunk(2)]
+    assert mask_sums[0] != mask_sums[1], "the halves must differ in real action dims"
+    agent.update(batch)
+    single = updated_state(agent)
+    assert single["q_scale"] > 1.0, "the running scale must move for the test to check its reduction"
+    assert single.keys() == ranks[0].keys() == ranks[1].keys()
+    for k, v in single.items():
+        assert torch.equal(ranks[0][k], ranks[1][k]), k
+        torch.testing.assert_close(ranks[0][k], v, atol=1e-6, rtol=1e-5, msg=k)
+
+
+DDP_TASKS = ["cartpole-balance", "pendulum-swingup"]
+DDP_STEPS, DDP_RESUMED, DDP_STARTS, DDP_EVERY, DDP_LOG = 1000, 1500, 500, 500, 250  # evaluations = saves
+DDP_ARGS = ["--device", "cpu", "--tasks", *DDP_TASKS, "--model-size", "small", "--batch-size", "64",
+            "--eval-episodes", "1", "--buffer-size", "2000", "--learning-starts", str(DDP_STARTS),
+            "--eval-every", str(DDP_EVERY), "--save-every", str(DDP_EVERY), "--log-every", str(DDP_LOG),
+            "--probe-size", "20"]  # fmt: skip
+
+
+def run_torchrun(*argv: str, nproc: int = 2, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
+           str(ROOT / "td3_multitask.py"), *argv]  # fmt: skip
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def ddp_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("td3_ddp") / "run"
+    proc = run_torchrun(
+        *DDP_ARGS, "--total-timesteps", str(DDP_STEPS), "--save-features", "--run-dir", str(run_dir)
+    )
+    return run_dir, proc
+
+
+def test_torchrun_two_processes_train_evaluate_and_save_one_set_of_files(ddp_run):
+    run_dir, proc = ddp_run
+    assert final_line(proc)[0] == DDP_STEPS
+    lines = proc.stdout.strip().splitlines()
+    assert lines[-2] == "weights identical on all 2 ranks"
+    assert sum(line.startswith("params (") for line in lines) == 1  # rank 0 alone prints
+    assert re.search(r"replay per rank: 1,000 steps \(1 envs x ", proc.stdout)
+    evals = range(0, DDP_STEPS + 1, DDP_EVERY)
+    rows = read_csv(run_dir / "eval.csv")
+    assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in evals for t in DDP_TASKS]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["resolved"]["world_size"] == 2 and config["resolved"]["num_envs"] == 2
+    files = {p.name for p in run_dir.iterdir() if not p.name.startswith("events.")}
+    assert files == {"checkpoints", "config.json", "eval.csv", "train.csv", "features.npz"}
+    assert len(list(run_dir.glob("events.out.tfevents.*"))) == 1
+    all_rows = read_csv(run_dir / "train.csv")
+    train = [r for r in all_rows if r["sps"]]
+    assert [int(r["step"]) for r in train] == list(range(DDP_LOG, DDP_STEPS + 1, DDP_LOG))
+    assert int(train[-1]["updates"]) == int((DDP_STEPS - DDP_STARTS) * 0.075)  # --utd over all ranks' envs
+    probe_steps = [int(r["step"]) for r in all_rows if not r["sps"]]
+    assert probe_steps == [s for s in evals if s >= DDP_STARTS]  # the metrics over both ranks' probe states
+    feats = np.load(run_dir / "features.npz")
+    assert np.bincount(feats["task_ids"]).tolist() == [20, 20] and list(feats["task_names"]) == DDP_TASKS
+    latest = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
+    assert latest["world_size"] == 2 and len(latest["buffer"]) == len(latest["rng"]) == 2
+    assert [b["obs"].shape[0] for b in latest["buffer"]] == [1, 1]  # one env (task) per rank
+    saved = {p.name for p in (run_dir / "checkpoints").iterdir()}
+    assert saved == {"latest.pt", *(f"step_{s}.pt" for s in evals if s)}
+
+
+def test_torchrun_resume_and_single_process_uses_of_its_checkpoints(ddp_run, tmp_path):
+    run_dir, _ = ddp_run
+    resumed = tmp_path / "resumed"
+    subprocess.run(["cp", "-r", str(run_dir), str(resumed)], check=True)
+    latest = str(resumed / "checkpoints" / "latest.pt")
+    proc = run_torchrun(*DDP_ARGS, "--total-timesteps", str(DDP_RESUMED), "--checkpoint", latest)
+    assert final_line(proc)[0] == DDP_RESUMED and "weights identical on all 2 ranks" in proc.stdout
+    rows = read_csv(resumed / "eval.csv")  # appended to
+    evals = range(0, DDP_RESUMED + 1, DDP_EVERY)
+    assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in evals for t in DDP_TASKS]
+    train = [r for r in read_csv(resumed / "train.csv") if r["sps"]]
+    assert [int(r["step"]) for r in train] == list(range(DDP_LOG, DDP_RESUMED + 1, DDP_LOG))
+    assert int(train[-1]["updates"]) == int((DDP_RESUMED - DDP_STARTS) * 0.075)
+    # one process cannot resume a 2-process run; it can evaluate (and finetune) from its checkpoints
+    proc = run_script(*DDP_ARGS, "--total-timesteps", str(2 * DDP_RESUMED), "--checkpoint", latest)
+    one_line_error(proc, "written by 2 process", "--nproc-per-node 2")
+    proc = run_script(*DDP_ARGS, "--checkpoint", str(run_dir / "checkpoints" / f"step_{DDP_EVERY}.pt"),
+                      "--eval-only", "--run-dir", str(tmp_path / "ev"))  # fmt: skip
+    assert final_line(proc)[0] == DDP_EVERY
+    assert [r["task"] for r in read_csv(tmp_path / "ev" / "eval.csv")] == DDP_TASKS
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Pixels (--obs rgb, a tiny random DINOv2 through the real loading path) and --capture-video
+# ------------------------------------------------------------------------------------------------------------
+
+RGB_TASKS = ["mujoco-reacher", "pygame-landing"]  # 50- and 200-step episodes; both render fast here
+RGB_ARGS = ["--model-size", "small", "--batch-size", "32", "--eval-episodes", "1", "--learning-starts", "100",
+            "--total-timesteps", "200", "--log-every", "100"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_dinov2(tmp_path_factory):
+    return envs.make_tiny_dinov2(tmp_path_factory.mktemp("tiny_dinov2"))  # 32-d features, 224 x 224 frames
+
+
+def read_video(path: Path) -> np.ndarray:
+    import imageio
+
+    return np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+
+
+def test_pixel_observations_feed_the_networks_and_the_encoder_stays_frozen(tiny_dinov2):
+    """[s, f] with f the stacked features of this step's frames; a finished episode's last observation from
+    infos["final_rgb"]; the buffer stores native state + features; updates never touch the encoder."""
+    encoder = envs.VisionEncoder(str(tiny_dinov2))
+    frozen = params(encoder.model)
+    pixels = td3.PixelObservations(encoder, 2, 2, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+
+    def frames():
+        return rng.integers(0, 256, (2, 224, 224, 3), dtype=np.uint8)
+
+    state = np.zeros((2, 128), np.float32)
+    state[:, :4] = rng.standard_normal((2, 4))
+    first = frames()
+    x = pixels.reset(state, {"rgb": first})
+    f0 = encoder.encode(first)
+    assert x.shape == (2, 128 + 64)
+    torch.testing.assert_close(x[:, 128:], torch.cat([f0, f0], 1))
+    torch.testing.assert_close(x[:, :128], torch.as_tensor(state))
+    # env 1 finishes: its next observation starts a new stack, its last one closes the old stack
+    infos = {"rgb": frames(), "final_rgb": frames(), "final_obs": state + 1}
+    next_x, final_x = pixels.step(state, infos, np.array([False, True]))
+    new, last = encoder.encode(infos["rgb"]), encoder.encode(infos["final_rgb"])
+    torch.testing.assert_close(next_x[0, 128:], torch.cat([f0[0], new[0]]))
+    torch.testing.assert_close(next_x[1, 128:], torch.cat([new[1], new[1]]))
+    torch.testing.assert_close(final_x[1], torch.cat([torch.as_tensor(state[1] + 1), f0[1], last[1]]))
+    assert pixels.step(state, {"rgb": frames()}, np.array([False, False]))[1] is None
+
+    buf = td3.ReplayBuffer(2, 30, 3, np.arange(2), 4, 2, "episodes", "cpu", feature_dim=64)
+    assert buf.obs.shape == (60, 4 + 64)
+    assert td3.ReplayBuffer.nbytes(2, 30, 4, 2, 64) == sum(getattr(buf, k).nbytes for k in buf.FIELDS)
+    for t in range(8):
+        done = np.array([False, t == 5])
+        buf.add(x, np.zeros((2, 16), np.float32), np.ones(2, np.float32), np.zeros(2, bool), done, final_x)
+    torch.testing.assert_close(buf.obs[0], torch.cat([x[0, :4], x[0, 128:]]))
+    torch.testing.assert_close(buf.obs[30 + 6], torch.cat([final_x[1, :4], final_x[1, 128:]]))  # env 1's end
+    batch = buf.sample(16)
+    assert batch["obs"].shape == batch["next_obs"].shape == (16, 128 + 64)
+    torch.testing.assert_close(batch["obs"][:, :128][:, 4:], torch.zeros(16, 124))  # the padding, rebuilt
+    agent = td3.TD3Agent(torch.randn(2, 8), torch.ones(2, 16), torch.tensor([0.99, 0.99]), td3.Args(), 32, 2, 3,
+                         obs_dim=128 + 64)  # fmt: skip
+    before = params(agent.actor) + params(agent.critic)
+    for _ in range(2):
+        agent.update(buf.sample(16))
+    assert not same(before, params(agent.actor) + params(agent.critic))
+    assert same(frozen, params(encoder.model)) and not any(p.requires_grad for p in encoder.parameters())
+
+
+@pytest.fixture(scope="module")
+def rgb_run(tmp_path_factory, tiny_dinov2):
+    # two envs of one 50-step task: batched encoding, episodes that end (infos["final_rgb"]) in training
+    run_dir = tmp_path_factory.mktemp("td3_rgb") / "run"
+    proc = run_script("--tasks", "mujoco-reacher", "--envs-per-task", "2", *RGB_ARGS, "--total-timesteps", "100",
+                      "--learning-starts", "60", "--obs", "rgb",
+                      "--vision-model", str(tiny_dinov2), "--frame-stack", "2", "--eval-every", "0",
+                      "--capture-video", "--run-dir", str(run_dir))  # fmt: skip
+    return run_dir, proc
+
+
+def test_rgb_smoke_run_trains_on_features_and_records_them(rgb_run, tiny_dinov2):
+    run_dir, proc = rgb_run
+    assert final_line(proc)[0] == 100
+    assert [(r["step"], r["task"]) for r in read_csv(run_dir / "eval.csv")] == [("100", "mujoco-reacher")]
+    encoder = envs.VisionEncoder(str(tiny_dinov2))
+    assert (
+        f"vision encoder: {tiny_dinov2} ({encoder.num_parameters:,} params, 32-d features x 2 frames"
+        in proc.stdout
+    )
+    per_record = td3.ReplayBuffer.nbytes(1, 1, 11, 2, 64)  # 11 state dims + 2 frames of 32-d features
+    assert (
+        "obs 11 + features 64, action 2) = " in proc.stdout
+        and f"{per_record} bytes per record" in proc.stdout
+    )
+    assert re.search(r"params \(small, task_dim 512, features 64\): td3 ", proc.stdout)
+    resolved = json.loads((run_dir / "config.json").read_text())["resolved"]
+    assert resolved["obs"] == "rgb" and resolved["vision_model"] == str(tiny_dinov2)
+    assert resolved["vision_params"] == encoder.num_parameters and resolved["vision_feature_dim"] == 32
+    assert resolved["frame_stack"] == 2 and resolved["network_obs_dim"] == 128 + 64
+    assert resolved["buffer_feature_dim"] == 64 and resolved["buffer_bytes_per_record"] == per_record
+    train = [r for r in read_csv(run_dir / "train.csv") if r["sps"]]
+    assert int(train[-1]["updates"]) == int(40 * 0.075) and math.isfinite(float(train[-1]["value_loss"]))
+    latest = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
+    stored, count = latest["buffer"]["obs"], latest["buffer"]["count"]
+    assert stored.shape[::2] == (2, 11 + 64)  # the replay stores features, not pixels
+    assert list(count) == [50 + 1, 50 + 1]  # per env: one 50-step episode and its last observation
+    assert stored[:, :51, 11:].abs().sum(-1).min() > 0  # every record has its features, the final one too
+    assert latest["config"]["obs"] == "rgb" and latest["config"]["vision_dim"] == 32
+    # one file per task; frames: the reset frame to the one before the last step = the episode's length
+    assert read_video(run_dir / "videos" / "mujoco-reacher" / "step_100.mp4").shape == (50, 224, 224, 3)
+
+
+def test_rgb_missing_weights_exit_2_with_one_line(tmp_path, capsys):
+    """In process (a subprocess is mostly import time): a model in no local cache stops the run before it starts."""
+    name = "facebook/dinov2-not-in-any-cache"
+    with pytest.raises(SystemExit) as exit_info:
+        td3.main(
+            [
+                "--tasks",
+                "mujoco-reacher",
+                "--obs",
+                "rgb",
+                "--vision-model",
+                name,
+                "--run-dir",
+                str(tmp_path / "run"),
+            ]
+        )
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert exit_info.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert f"'{name}' are not on this machine" in lines[0] and f"hf download {name}" in lines[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_capture_video_of_a_state_run_under_torchrun(tmp_path):
+    """Each rank records its own task; rank 0 writes both files; every second evaluation (0 and 200)."""
+    run_dir = tmp_path / "run"
+    proc = run_torchrun("--device", "cpu", "--tasks", *RGB_TASKS, *RGB_ARGS, "--eval-every", "100",
+                        "--capture-video", "--video-every", "2", "--run-dir", str(run_dir))  # fmt: skip
+    assert final_line(proc)[0] == 200 and "weights identical on all 2 ranks" in proc.stdout
+    for task, length in zip(RGB_TASKS, (50, 200), strict=True):
+        assert sorted(p.name for p in (run_dir / "videos" / task).iterdir()) == ["step_0.mp4", "step_200.mp4"]
+        assert read_video(run_dir / "videos" / task / "step_0.mp4").shape == (length, 224, 224, 3)
+    assert len([r for r in read_csv(run_dir / "eval.csv")]) == 3 * len(RGB_TASKS)
+    if td3.tensorboard_video_support():
+        from tensorboard.backend.event_processing import event_accumulator
+
+        events = event_accumulator.EventAccumulator(str(run_dir), size_guidance={"images": 0})
+        events.Reload()
+        assert {f"videos/{t}" for t in RGB_TASKS} <= set(events.Tags()["images"])
+    else:
+        assert proc.stdout.count("TensorBoard's add_video needs moviepy 1.x") == 1
 
 
 # ------------------------------------------------------------------------------------------------------------
