@@ -168,8 +168,8 @@ def worker(args) -> dict:
 
     if args.algo == "newt":  # main() looks evaluate up at call time
         evaluate = module.evaluate
-        module.evaluate = lambda agent, vec, episodes, seed, step, use_plan: evaluate(
-            agent, vec, episodes, seed, step, False
+        module.evaluate = lambda agent, vec, episodes, seed, step, use_plan, *more: evaluate(
+            agent, vec, episodes, seed, step, False, *more
         )
 
     with tempfile.TemporaryDirectory() as run_dir:
