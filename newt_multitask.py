@@ -699,6 +699,7 @@ class EpisodeReplay:
             torch.as_tensor(x, device=device) for x in (self.T, self.slots, self.base)
         )
         self.task = torch.as_tensor(task_ids, device=device)
+        self._pos = torch.zeros(n, dtype=torch.long, device=device)  # refilled in place every vector step
         self._sync_counts()
 
     @property
@@ -718,7 +719,7 @@ class EpisodeReplay:
 
     def _sync_open(self):
         """Records of the open episodes (one small host-to-device copy per vector step, no device read)."""
-        self._pos = torch.as_tensor(self.pos, device=self.device)
+        self._pos.copy_(torch.from_numpy(self.pos))
         finished = self.available * np.maximum(self.T - self.horizon + 1, 0)
         self.ready = bool(finished.sum() > 0 or (self.pos >= self.horizon).any())
 
@@ -729,6 +730,7 @@ class EpisodeReplay:
         """Begin a new episode in every env (run start or resume) with its reset observation."""
         self.pos[:] = 0
         self._write(self.env_ids, obs, np.zeros((len(obs), self.action_dim), np.float32), np.zeros(len(obs)))
+        self._sync_open()  # the open episodes restart empty (a resume drops the interrupted ones)
 
     def _write(self, env, obs, action, reward):
         rows = torch.as_tensor(self._rows(env), device=self.device)

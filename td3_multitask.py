@@ -96,9 +96,9 @@ Videos (`--capture-video`, every `--video-every` k-th evaluation, the first incl
 episode of every task is recorded: the frames the policy acted on, from the reset frame to the frame before the
 last step, so a video has exactly the episode's length in frames (224 x 224, 15 fps). `--obs rgb` records its
 observation frames; a state run renders only those recorded episodes (on demand), so it pays nothing otherwise.
-Files: runs/<run>/videos/<task>/step_N.mp4 (envs.write_video, H.264); TensorBoard `video/<task>` when
+Files: runs/<run>/videos/<task>/step_N.mp4 (envs.write_video, H.264); TensorBoard `videos/<task>` when
 SummaryWriter.add_video can run (it needs moviepy 1.x: `pip install moviepy==1.0.3` adds only moviepy, decorator
-4.4.2 and proglog and keeps every pin; a line at start says when it is missing) and wandb `video/<task>` under
+4.4.2 and proglog and keeps every pin; a line at start says when it is missing) and wandb `videos/<task>` under
 `--track`. Under torchrun each rank records its own tasks, encodes their MP4s (a few hundred kB each) and
 sends the bytes to rank 0, which alone writes files and logs (so every task gets its video; no frames cross
 processes).
