@@ -65,6 +65,21 @@ are the frames the encoder sees; a state run renders on demand only the recorded
 episodes go to TensorBoard (`videos/<task>`) when SummaryWriter.add_video can run (it needs moviepy 1.x, which is not
 in requirements.txt; without it the run says so in one line at start) and, with --track, to W&B as the MP4 files.
 
+GPU path (the update, not the simulator, sets the wall-clock: `--utd 2` on 21 envs is 42 updates per env step):
+the replay and its sampling live on the training device, each env step's observations go up once (through a
+pinned host buffer and a non-blocking copy on CUDA) and serve both acting and the replay, and neither the update
+nor acting reads anything back. `--compile` compiles the whole update as two functions of tensors, `update` (the
+EMA schedule's encoder step, the value step, the policy step, the target EMA, the policy scale) and
+`encoder_update` (the hard-target bursts' steps), forward, backward, clip and optimiser step included (graph
+breaks at backward, as LeanRL), and acting. `--cudagraphs` (CUDA, one process) replays each of them as a CUDA
+graph per (arguments, shapes) after 3 eager warm-up calls: capturable optimisers, static input copies of the
+sampled batch, every state updated in place, no host sync (checked in tests/test_mrq.py under
+torch.cuda.set_sync_debug_mode("error") on CUDA); sampling stays eager on the device (the episode table grows).
+What stays outside: the period start (reward-scale refresh, hard copy, the burst's choice of cached latents),
+LAP's priority write, the counters. `--matmul-precision high` allows TF32; `--bf16` runs the forward passes under
+bf16 autocast (weights, gradients and optimiser state stay float32; off by default, the references are float32).
+`benchmarks/gpu_check.sh` measures these modes on one GPU.
+
 Checkpoints: `checkpoints/step_N.pt` holds networks, optimisers, scales, counters and RNG states; `latest.pt`
 holds the same plus the replay buffer, and only it can resume a run. `--finetune` and `--eval-only` read either.
 
@@ -231,7 +246,11 @@ class Args:
     wandb_project: str = "mmbench"
     """W&B project"""
     compile: bool = False
-    """torch.compile the loss and act functions"""
+    """torch.compile the whole update (losses, backward, clips, optimiser steps, target EMA) and acting"""
+    cudagraphs: bool = False
+    """replay the update and acting as CUDA graphs (CUDA, one process; with or without --compile)"""
+    bf16: bool = False
+    """bf16 autocast of the networks' forward passes in the update and acting (weights, grads, optimiser fp32)"""
     matmul_precision: Literal["highest", "high", "medium"] = "highest"
     """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 (AMX) on CPU"""
     probe_size: int = 256
@@ -441,7 +460,11 @@ def average_gradients(params: list[torch.Tensor], dist: Dist) -> None:
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-    grads = [p.grad for p in params]
+    _all_reduce_mean([p.grad for p in params], dist)
+
+
+@torch.compiler.disable  # a collective: the compiled update breaks its graph here (torchrun only)
+def _all_reduce_mean(grads: list[torch.Tensor], dist: Dist) -> None:
     flat = torch._utils._flatten_dense_tensors(grads)
     tdist.all_reduce(flat)
     flat /= dist.world_size
@@ -1085,8 +1108,96 @@ def _members_from(num_q: int, generator: torch.Generator) -> torch.Tensor:
     return torch.randperm(num_q, generator=generator, device=generator.device)[:2]
 
 
-def make_adamw(params, lr, wd, device):
-    return torch.optim.AdamW(params, lr=lr, weight_decay=wd, fused=device.type in ("cuda", "cpu"))
+def make_adamw(params, lr, wd, device, capturable: bool = False):
+    """Fused AdamW; `capturable` (CUDA graphs) keeps its step counts on the device."""
+    return torch.optim.AdamW(
+        params, lr=lr, weight_decay=wd, fused=device.type in ("cuda", "cpu"), capturable=capturable
+    )
+
+
+def quantiles(x: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """torch.quantile(x, q) of a 1-D x without NaNs (linear rule, the same float32 arithmetic), all on the device:
+    torch.quantile validates q on the host, which a CUDA graph cannot hold."""
+    ranks = q * (x.shape[0] - 1)
+    below = ranks.long()
+    ordered = x.sort().values
+    return ordered[below].lerp(ordered[ranks.ceil().long()], ranks - below)
+
+
+class CudaGraphed:
+    """`fn(*args)` replayed as one CUDA graph per key: the non-tensor arguments and the tensors' shapes and dtypes.
+
+    The first `warmup` calls of a key run eagerly on a side stream (they create the optimisers' lazy state and the
+    cuBLAS workspaces, and compile under --compile); the next call captures fn on static copies of its tensor
+    arguments (a Batch's fields included) and replays the graph, so it updates as any call; later calls copy their
+    tensors into those static inputs and replay. The outputs are the graph's own tensors, overwritten by the next
+    call of the same key: read them before. fn must update its state in place (a rebound attribute would stay
+    frozen in the graph) and must not sync with the host. Each graph has a memory pool of its own: graphs that
+    share one could hand one graph's buffers (a gradient another capture dropped) to another's outputs.
+    """
+
+    def __init__(self, fn, warmup: int = 3):
+        self.fn, self.warmup = fn, warmup
+        self.graphs: dict = {}  # key -> (graph, static args, static outputs)
+        self.calls: dict = {}  # key -> eager calls so far
+
+    @staticmethod
+    def _leaves(args) -> list:
+        return [x for a in args for x in (a if isinstance(a, tuple) else (a,))]
+
+    @staticmethod
+    def _static(args) -> tuple:
+        def copy(x):
+            return x.clone() if isinstance(x, torch.Tensor) else x
+
+        return tuple(type(a)(*map(copy, a)) if isinstance(a, tuple) else copy(a) for a in args)
+
+    def __call__(self, *args):
+        leaves = self._leaves(args)
+        key = tuple((x.shape, x.dtype) if isinstance(x, torch.Tensor) else x for x in leaves)
+        if key in self.graphs:
+            graph, static_args, out = self.graphs[key]
+            for dst, src in zip(self._leaves(static_args), leaves, strict=True):
+                if isinstance(dst, torch.Tensor):
+                    dst.copy_(src)
+            graph.replay()
+            return out
+        if self.calls.get(key, 0) < self.warmup:
+            self.calls[key] = self.calls.get(key, 0) + 1
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                out = self.fn(*args)
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        static_args = self._static(args)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = self.fn(*static_args)
+        self.graphs[key] = (graph, static_args, out)
+        graph.replay()  # capturing ran nothing: this call's work
+        return out
+
+
+class HostToDevice:
+    """One vector step's observations to the device in one copy: on CUDA through a pinned host buffer and a
+    non-blocking copy (the buffer is rewritten only once the previous copy has read it), else as_tensor."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.pinned, self.copied = device, None, None
+
+    def __call__(self, x: np.ndarray) -> torch.Tensor:
+        x = np.asarray(x, dtype=np.float32)
+        if self.device.type != "cuda":
+            return torch.tensor(x, device=self.device)  # a copy: the tensor outlives the env's next step
+        if self.pinned is None or self.pinned.shape != x.shape:
+            self.pinned, self.copied = torch.empty(x.shape, pin_memory=True), torch.cuda.Event()
+        else:
+            self.copied.synchronize()  # long done in the loop (an action was read back since)
+        self.pinned.numpy()[...] = x
+        out = self.pinned.to(self.device, non_blocking=True)
+        self.copied.record()
+        return out
 
 
 class MRQAgent:
@@ -1129,11 +1240,13 @@ class MRQAgent:
         self.encoder_target, self.value_target, self.policy_target = self.targets
         self.online_params = [p for n in self.nets for p in n.parameters()]
         self.target_params = [p for n in self.targets for p in n.parameters()]
+        self.encoder_params, self.value_params, self.policy_params = (list(n.parameters()) for n in self.nets)
+        graphs = bool(args.cudagraphs)
         self.encoder_opt = make_adamw(
-            self.encoder.parameters(), args.lr * args.enc_lr_scale, args.weight_decay, device
+            self.encoder_params, args.lr * args.enc_lr_scale, args.weight_decay, device, graphs
         )
-        self.value_opt = make_adamw(self.value.parameters(), args.lr, args.weight_decay, device)
-        self.policy_opt = make_adamw(self.policy.parameters(), args.lr, args.weight_decay, device)
+        self.value_opt = make_adamw(self.value_params, args.lr, args.weight_decay, device, graphs)
+        self.policy_opt = make_adamw(self.policy_params, args.lr, args.weight_decay, device, graphs)
         self.reward_twohot = TwoHot(args.reward_bins, args.twohot_range, args.twohot_symlog, device)
         self.q_twohot = TwoHot(max(args.q_bins, 2), args.twohot_range, args.twohot_symlog, device)
         # MR.Q's (scale, target scale) start at (1, 0); the first period start shifts them to (mean |r|, 1)
@@ -1142,12 +1255,25 @@ class MRQAgent:
         self.quantiles = torch.tensor([0.05, 0.95], device=device)
         self.policy_scale = torch.ones((), device=device)
         self.updates = 0
+        # persistent tensors the update writes in place (read at log steps; a CUDA graph writes them too)
         self.metrics = {k: torch.zeros((), device=device) for k in METRICS}
-        self.encoder_loss_fn, self.value_loss_fn, self.policy_loss_fn, self.act_fn = (
-            self._encoder_loss, self._value_loss, self._policy_loss, self._act)  # fmt: skip
+        # the update as functions of tensors only: `update` (one RL update with the EMA schedule's encoder step)
+        # and `encoder_update` (the hard-target bursts' encoder steps); --compile compiles them whole, backward
+        # and optimiser steps included, --cudagraphs replays them (and acting) as CUDA graphs
+        self.update_fn, self.encoder_update_fn, self.act_fn = self._update, self._encoder_update, self._act
         if args.compile:
-            self.encoder_loss_fn, self.value_loss_fn, self.policy_loss_fn, self.act_fn = (
-                torch.compile(f) for f in (self._encoder_loss, self._value_loss, self._policy_loss, self._act))  # fmt: skip
+            self.update_fn, self.encoder_update_fn, self.act_fn = (
+                torch.compile(f) for f in (self.update_fn, self.encoder_update_fn, self.act_fn))  # fmt: skip
+        if args.cudagraphs:
+            self.update_fn, self.encoder_update_fn, self.act_fn = (
+                CudaGraphed(f) for f in (self.update_fn, self.encoder_update_fn, self.act_fn))  # fmt: skip
+
+    def autocast(self):
+        """--bf16: bf16 autocast of the forward passes (off: a no-op context, float32 as the references)."""
+        # no cast-weight cache: a CUDA graph cannot hold autocast's cache across replays
+        return torch.autocast(
+            self.device.type, torch.bfloat16, enabled=bool(self.args.bf16), cache_enabled=False
+        )
 
     def _build(self, arch: dict) -> tuple[Encoder, QEnsemble, Policy]:
         a, d = self.args, self.dims
@@ -1183,9 +1309,11 @@ class MRQAgent:
     # --- acting --------------------------------------------------------------------------------------------
     def _act(self, obs, task, explore: bool):
         mask = self.masks[task]
-        action, _ = self.policy(
-            self.encoder.zs(obs[:, : self.obs_width], task, self.emb), task, self.emb, mask
-        )
+        with self.autocast():
+            action, _ = self.policy(
+                self.encoder.zs(obs[:, : self.obs_width], task, self.emb), task, self.emb, mask
+            )
+        action = action.float()
         if explore:
             action = (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1, 1) * mask
         return action
@@ -1258,7 +1386,7 @@ class MRQAgent:
         q = q.mean(0)
         if self.args.value_norm == "newt":  # RunningScale: updated with this batch first, then applied
             # P5 / P95 of the global batch: every rank's share of Q, gathered (all_ranks) under torchrun
-            lo, hi = torch.quantile(all_ranks(q.detach(), self.dist), self.quantiles)
+            lo, hi = quantiles(all_ranks(q.detach().float(), self.dist), self.quantiles)
             policy_scale = torch.lerp(policy_scale, (hi - lo).clamp_min(1.0), self.args.tau)
         pre_pen = (pre**2 * mask).sum() / mask.sum()
         return (
@@ -1267,40 +1395,57 @@ class MRQAgent:
             q.detach().mean(),
         )
 
-    # --- update phases -------------------------------------------------------------------------------------
-    def _step(self, opt, loss, params, clip: float):
+    # --- update phases (functions of tensors; every state they change is changed in place) ---------------
+    def _step(self, opt, loss, params, clip: float, inputs=None):
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward(inputs=inputs)
         average_gradients(params, self.dist)  # before the clip: the global batch's gradient is clipped
         if clip > 0:
             torch.nn.utils.clip_grad_norm_(params, clip)
         opt.step()
 
-    def update_encoder(self, b: Batch, terminates: torch.Tensor, target_zs=None):
-        loss, (dyn, rew, done), target_zs = self.encoder_loss_fn(b, terminates, target_zs)
-        self._step(self.encoder_opt, loss, list(self.encoder.parameters()), self.args.enc_grad_clip)
+    def _encoder_update(self, b: Batch, terminates: torch.Tensor, target_zs=None):
+        with self.autocast():
+            loss, (dyn, rew, done), target_zs = self._encoder_loss(b, terminates, target_zs)
+        self._step(self.encoder_opt, loss, self.encoder_params, self.args.enc_grad_clip)
         m = self.metrics
-        m["encoder_loss"], m["dyn_loss"], m["reward_loss"], m["done_loss"] = (
-            x.detach() for x in (loss, dyn, rew, done)
-        )
+        for k, v in zip(
+            ("encoder_loss", "dyn_loss", "reward_loss", "done_loss"), (loss, dyn, rew, done), strict=True
+        ):
+            m[k].copy_(v.detach())
         return target_zs
 
     def update_rl(self, b: Batch, target_zs_h=None):
         """Value step, then policy step on the updated value (encoder and value frozen for the policy)."""
-        loss, zs, td, y = self.value_loss_fn(b, target_zs_h, self.reward_scale, self.target_reward_scale)
-        self._step(self.value_opt, loss, list(self.value.parameters()), self.args.value_grad_clip)
-        p_loss, self.policy_scale, q_mean = self.policy_loss_fn(zs, b.task, self.policy_scale)
-        params = list(self.policy.parameters())
-        grads = torch.autograd.grad(p_loss, params)  # no wasted weight gradients of g and Q
-        self.policy_opt.zero_grad(set_to_none=True)
-        for p, g in zip(params, grads, strict=True):
-            p.grad = g
-        average_gradients(params, self.dist)
-        self.policy_opt.step()
+        with self.autocast():
+            loss, zs, td, y = self._value_loss(b, target_zs_h, self.reward_scale, self.target_reward_scale)
+        self._step(self.value_opt, loss, self.value_params, self.args.value_grad_clip)
+        with self.autocast():
+            p_loss, policy_scale, q_mean = self._policy_loss(zs, b.task, self.policy_scale)
+        # only the policy's gradients: none are accumulated into g and Q
+        self._step(self.policy_opt, p_loss, self.policy_params, 0.0, inputs=self.policy_params)
+        self.policy_scale.copy_(policy_scale.detach())
         m = self.metrics
-        m["value_loss"], m["policy_loss"], m["q_mean"] = loss.detach(), p_loss.detach(), q_mean
-        m["reward_scale"], m["policy_scale"] = self.reward_scale, self.policy_scale.detach()
+        for k, v in (("value_loss", loss), ("policy_loss", p_loss), ("q_mean", q_mean),
+                     ("reward_scale", self.reward_scale), ("policy_scale", self.policy_scale)):  # fmt: skip
+            m[k].copy_(v.detach())
+        return td.float()
+
+    def _update(self, b: Batch, terminates: torch.Tensor) -> torch.Tensor:
+        a = self.args
+        target_zs_h = None
+        if a.target_update == "ema":
+            # the value step bootstraps from the same target encoder: reuse its latents
+            target_zs = self._encoder_update(b, terminates)
+            target_zs_h = target_zs[:, a.q_horizon - 1] if a.q_horizon <= a.enc_horizon else None
+        td = self.update_rl(b, target_zs_h)
+        if a.target_update == "ema":
+            torch._foreach_lerp_(self.target_params, self.online_params, a.tau)
         return td
+
+    def update_encoder(self, b: Batch, terminates: torch.Tensor, target_zs=None):
+        """One encoder step (the hard-target bursts'; the EMA schedule's is part of `update`)."""
+        return self.encoder_update_fn(b._replace(start=None, idx=None), terminates, target_zs)
 
     @torch.no_grad()
     def _target_latents(self, buffer: ReplayBuffer) -> torch.Tensor | None:
@@ -1352,16 +1497,7 @@ class MRQAgent:
     def update(self, b: Batch, terminates: torch.Tensor) -> torch.Tensor:
         """The update on one batch (this rank's share under torchrun): the EMA schedule's encoder step, the value
         and policy steps, the EMA of the targets. Returns the TD errors of the batch (LAP's priorities)."""
-        a = self.args
-        target_zs_h = None
-        if a.target_update == "ema":
-            # the value step bootstraps from the same target encoder: reuse its latents
-            target_zs = self.update_encoder(b, terminates)
-            target_zs_h = target_zs[:, a.q_horizon - 1] if a.q_horizon <= a.enc_horizon else None
-        td = self.update_rl(b, target_zs_h)
-        if a.target_update == "ema":
-            torch._foreach_lerp_(self.target_params, self.online_params, a.tau)
-        return td
+        return self.update_fn(b._replace(start=None, idx=None), terminates)
 
     # --- checkpoints ---------------------------------------------------------------------------------------
     NETS = ("encoder", "value", "policy", "encoder_target", "value_target", "policy_target")
@@ -1382,10 +1518,15 @@ class MRQAgent:
                 t.load_state_dict(n.state_dict())
             return
         for k in ("encoder_opt", "value_opt", "policy_opt"):
-            getattr(self, k).load_state_dict(sd[k])
+            opt = getattr(self, k)
+            opt.load_state_dict(sd[k])
+            for group in opt.param_groups:  # loading adopts the saved flag: this run's --cudagraphs decides
+                group["capturable"] = bool(self.args.cudagraphs)
         for k in ("reward_scale", "target_reward_scale", "policy_scale"):
             getattr(self, k).copy_(sd[k])
-        self.updates, self.metrics = sd["updates"], {k: v.to(self.device) for k, v in sd["metrics"].items()}
+        self.updates = sd["updates"]
+        for k, v in sd["metrics"].items():
+            self.metrics[k].copy_(v)
 
 
 # ==============================================================================================================
@@ -1784,6 +1925,8 @@ def validate(args: Args, dist: Dist = Dist()) -> list[str]:
         # LAP's priorities are per window start; picking the episode first would overrule them
         raise ValueError("--prioritized (LAP) needs --sampling windows; valid: --sampling windows with or without "
                          "--prioritized, --sampling episodes with --no-prioritized")  # fmt: skip
+    if args.cudagraphs and dist.world_size > 1:
+        raise ValueError("--cudagraphs runs in one process; under torchrun use --compile")
     args.num_q = network_dims(args)["num_q"]
     if args.num_q < 2:
         raise ValueError("--num-q must be >= 2 (targets take the min of two members)")
@@ -1896,6 +2039,10 @@ def run(args: Args, dist: Dist):
             build = "" if torch.version.cuda else ", a build without CUDA"
             raise ValueError(f"--device cuda: no CUDA device is available (torch {torch.__version__}{build}); "
                              "valid here: auto, cpu")  # fmt: skip
+        if args.cudagraphs and not (
+            args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
+        ):
+            raise ValueError("--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile")
         if args.track and dist.is_main:
             try:
                 import wandb
@@ -2157,8 +2304,10 @@ def run(args: Args, dist: Dist):
     if args.eval_every > 0 and global_step == 0:
         last_score, evaluated_at = run_eval(0), 0
     obs, infos = vec.reset(seed=env_seeds(args.seed + global_step, vec.task_ids, args.envs_per_task))
-    if pixels is not None:  # --obs rgb: obs is the device tensor [state, stacked image features] from here on
-        obs = pixels.reset(obs, infos)
+    # obs is a device tensor from here on, uploaded once per step for acting and the replay: the state (through
+    # a pinned buffer on CUDA), or under --obs rgb [state, stacked image features]
+    to_device = HostToDevice(device)
+    obs = pixels.reset(obs, infos) if pixels is not None else to_device(obs)
     task_ids = torch.as_tensor(vec.task_ids, device=device)
     masks = vec.action_masks[vec.task_ids][:, :action_dim]
     train_scores: list[float] = []  # rank 0's own episodes under torchrun
@@ -2169,11 +2318,13 @@ def run(args: Args, dist: Dist):
         if global_step < args.learning_starts:
             action = np.random.uniform(-1, 1, (n_local, action_dim)).astype(np.float32)
         else:
-            action = agent.act(torch.as_tensor(obs, device=device), task_ids, explore=True).cpu().numpy()
+            action = agent.act(obs, task_ids, explore=True).cpu().numpy()
         next_obs, reward, term, trunc, infos = vec.step(pad_actions(action))
         final_obs = infos.get("final_obs")
         if pixels is not None:  # this step's frames (and the finished episodes' last ones), encoded once
             next_obs, final_obs = pixels.step(next_obs, infos, term | trunc)
+        else:
+            next_obs = to_device(next_obs)
         buffer.add(obs, action * masks, reward, term, trunc, final_obs)
         if "final_info" in infos:
             fi = infos["final_info"]

@@ -89,10 +89,25 @@ otherwise.
 Compute: MPPI plans every env at once as one (num_envs, num_samples, horizon, 16) batch, with no host syncs in
 the planner or the update; the Q ensemble is one batched matmul per layer. Every first layer applies its
 task-embedding block once per task (TaskLinear), not once per sampled row, and SimNorm and Mish use CPU-friendly
-forms of the same functions (on a 2-core CPU together 1.6-1.9x faster planning, 1.4x faster updates). `--compile`
-compiles acting and the two loss forwards (backward passes and optimizer steps stay eager). Planning dominates on
-a CPU (one acting step at the defaults on 2 cores: ~0.1 s for one env with the small model, ~5.4 s for the 21
-dmcontrol envs with the base model); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
+forms of the same functions (on a 2-core CPU together 1.6-1.9x faster planning, 1.4x faster updates). Planning
+dominates on a CPU (one acting step at the defaults on 2 cores: ~0.1 s for one env with the small model, ~5.4 s
+for the 21 dmcontrol envs with the base model); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
+
+GPU fast path (every flag off by default; without them the script computes exactly what it did before them):
+`--compile` torch.compiles the whole update, one function that runs the world-model loss, zero_grad, backward,
+gradient clip, Adam step and target EMA, then the same for the policy prior and the running scale's in-place
+update (dynamo graph-breaks around zero_grad and backward, and under torchrun around the gradient all-reduce), and
+acting (MPPI or the policy prior), in torch.compile's default mode. `--cudagraphs` (CUDA and one process only:
+refused on the CPU and under torchrun, in one line) replays the update and acting as CUDA graphs, with or without
+--compile (CudaGraphed: 3 eager warm-up calls on a side stream, then one capture per explore / use_plan / input
+shape; one memory pool per agent; capturable Adam): every state tensor (weights, targets, Adam moments and steps,
+the running scale) is updated in place, the Q-ensemble members come from the default CUDA generator, and what the
+loop keeps (the planner mean fed back each step, the metrics read at log steps) is copied out of the graphs'
+buffers. `--bf16` runs the networks' forwards in update and acting under bf16 autocast, CPU or CUDA (weights,
+gradients and optimizer state stay float32); `--matmul-precision high` allows TF32. Each vector step's states
+reach the device in one transfer, shared by acting and the replay (on CUDA through a pinned host buffer: a
+non-blocking copy whose event is waited for before the buffer is rewritten), and sampling stays on the device
+without host syncs.
 
 Several GPUs (torchrun, data parallel; without torchrun nothing changes):
 
@@ -210,7 +225,15 @@ class Args:
     wandb_project: str = "scalable-mtrl"
     """Weights & Biases project"""
     compile: bool = False
-    """torch.compile the update and act functions"""
+    """torch.compile the whole update (forwards, losses, optimizer steps, target EMA, running scale; graph breaks at
+    the backward passes) and acting"""
+    cudagraphs: bool = False
+    """replay the update and acting as CUDA graphs (CUDA, one process; with or without --compile)"""
+    bf16: bool = False
+    """bf16 autocast of the networks' forward passes in update and acting (weights, gradients, optimizer state
+    stay float32)"""
+    matmul_precision: Literal["highest", "high", "medium"] = "highest"
+    """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 on CPU"""
     dist_timeout: float = 600.0
     """seconds a process waits for the others in a collective before the whole job fails (torchrun only)"""
 
@@ -850,6 +873,29 @@ def load_vision_encoder(args: Args, device):
     return encoder
 
 
+class HostToDevice:
+    """float32 host rows -> a new tensor on `device`. On CUDA through one pinned host buffer and a non_blocking
+    copy, whose event is waited for before the buffer is rewritten (the next call): the copy overlaps the host's
+    work and never reads rows the host is already overwriting. On the CPU a plain torch.as_tensor."""
+
+    def __init__(self, device):
+        self.device = torch.device(device)
+        self.pinned: torch.Tensor | None = None  # flat, grown to the largest call
+        self.copied = torch.cuda.Event() if self.device.type == "cuda" else None
+
+    def __call__(self, array: np.ndarray) -> torch.Tensor:
+        if self.copied is None:
+            return torch.as_tensor(array, dtype=torch.float32, device=self.device)
+        self.copied.synchronize()  # the last copy out of the buffer is done (returns at once before the first)
+        if self.pinned is None or self.pinned.numel() < array.size:
+            self.pinned = torch.empty(array.size, dtype=torch.float32, pin_memory=True)
+        host = self.pinned[: array.size].view(array.shape)
+        host.numpy()[...] = array
+        out = host.to(self.device, non_blocking=True)
+        self.copied.record()
+        return out
+
+
 class Observer:
     """Turns a vector env's observations into the networks' input, a float32 tensor on the training device.
 
@@ -857,11 +903,13 @@ class Observer:
     features being the frozen encoder's CLS token of `infos["rgb"]` (the frame of each env's new observation),
     stacked per env by envs.FeatureStack (k = --frame-stack). Every step's frames are encoded in one batch under
     no_grad together with the `infos["final_rgb"]` rows of the envs that finished, whose features close the
-    finished episode (the true last observation of the bootstrap target).
+    finished episode (the true last observation of the bootstrap target). Each step's states travel to the device
+    in one transfer (HostToDevice: pinned on CUDA), with the true last states when an episode ended.
     """
 
     def __init__(self, device, encoder=None, num_envs: int = 0, frame_stack: int = 1):
         self.device, self.encoder = device, encoder
+        self.upload = HostToDevice(device)
         self.stack = None
         if encoder is not None:
             self.stack = envs.FeatureStack(num_envs, frame_stack, encoder.feature_dim, device)
@@ -871,24 +919,25 @@ class Observer:
         """Image-feature columns after the state (0 for --obs state)."""
         return 0 if self.stack is None else self.stack.dim
 
-    def _state(self, obs) -> torch.Tensor:
-        return torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-
     def reset(self, obs, infos) -> torch.Tensor:
         if self.stack is None:
-            return self._state(obs)
-        return torch.cat([self._state(obs), self.stack.reset(self.encoder.encode(infos["rgb"]))], dim=-1)
+            return self.upload(obs)
+        return torch.cat([self.upload(obs), self.stack.reset(self.encoder.encode(infos["rgb"]))], dim=-1)
 
     def step(self, obs, infos, done: np.ndarray, with_last: bool = True):
         """(input of `obs`, input of the true last observation: the final one where `done`). With
         `with_last=False` (evaluation) the second is None and the final frames are not encoded."""
+        n = len(obs)
         ended = np.flatnonzero(done) if with_last else np.zeros(0, dtype=np.int64)
-        last_state = None
-        if with_last:
-            last_state = np.where(done[:, None], infos["final_obs"], obs) if len(ended) else obs
+        rows = obs  # one transfer: the last states follow when they differ (an episode ended)
+        if len(ended):
+            rows = np.concatenate([obs, np.where(done[:, None], infos["final_obs"], obs)])
+        states = self.upload(rows)
+        state = states[:n]
+        last_state = (states[n:] if len(ended) else state) if with_last else None
         if self.stack is None:
-            return self._state(obs), None if last_state is None else self._state(last_state)
-        n, frames = len(obs), infos["rgb"]
+            return state, last_state
+        frames = infos["rgb"]
         if len(ended):
             frames = np.concatenate([frames, infos["final_rgb"][ended]])
         features = self.encoder.encode(frames)
@@ -897,13 +946,13 @@ class Observer:
             final = torch.zeros_like(features[:n])
             final[torch.as_tensor(ended, device=final.device)] = features[n:]
         stacked, final_stacked = self.stack.step(features[:n], done, final)
-        next_in = torch.cat([self._state(obs), stacked], dim=-1)
+        next_in = torch.cat([state, stacked], dim=-1)
         if not with_last:
             return next_in, None
         if final_stacked is not None:
             is_done = torch.as_tensor(done, device=stacked.device).unsqueeze(-1)
             stacked = torch.where(is_done, final_stacked, stacked)
-        return next_in, torch.cat([self._state(last_state), stacked], dim=-1)
+        return next_in, torch.cat([last_state, stacked], dim=-1)
 
 
 def tensorboard_video_available() -> bool:
@@ -1065,8 +1114,12 @@ def broadcast_state(tensors: list[torch.Tensor], dist: Dist):
 def average_gradients(params: list[torch.Tensor], dist: Dist):
     """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
     of the batch, so the average is the gradient of the global-batch mean loss (the single-process update)."""
-    if dist.world_size == 1:
-        return
+    if dist.world_size > 1:  # checked first: a single process's compiled update has no graph break here
+        _all_reduce_gradients(params, dist)
+
+
+@torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
+def _all_reduce_gradients(params: list[torch.Tensor], dist: Dist):
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
@@ -1079,8 +1132,11 @@ def average_gradients(params: list[torch.Tensor], dist: Dist):
 
 def all_gather_batch(x: torch.Tensor, dist: Dist) -> torch.Tensor:
     """A per-row tensor of the global batch: every rank's rows, concatenated in rank order (no host sync)."""
-    if dist.world_size == 1:
-        return x
+    return x if dist.world_size == 1 else _all_gather_rows(x, dist)
+
+
+@torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
+def _all_gather_rows(x: torch.Tensor, dist: Dist) -> torch.Tensor:
     out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
     torch_dist.all_gather_single(out, x.contiguous())
     return out
@@ -1152,6 +1208,60 @@ def percentile(x: torch.Tensor, p: float) -> torch.Tensor:
     return torch.lerp(ordered[low], ordered[min(low + 1, x.shape[0] - 1)], pos - low)
 
 
+class CudaGraphed:
+    """fn(*args) replayed as a CUDA graph per key (the non-tensor arguments and the tensor shapes): the first
+    `warmup` calls run eagerly on a side stream (lazy optimizer state, cuBLAS workspaces, compilation), the next one
+    captures, later ones copy the tensor arguments into the graph's static inputs and replay. Outputs are the
+    graph's own tensors: valid until the next call with the same key, and, since the graphs of one agent share
+    `pool` (replayed one at a time on one stream, so one graph's temporaries may lie where another's outputs are),
+    until any of them replays: callers copy what they keep.
+
+    `fn` must update every piece of state in place (a rebound attribute would be frozen in the graph) and make no
+    host sync; its RNG is the default CUDA generator, which the graphs advance on every replay."""
+
+    def __init__(self, fn, pool, warmup: int = 3):
+        self.fn, self.pool, self.warmup = fn, pool, warmup
+        self.eager_calls: dict[tuple, int] = {}
+        self.graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple, object]] = {}
+
+    def __call__(self, *args):
+        key = tuple((a.shape, a.dtype, a.device) if isinstance(a, torch.Tensor) else a for a in args)
+        if key in self.graphs:
+            graph, static_args, static_out = self.graphs[key]
+            for static, arg in zip(static_args, args, strict=True):
+                if isinstance(static, torch.Tensor):
+                    static.copy_(arg)
+            graph.replay()
+            return static_out
+        if self.eager_calls.get(key, 0) < self.warmup:
+            self.eager_calls[key] = self.eager_calls.get(key, 0) + 1
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                out = self.fn(*args)
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        static_args = tuple(a.clone() if isinstance(a, torch.Tensor) else a for a in args)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, pool=self.pool):
+            static_out = self.fn(*static_args)
+        graph.replay()  # capturing records the kernels without running them: this call's work happens here
+        self.graphs[key] = (graph, static_args, static_out)
+        return static_out
+
+
+def match_capturable(optim: torch.optim.Optimizer, capturable: bool):
+    """A loaded optimizer state takes this run's `capturable` (the checkpoint may come from a run with or without
+    --cudagraphs, and load_state_dict adopts the saved flag): every group's flag, and each step counter where
+    torch.optim keeps it (on the parameter's device when capturable, else on the CPU)."""
+    for group in optim.param_groups:
+        group["capturable"] = capturable
+        for p in group["params"]:
+            state = optim.state.get(p, {})
+            if "step" in state:
+                state["step"] = state["step"].to(p.device if capturable else "cpu", torch.float32)
+
+
 class Agent:
     """World model + optimizers + running Q scale; `act` and `update` are free of host syncs.
 
@@ -1159,6 +1269,10 @@ class Agent:
     update of the whole batch: gradients are averaged over the ranks, the running scale's percentiles are taken
     over the gathered Q(z_0) of all ranks, and the two random ensemble members come from `update_rng`, a generator
     seeded alike on every rank (in a single process they come from the global RNG, as without torchrun).
+
+    `update` is one function (world-model step, target EMA, policy step, running scale), compiled whole under
+    --compile and replayed as one CUDA graph under --cudagraphs, as is acting (a graph per explore / use_plan /
+    shape); every state tensor is updated in place so that a captured graph keeps updating the live state.
     """
 
     def __init__(self, args: Args, vec, device, dist: Dist = SINGLE_PROCESS, rgb_dim: int = 0):
@@ -1167,15 +1281,18 @@ class Agent:
             device
         )
         m = self.model
+        # capturable: the Adam step counters live on the device, so a captured step advances them
+        self.capturable = args.cudagraphs
         self.model_optim = torch.optim.Adam(
             [
                 {"params": m.encoder.parameters(), "lr": args.lr * args.enc_lr_scale},
                 {"params": [*m.dynamics.parameters(), *m.reward_net.parameters(), *m.qs.parameters()]},
             ],
             lr=args.lr,
+            capturable=self.capturable,
         )
         self.pi_params = list(m.pi_net.parameters())
-        self.pi_optim = torch.optim.Adam(self.pi_params, lr=args.lr, eps=1e-5)
+        self.pi_optim = torch.optim.Adam(self.pi_params, lr=args.lr, eps=1e-5, capturable=self.capturable)
         self.model_params = [p for g in self.model_optim.param_groups for p in g["params"]]
         self.scale = torch.ones((), device=device)
         self.update_rng = None if dist.world_size == 1 else torch.Generator(device).manual_seed(args.seed)
@@ -1193,20 +1310,39 @@ class Agent:
             args.constrained_planning,
         )
         self.target_params, self.online_q_params = list(m.target_qs.parameters()), list(m.qs.parameters())
-        # Compiled: the loss forwards and acting; backward and optimizer steps stay eager.
-        compile_fn = torch.compile if args.compile else (lambda fn: fn)
-        self.model_loss, self.pi_loss = compile_fn(self._model_loss), compile_fn(self._pi_loss)
-        self._act = compile_fn(self._act_impl)
+        self._update, self._act = self._update_impl, self._act_impl
+        if args.compile:  # default mode: the graphs, if any, are CudaGraphed's
+            self._update, self._act = torch.compile(self._update), torch.compile(self._act)
+        if args.cudagraphs:
+            pool = torch.cuda.graph_pool_handle()
+            self._update, self._act = CudaGraphed(self._update, pool), CudaGraphed(self._act, pool)
+
+    def autocast(self):
+        """--bf16: bf16 autocast of the networks' forwards (the weights, their gradients and the optimizer state stay
+        float32); otherwise nothing."""
+        return (
+            torch.autocast(self.device.type, torch.bfloat16) if self.args.bf16 else contextlib.nullcontext()
+        )
 
     def _act_impl(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
-        if use_plan:
-            return plan(self.model, obs, task, prev_mean, is_first, pi_weight, explore, self.plan_cfg)
-        with torch.no_grad():
-            sample, deterministic, _ = self.model.pi(self.model.encode(obs, task), task)
-        return (sample if explore else deterministic), prev_mean
+        with self.autocast():
+            if use_plan:
+                action, mean = plan(
+                    self.model, obs, task, prev_mean, is_first, pi_weight, explore, self.plan_cfg
+                )
+            else:
+                with torch.no_grad():
+                    sample, deterministic, _ = self.model.pi(self.model.encode(obs, task), task)
+                action, mean = (sample if explore else deterministic), prev_mean
+        return action.float(), mean.float()
 
     def act(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
-        return self._act(obs, task, prev_mean, is_first, pi_weight, explore, use_plan)
+        """(action (N, A), planner mean (N, H, A)); the mean is fed back as the next step's `prev_mean`."""
+        action, mean = self._act(obs, task, prev_mean, is_first, pi_weight, explore, use_plan)
+        # graph outputs: the mean is fed back next step, and other graphs' replays overwrite both
+        if self.args.cudagraphs:
+            action, mean = action.clone(), mean.clone()
+        return action, mean
 
     def pi_weight(self, step: int) -> float:
         """Newt's constrained-planning blend towards the policy prior (1 until `start`, then linear decay)."""
@@ -1219,7 +1355,8 @@ class Agent:
         return max(0.0, 1.0 - (step - a.constrained_start) / max(1, a.constrained_final))
 
     def _model_loss(self, obs, action, reward, task):
-        """Joint world-model loss over the latent rollout; returns (total, rollout latents, loss terms)."""
+        """Joint world-model loss over the latent rollout; returns (total, rollout latents (detached: the policy
+        loss's input), loss terms)."""
         a, m, rho, horizon = self.args, self.model, self.rho, action.shape[1]
         reward = reward.unsqueeze(-1)
         gamma = m.discount[task].view(-1, 1, 1)
@@ -1241,7 +1378,7 @@ class Agent:
         reward_loss = (reward_ce.mean(0) * rho[:-1]).sum()
         value_loss = (value_ce.mean(1) * rho[:-1]).sum(-1).mean()
         total = a.consistency_coef * consistency + a.reward_coef * reward_loss + a.value_coef * value_loss
-        return total, zs, (consistency, reward_loss, value_loss)
+        return total, zs.detach(), (consistency, reward_loss, value_loss)
 
     def _pi_loss(self, zs, action, task):
         """Max-Q + entropy + behaviour prior on detached latents; Q weights frozen (gradient only via actions)."""
@@ -1261,22 +1398,35 @@ class Agent:
         self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), self.args.tau)
 
     def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
+        """One gradient update of the world model and the policy prior on a sampled batch; returns its metrics
+        (0-dim tensors, read by the loop at log steps)."""
+        metrics = self._update(obs, action, reward, task)
+        # graph outputs, overwritten by later replays: one copy, read (at log steps) as views of it
+        if self.args.cudagraphs:
+            metrics = dict(zip(metrics, torch.stack(list(metrics.values())).unbind(), strict=True))
+        return metrics
+
+    def _update_impl(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
         a = self.args
-        total, zs, (consistency, reward_loss, value_loss) = self.model_loss(obs, action, reward, task)
+        with self.autocast():
+            total, zs, (consistency, reward_loss, value_loss) = self._model_loss(obs, action, reward, task)
         self.model_optim.zero_grad(set_to_none=True)
         total.backward()
         average_gradients(self.model_params, self.dist)
         grad_norm = nn.utils.clip_grad_norm_(self.model_params, a.grad_clip_norm)
         self.model_optim.step()
-        torch._foreach_lerp_(self.target_params, self.online_q_params, a.tau)
+        # without no_grad the targets would turn into non-leaves holding an ever longer autograd history
+        with torch.no_grad():
+            torch._foreach_lerp_(self.target_params, self.online_q_params, a.tau)
 
-        pi_loss, q0, entropy = self.pi_loss(zs.detach(), action, task)
+        with self.autocast():
+            pi_loss, q0, entropy = self._pi_loss(zs, action, task)
         self.pi_optim.zero_grad(set_to_none=True)
         pi_loss.backward()
         average_gradients(self.pi_params, self.dist)
         pi_grad_norm = nn.utils.clip_grad_norm_(self.pi_params, a.grad_clip_norm)
         self.pi_optim.step()
-        self.update_scale(q0)
+        self.update_scale(q0.float())
         return {
             "total_loss": total.detach(),
             "consistency_loss": consistency.detach(),
@@ -1304,8 +1454,9 @@ class Agent:
     def load_state_dict(self, state, weights_only: bool = False):
         self.model.load_state_dict(state["model"])
         if not weights_only:
-            self.model_optim.load_state_dict(state["model_optim"])
-            self.pi_optim.load_state_dict(state["pi_optim"])
+            for optim, key in ((self.model_optim, "model_optim"), (self.pi_optim, "pi_optim")):
+                optim.load_state_dict(state[key])
+                match_capturable(optim, self.capturable)
             self.scale.copy_(state["scale"])
             if self.update_rng is not None and "update_rng" in state:
                 self.update_rng.set_state(state["update_rng"])
@@ -1765,12 +1916,19 @@ def main(args: Args):
 
 def train(args: Args, dist: Dist):
     tasks = envs.resolve_tasks(args.suite, args.tasks)
+    if args.cudagraphs and dist.world_size > 1:  # the update's collectives cannot be captured
+        raise ValueError("--cudagraphs runs in one process; under torchrun use --compile")
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(auto if args.device == "auto" else args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but CUDA is not available; valid: auto, cpu")
     if device.type == "cuda" and dist.world_size > 1:
         device = torch.device("cuda", dist.local_rank)
+    if args.cudagraphs and device.type != "cuda":
+        raise ValueError(
+            f"--cudagraphs needs CUDA (this run's device is {device.type}); on CPU use --compile"
+        )
+    torch.set_float32_matmul_precision(args.matmul_precision)
     if args.batch_size % dist.world_size:
         raise ValueError(
             f"--batch-size {args.batch_size} is not divisible by the {dist.world_size} processes (each rank samples "

@@ -47,6 +47,7 @@ Defaults and where they come from (ScaleMRL = MR.Q's `mmbench` preset, johanoban
 | seeding | 5 x num_envs x max episode length uniform random steps | ScaleMRL / MMBench |
 | evaluation | every 10,000 x num_envs env steps, 2 episodes per task, deterministic | Newt / ScaleMRL trainer |
 | float32 matmuls | `--matmul-precision highest` (exact fp32; `high` allows TF32) | as mrq_multitask.py |
+| fast path | off: eager float32 (`--compile`, `--cudagraphs`, `--bf16` below) | the references run eager float32 |
 
 Model sizes. The actor and every critic member keep the depth of MR.Q's policy and Q networks (two hidden
 layers); one width per size is used for both. It is the multiple of 32 whose total (actor + critic ensemble)
@@ -140,6 +141,22 @@ replay buffers and RNG states as lists indexed by rank. A resume needs the same 
 the file); `--finetune` and `--eval-only` take a distributed checkpoint in a single process or under torchrun.
 At the end the ranks check that their weights are bit-identical ("weights identical on all N ranks").
 
+The fast path (all off by default; a run without them is the eager float32 run). `--compile` torch.compiles the
+whole update, one function per variant (critic step; critic step + actor step + target update): the forwards and
+losses, zero_grad, backward (dynamo breaks the graph there, LeanRL's recipe), the gradient all-reduce (under
+torchrun, outside the graph), the critic's gradient clip, the fused AdamW steps (which run as their own fused
+kernels), the in-place RunningScale update and the Polyak averaging (`torch._foreach_lerp_`); acting is
+compiled too, with static shapes. `--cudagraphs` (CUDA, a single process; torchrun is refused) replays that same
+update, compiled or not, and acting as CUDA graphs (CudaGraphed): one graph per variant and per acting shape
+and mode (training and evaluation envs, explore or not), each after 3 eager warm-up calls on a side stream; the
+optimizers are capturable, every piece of state is updated in place, nothing inside syncs with the host (the
+P5 / P95 of the RunningScale come from a sort with host-side indices instead of torch.quantile; the numbers are
+the same) and the two critic members are drawn from the agent's generator just before the step and passed in,
+so every path draws the same members. `--bf16` runs the networks' forward passes under bf16 autocast (update
+and acting, CPU or CUDA); weights, gradients, optimizer state and losses stay float32. Each env step's
+observations go to the device once, for acting and for the replay buffer (on CUDA through a pinned host buffer
+and a non-blocking copy); replay and sampling stay on the training device and sample without host syncs.
+
 UTD is counted over all envs, so a single-task run gets only 0.075 updates per env step (1,312 updates in
 20k steps; cartpole-balance scored 0.38 there). The learning check (tests/test_td3.py, marker slow) therefore
 uses `--utd 0.5 --batch-size 128`, which draws about as many samples per env step as the preset (64 vs 77).
@@ -151,6 +168,7 @@ Usage:
     python td3_multitask.py --checkpoint CKPT --finetune --tasks walker-run-backward               # finetune
     python td3_multitask.py --checkpoint CKPT --eval-only --suite dmcontrol                         # evaluate
     python td3_multitask.py --suite dmcontrol --obs rgb --capture-video --video-every 5            # pixels
+    python td3_multitask.py --suite dmcontrol --compile --cudagraphs                               # fast path
 """
 
 from __future__ import annotations
@@ -262,7 +280,13 @@ class Args:
     wandb_project: str = "mmbench"
     """Weights & Biases project"""
     compile: bool = False
-    """torch.compile the loss and act functions"""
+    """torch.compile the whole update (forward, losses, backward, gradient clip, optimizer steps, target and scale
+    updates) and acting"""
+    cudagraphs: bool = False
+    """replay the update and acting as CUDA graphs (CUDA, one process; with or without --compile)"""
+    bf16: bool = False
+    """bf16 autocast around the networks' forward passes in update and acting (weights, optimizer state and
+    gradients stay float32)"""
     matmul_precision: Literal["highest", "high", "medium"] = "highest"
     """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 on CPU"""
     probe_size: int = 256
@@ -350,6 +374,7 @@ MRQ_ZA_DIM = 256
 NUM_BINS, VMIN, VMAX = 101, -10.0, 10.0
 SEEDING_ROUNDS = 5
 SCALE_TAU = 0.01  # RunningScale's own rate (Newt), independent of the target tau
+Q_SCALE_QUANTILES = (0.05, 0.95)  # RunningScale's spread: P95 - P5 of the batch's Q
 EVAL_SEED_OFFSET = 10_000  # evaluation at step N resets its envs with seed + 10,000 + N (as mrq_multitask.py)
 DEFAULT_BUFFER_STEPS = 10_000_000
 RENDER_SIZE = envs.RENDER_SIZE  # 224 x 224 frames, MMBench's rgb observations (and the videos)
@@ -423,8 +448,12 @@ def init_distributed(args: Args) -> Dist:
 
 def average_gradients(params: list[torch.Tensor], dist: Dist) -> None:
     """Mean of the ranks' gradients in place: one flat all-reduce (a missing gradient counts as zeros)."""
-    if dist.world_size == 1:
-        return
+    if dist.world_size > 1:
+        _all_reduce_gradients(params, dist)
+
+
+@torch.compiler.disable  # dynamo breaks the compiled update around the collective
+def _all_reduce_gradients(params: list[torch.Tensor], dist: Dist) -> None:
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
@@ -988,8 +1017,22 @@ def two_members(num_q: int, generator: torch.Generator) -> torch.Tensor | None:
     """Two distinct random ensemble members (Newt's Q reduction); None (= both) for a twin critic, as MR.Q.
 
     Drawn from the agent's own generator, seeded from --seed alike on every rank, so that all ranks of a
-    torchrun job evaluate the same two members without a collective (the per-rank global RNGs differ)."""
+    torchrun job evaluate the same two members without a collective (the per-rank global RNGs differ). update()
+    draws them outside the compiled / captured step and passes them in (inside a CUDA graph a custom generator
+    would have to be registered with it), so eager, --compile and --cudagraphs draw the same members."""
     return None if num_q == 2 else torch.randperm(num_q, generator=generator, device=generator.device)[:2]
+
+
+def quantiles(x: torch.Tensor, levels: tuple[float, ...]) -> list[torch.Tensor]:
+    """torch.quantile(x, q) of a 1-D x without NaNs for each q (its linear rule and float32 arithmetic): one sort
+    and host-side indices, so no host sync (torch.quantile checks q on the host) and a CUDA graph can hold it."""
+    ordered = x.sort().values
+    out = []
+    for q in levels:
+        rank = np.float32(q) * np.float32(x.shape[0] - 1)  # torch.quantile's float32 position
+        below, above = int(np.floor(rank)), int(np.ceil(rank))
+        out.append(torch.lerp(ordered[below], ordered[above], float(rank - below)))
+    return out
 
 
 @torch.no_grad()
@@ -997,8 +1040,84 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
 
+class CudaGraphed:
+    """fn(*args) replayed as a CUDA graph per key (the non-tensor arguments and the tensor shapes): the first
+    `warmup` calls run eagerly on a side stream (lazy optimizer state, cuBLAS workspaces, compilation), the next
+    one captures, later ones copy the tensor arguments into the graph's static inputs and replay. Outputs are the
+    graph's own tensors: valid until the next call with the same key.
+
+    Arguments may be tensors, None, bools, ints and dicts / tuples of them (a replay batch): the tree's structure
+    and its non-tensor leaves are part of the key. fn must update every piece of state in place (a rebound
+    attribute would stay frozen in the graph), keep its counters outside and never sync with the host. The
+    capture itself runs no kernel, so the capturing call replays once to do its work."""
+
+    def __init__(self, fn, pool, warmup: int = 3):
+        self.fn, self.pool, self.warmup = fn, pool, warmup
+        self.calls: dict = {}  # key -> eager calls so far
+        self.graphs: dict = {}  # key -> (graph, static tensor inputs, static outputs)
+
+    def __call__(self, *args):
+        leaves, spec = torch.utils._pytree.tree_flatten(args)
+        is_tensor = [isinstance(x, torch.Tensor) for x in leaves]
+        key = (
+            spec,
+            tuple(("tensor", x.shape, x.dtype) if t else x for x, t in zip(leaves, is_tensor, strict=True)),
+        )
+        if key in self.graphs:
+            graph, static_inputs, static_out = self.graphs[key]
+            for static, x in zip(
+                static_inputs, (x for x, t in zip(leaves, is_tensor, strict=True) if t), strict=True
+            ):
+                static.copy_(x)
+            graph.replay()
+            return static_out
+        if self.calls.get(key, 0) < self.warmup:
+            self.calls[key] = self.calls.get(key, 0) + 1
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                out = self.fn(*args)
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        static_leaves = [x.clone() if t else x for x, t in zip(leaves, is_tensor, strict=True)]
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, pool=self.pool):
+            static_out = self.fn(*torch.utils._pytree.tree_unflatten(static_leaves, spec))
+        static_inputs = [x for x, t in zip(static_leaves, is_tensor, strict=True) if t]
+        self.graphs[key] = (graph, static_inputs, static_out)
+        graph.replay()
+        return static_out
+
+
+class HostToDevice:
+    """One vector step's observations to the device in one copy: on CUDA through a pinned host buffer and a
+    non-blocking copy, after whose event the buffer may be rewritten (the next step; long done by then, since an
+    action was read back in between); elsewhere torch.as_tensor."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.pinned, self.copied = device, None, None
+
+    def __call__(self, x: np.ndarray) -> torch.Tensor:
+        x = np.asarray(x, dtype=np.float32)
+        if self.device.type != "cuda":
+            return torch.as_tensor(x, device=self.device)
+        if self.pinned is None or self.pinned.shape != x.shape:
+            self.pinned, self.copied = torch.empty(x.shape, pin_memory=True), torch.cuda.Event()
+        else:
+            self.copied.synchronize()
+        self.pinned.numpy()[...] = x
+        out = self.pinned.to(self.device, non_blocking=True)
+        self.copied.record()
+        return out
+
+
 class TD3Agent(nn.Module):
-    """Actor, critic ensemble, their targets and optimizers; act() and update() never sync with the host."""
+    """Actor, critic ensemble, their targets and optimizers; act() and update() never sync with the host.
+
+    update() and act() run `update_fn` / `act_fn`: the eager step, its torch.compile (--compile) and / or its
+    CUDA graphs (--cudagraphs, one per actor-step-or-not and per acting shape). The step functions change every
+    piece of state in place (parameters, targets, optimizer state, q_scale), so a captured graph sees it.
+    """
 
     def __init__(
         self,
@@ -1022,7 +1141,6 @@ class TD3Agent(nn.Module):
         self.register_buffer("discount", torch.as_tensor(discounts, dtype=torch.float32))
         self.register_buffer("q_scale", torch.ones(()))
         self.register_buffer("bins", torch.linspace(VMIN, VMAX, NUM_BINS))
-        self.register_buffer("quantiles", torch.tensor([0.05, 0.95]))
         task_dim = self.task_emb.shape[1]
         self.actor = Actor(task_dim, hidden_dim, num_layers, obs_dim)
         self.critic = CriticEnsemble(
@@ -1032,17 +1150,27 @@ class TD3Agent(nn.Module):
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.to(device)
-        opt = dict(
-            lr=args.lr, weight_decay=args.weight_decay, fused=torch.device(device).type in ("cpu", "cuda")
-        )
+        self.device_type = torch.device(device).type
+        # capturable: the step counts live on the device, so a CUDA graph advances them
+        opt = dict(lr=args.lr, weight_decay=args.weight_decay, fused=self.device_type in ("cpu", "cuda"),
+                   capturable=args.cudagraphs)  # fmt: skip
         self.actor_params, self.critic_params = list(self.actor.parameters()), list(self.critic.parameters())
         self.actor_opt = torch.optim.AdamW(self.actor_params, **opt)
         self.critic_opt = torch.optim.AdamW(self.critic_params, **opt)
-        self.act_fn, self.critic_loss_fn, self.actor_loss_fn = self._act, self.critic_loss, self.actor_loss
-        if args.compile:
-            self.act_fn, self.critic_loss_fn, self.actor_loss_fn = map(
-                torch.compile, (self._act, self.critic_loss, self.actor_loss)
-            )
+        self.act_fn, self.update_fn = self._act, self._update
+        if (
+            args.compile
+        ):  # static shapes: one compiled graph per acting shape (train / eval envs), none dynamic
+            self.act_fn, self.update_fn = (torch.compile(f, dynamic=False) for f in (self._act, self._update))
+        if args.cudagraphs:
+            # a private memory pool per graph (pool None): graphs sharing one could hand a buffer one capture
+            # dropped (another graph's gradient) to this graph's outputs
+            self.act_fn, self.update_fn = (CudaGraphed(f, None) for f in (self.act_fn, self.update_fn))
+
+    def autocast(self) -> torch.autocast:
+        """bf16 autocast around the networks' forward passes under --bf16 (a no-op context otherwise); no weight
+        cache, which a CUDA graph could not hold across replays."""
+        return torch.autocast(self.device_type, torch.bfloat16, enabled=self.args.bf16, cache_enabled=False)
 
     def q_values(self, out: torch.Tensor) -> torch.Tensor:
         """Critic outputs (E, B, bins) -> scalar Q (E, B)."""
@@ -1051,7 +1179,9 @@ class TD3Agent(nn.Module):
         return out[..., 0]
 
     def _act(self, obs: torch.Tensor, task: torch.Tensor, explore: bool) -> torch.Tensor:
-        action = torch.tanh(self.actor(torch.cat([obs, self.task_emb[task]], -1)))
+        with self.autocast():
+            pre = self.actor(torch.cat([obs, self.task_emb[task]], -1)).float()
+        action = torch.tanh(pre)
         if explore:
             action = (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1.0, 1.0)
         return action * self.action_mask[task]
@@ -1067,11 +1197,16 @@ class TD3Agent(nn.Module):
         emb, mask = self.task_emb[task], self.action_mask[task]
         with torch.no_grad():
             next_state = torch.cat([batch["next_obs"], emb], -1)
-            mean_action = torch.tanh(self.actor_target(next_state))
+            with self.autocast():
+                mean_action = torch.tanh(self.actor_target(next_state).float())
             next_action = smoothed_action(mean_action, mask, a.target_policy_noise, a.noise_clip)
-            next_q = self.q_values(self.critic_target(torch.cat([next_state, next_action], -1), members))
-            target = nstep_target(batch["reward"], batch["terminated"], self.discount[task], next_q)
-        out = self.critic(torch.cat([batch["obs"], emb, batch["action"] * mask], -1))
+            with self.autocast():
+                next_out = self.critic_target(torch.cat([next_state, next_action], -1), members).float()
+            target = nstep_target(
+                batch["reward"], batch["terminated"], self.discount[task], self.q_values(next_out)
+            )
+        with self.autocast():
+            out = self.critic(torch.cat([batch["obs"], emb, batch["action"] * mask], -1)).float()
         if a.distributional:
             loss = -(two_hot(target) * F.log_softmax(out, -1)).sum(-1).mean()
         else:
@@ -1083,14 +1218,16 @@ class TD3Agent(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         emb, mask = self.task_emb[batch["task"]], self.action_mask[batch["task"]]
         state = torch.cat([batch["obs"], emb], -1)
-        pre = self.actor(state)
-        q = self.q_values(self.critic(torch.cat([state, torch.tanh(pre) * mask], -1), members)).mean(0)
+        with self.autocast():
+            pre = self.actor(state).float()
+            out = self.critic(torch.cat([state, torch.tanh(pre) * mask], -1), members).float()
+        q = self.q_values(out).mean(0)
         with torch.no_grad():
             # the two statistics of the global batch this loss reads, in one collective under torchrun: the
             # P5 / P95 of Q over every rank's share and the number of real action dims in the whole batch
             world = self.dist.world_size
             shares = all_ranks(torch.cat([q, mask.sum()[None]]), self.dist).view(world, -1)
-            low, high = torch.quantile(shares[:, :-1].flatten(), self.quantiles)
+            low, high = quantiles(shares[:, :-1].flatten(), Q_SCALE_QUANTILES)
             q_scale = torch.lerp(self.q_scale, (high - low).clamp(min=1.0), SCALE_TAU)
             # the global count over world: the ranks' mean of this loss is then the global batch's loss
             action_dims = shares[:, -1].sum() / world
@@ -1104,16 +1241,32 @@ class TD3Agent(nn.Module):
         the ranks before clipping and stepping, and the actor's batch statistics are reduced (actor_loss), so
         every rank takes the single-process step on the whole batch. num_updates is the same on every rank, so
         the ranks take their (delayed) actor steps, and so their actor all-reduce, at the same updates.
+        Under --cudagraphs the metrics are the graph's output tensors: read (or copy) them before the next call.
         """
-        loss, metrics = self.critic_loss_fn(batch, two_members(self.critic.num_q, self.member_gen))
+        actor_step = self.num_updates % self.args.policy_delay == 0
+        critic_members = two_members(self.critic.num_q, self.member_gen)
+        actor_members = two_members(self.critic.num_q, self.member_gen) if actor_step else None
+        metrics = self.update_fn(batch, critic_members, actor_members, actor_step)
+        self.num_updates += 1
+        return metrics
+
+    def _update(
+        self,
+        batch: dict[str, torch.Tensor],
+        critic_members: torch.Tensor | None,
+        actor_members: torch.Tensor | None,
+        actor_step: bool,
+    ) -> dict[str, torch.Tensor]:
+        """The step update() compiles / captures: the critic's, then (actor_step) the actor's and the targets'."""
+        loss, metrics = self.critic_loss(batch, critic_members)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         average_gradients(self.critic_params, self.dist)
         metrics["critic_grad_norm"] = nn.utils.clip_grad_norm_(self.critic_params, self.args.value_grad_clip)
         self.critic_opt.step()
         metrics["value_loss"] = loss.detach()
-        if self.num_updates % self.args.policy_delay == 0:
-            loss, actor_metrics = self.actor_loss_fn(batch, two_members(self.critic.num_q, self.member_gen))
+        if actor_step:
+            loss, actor_metrics = self.actor_loss(batch, actor_members)
             self.actor_opt.zero_grad(set_to_none=True)
             loss.backward(inputs=self.actor_params)
             average_gradients(self.actor_params, self.dist)
@@ -1122,7 +1275,6 @@ class TD3Agent(nn.Module):
             metrics["policy_loss"] = loss.detach()
             soft_update(self.actor_target, self.actor, self.args.tau)
             soft_update(self.critic_target, self.critic, self.args.tau)
-        self.num_updates += 1
         return metrics
 
     @torch.no_grad()
@@ -1176,8 +1328,9 @@ def evaluate(
     rgb observations' frames under --obs rgb; state runs render only the recorded episodes, on demand.
     """
     device = agent.bins.device
+    to_device = HostToDevice(device)
     obs, info = env.reset(seed=env_seeds(seed, env.task_ids, 1))
-    x = torch.as_tensor(obs, device=device) if pixels is None else pixels.reset(obs, info)
+    x = to_device(obs) if pixels is None else pixels.reset(obs, info)
     task = torch.as_tensor(env.task_ids, device=device)
     finished = [[] for _ in range(env.num_envs)]
     recording = np.full(env.num_envs, record)
@@ -1197,7 +1350,7 @@ def evaluate(
         done = terminated | truncated
         recording &= ~done
         capture(infos)
-        x = torch.as_tensor(obs, device=device) if pixels is None else pixels.step(obs, infos, done)[0]
+        x = to_device(obs) if pixels is None else pixels.step(obs, infos, done)[0]
         if "final_info" in infos:
             info = infos["final_info"]
             for j in np.flatnonzero(info["_score"]):
@@ -1281,8 +1434,10 @@ def checkpoint_state(
 def restore_checkpoint(state: dict, agent: TD3Agent, buffer: ReplayBuffer) -> dict:
     """Inverse of checkpoint_state plus the buffer of latest.pt; returns the step counters."""
     agent.load_networks(state["networks"])
-    agent.actor_opt.load_state_dict(state["optimizers"]["actor"])
-    agent.critic_opt.load_state_dict(state["optimizers"]["critic"])
+    for opt, name in ((agent.actor_opt, "actor"), (agent.critic_opt, "critic")):
+        opt.load_state_dict(state["optimizers"][name])
+        for group in opt.param_groups:  # loading adopts the saved flag: this run's --cudagraphs decides
+            group["capturable"] = bool(agent.args.cudagraphs)
     agent.q_scale.copy_(state["q_scale"])
     agent.num_updates = state["num_updates"]
     if "member_rng" in state:  # not in checkpoints written before the members had their own generator
@@ -1418,6 +1573,10 @@ def validate(args: Args, world_size: int = 1) -> list[str]:
         raise ValueError("choose one of --finetune and --eval-only")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda but CUDA is not available; valid here: auto, cpu")
+    if args.cudagraphs and world_size > 1:
+        raise ValueError("--cudagraphs runs in one process; under torchrun use --compile")
+    if args.cudagraphs and (args.device == "cpu" or not torch.cuda.is_available()):
+        raise ValueError("--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile")
     tasks = envs.resolve_tasks(None if args.tasks else args.suite, args.tasks)
     shortest = min(envs.TASKS[t].episode_length for t in tasks)
     if args.q_horizon > shortest:
@@ -1766,13 +1925,13 @@ def train(args: Args, tasks: list[str], dist: Dist) -> None:
     obs, info = train_env.reset(
         seed=env_seeds(args.seed + global_step, train_env.task_ids, args.envs_per_task)
     )
-    if pixels is not None:  # the networks' observation [s, f], a device tensor (an array of s in state runs)
-        obs = pixels.reset(obs, info)
+    to_device = HostToDevice(device)  # each step's observations go to the device once, for acting and replay
+    obs = to_device(obs) if pixels is None else pixels.reset(obs, info)  # the networks' observation [s(, f)]
     while global_step < args.total_timesteps:
         if global_step < learning_starts:
             action = np.random.uniform(-1.0, 1.0, (local_envs, envs.MAX_ACTION_DIM)).astype(np.float32)
         else:
-            action = agent.act(torch.as_tensor(obs, device=device), task_t, explore=True).cpu().numpy()
+            action = agent.act(obs, task_t, explore=True).cpu().numpy()
         next_obs, reward, terminated, truncated, infos = train_env.step(action)
         if "final_info" in infos:
             info = infos["final_info"]
@@ -1780,6 +1939,8 @@ def train(args: Args, tasks: list[str], dist: Dist) -> None:
         final_obs = infos.get("final_obs")
         if pixels is not None:
             next_obs, final_obs = pixels.step(next_obs, infos, terminated | truncated)
+        else:
+            next_obs = to_device(next_obs)
         buffer.add(obs, action * masks, reward, terminated, truncated, final_obs)
         obs = next_obs
         global_step += num_envs  # every rank counts the steps of all ranks' envs
@@ -1791,7 +1952,8 @@ def train(args: Args, tasks: list[str], dist: Dist) -> None:
                 counters["update_tokens"] -= 1.0
                 batch = buffer.sample(args.batch_size // dist.world_size)  # this rank's share of the batch
                 for k, v in agent.update(batch).items():
-                    sums[k] = sums[k] + v if k in sums else v
+                    # a copy first: under --cudagraphs v is the graph's output, rewritten by the next update
+                    sums[k] = sums[k] + v if k in sums else v.clone()
                     counts[k] = counts.get(k, 0) + 1
 
         if global_step >= counters["next_log"]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import importlib.util
 import io
 import json
@@ -30,7 +31,7 @@ def make_args(*flags: str, num_tasks: int = 2) -> mrq.Args:
     return args
 
 
-def two_task_agent(*flags: str):
+def two_task_agent(*flags: str, device: torch.device = CPU):
     """An agent for a 1-action-dim task and a 4-action-dim task, and a buffer of random episodes."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -38,9 +39,9 @@ def two_task_agent(*flags: str):
     masks = np.zeros((2, 16), np.float32)
     masks[0, :1], masks[1, :4] = 1, 1
     emb = rng.standard_normal((2, 24)).astype(np.float32)
-    agent = mrq.MRQAgent(args, emb, masks, np.array([0.99, 0.95], np.float32), 20, CPU)
+    agent = mrq.MRQAgent(args, emb, masks, np.array([0.99, 0.95], np.float32), 20, device)
     horizon = max(args.enc_horizon, args.q_horizon)
-    buf = mrq.ReplayBuffer(2, 400, horizon, np.array([0, 1]), 20, 4, args.prioritized, args.sampling, CPU)
+    buf = mrq.ReplayBuffer(2, 400, horizon, np.array([0, 1]), 20, 4, args.prioritized, args.sampling, device)
     for t in range(300):
         obs = np.zeros((2, 128), np.float32)
         obs[:, :20] = rng.standard_normal((2, 20))
@@ -725,6 +726,7 @@ def test_original_preset_values_in_config(tmp_path):
         (["--obs", "pixels"], "state, rgb"),
         (["--tasks", "cartpole-balance", "--obs", "rgb", "--native-shapes", "True"], "--native-shapes False"),
         (["--tasks", "cartpole-balance", "--frame-stack", "0"], "--frame-stack"),
+        (["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"], "on CPU use --compile"),
     ],
 )
 def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
@@ -1170,3 +1172,162 @@ def test_torchrun_rgb_run_with_videos(tiny_dinov2, tmp_path):
         assert os.listdir(run / "videos" / task) == ["step_420.mp4"]
     latest = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
     assert [b["obs"].shape[-1] for b in latest["buffer"]] == [7 + 32] * 2  # every rank stores the run's width
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# GPU path: compiled and captured updates (the CUDA ones run only where CUDA is)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def update_trace(agent, buf, steps: int, seed: int = 3) -> list[dict]:
+    """`steps` training steps (sampling, period starts, bursts, updates) from one RNG state: the metrics of each."""
+    torch.manual_seed(seed)
+    trace = []
+    for _ in range(steps):
+        agent.train_step(buf)
+        trace.append({k: v.item() for k, v in agent.metrics.items()})
+    return trace
+
+
+def assert_same_trace(expected, got, rtol):
+    for step, (e, g) in enumerate(zip(expected, got, strict=True)):
+        for k in e:
+            assert g[k] == pytest.approx(e[k], rel=rtol, abs=1e-6), (step, k, e[k], g[k])
+
+
+def state_pointers(agent) -> dict[str, int]:
+    """Addresses of every tensor the update changes: weights and targets, scales, optimiser states, metrics."""
+    ptrs = {f"state {i}": t.data_ptr() for i, t in enumerate(agent.state_tensors())}
+    for name in ("encoder_opt", "value_opt", "policy_opt"):
+        for i, state in enumerate(getattr(agent, name).state.values()):
+            ptrs |= {f"{name} {i} {k}": v.data_ptr() for k, v in state.items() if isinstance(v, torch.Tensor)}
+    return ptrs | {f"metric {k}": v.data_ptr() for k, v in agent.metrics.items()}
+
+
+@pytest.mark.parametrize("preset", ["mmbench", "original"])
+def test_update_changes_its_state_in_place(preset):
+    """What a CUDA graph needs: every tensor the update writes keeps its storage (a rebound attribute, such as
+    `self.policy_scale = new`, would stay frozen in the captured graph)."""
+    agent, buf = two_task_agent("--preset", preset, "--target-update-freq", "2")
+    agent.train_step(buf)  # the optimisers create their state
+    before, values = state_pointers(agent), [t.clone() for t in agent.state_tensors()]
+    for _ in range(3):  # under original: a period start with its hard copy and encoder burst
+        agent.train_step(buf)
+    assert state_pointers(agent) == before
+    changed = [not torch.equal(a, b) for a, b in zip(values, agent.state_tensors(), strict=True)]
+    assert sum(changed) > len(changed) // 2  # the updates did change them
+
+
+def test_loaded_optimisers_take_this_runs_capturable_flag():
+    """load_state_dict adopts the saved param groups' flags: a checkpoint of an eager run resumed under
+    --cudagraphs must come out capturable (a captured step of a non-capturable optimiser fails), and back."""
+    eager, buf = two_task_agent()
+    eager.train_step(buf)
+    graphed, _ = two_task_agent("--cudagraphs")  # built on the CPU: nothing is captured here
+    graphed.load_state_dict(snapshot(eager.state_dict()))
+    opts = ("encoder_opt", "value_opt", "policy_opt")
+    assert all(g["capturable"] for k in opts for g in getattr(graphed, k).param_groups)
+    eager.load_state_dict(snapshot(graphed.state_dict()))
+    assert not any(g["capturable"] for k in opts for g in getattr(eager, k).param_groups)
+
+
+def test_quantiles_equal_torch_quantile():
+    q = torch.tensor([0.05, 0.95])
+    for n in (1, 2, 7, 32, 1024):
+        x = torch.randn(n)
+        assert torch.equal(mrq.quantiles(x, q), torch.quantile(x, q))
+
+
+@pytest.mark.parametrize(
+    "backend,preset",
+    [
+        ("aot_eager", "mmbench"),
+        pytest.param("aot_eager", "original", marks=pytest.mark.slow),
+        pytest.param("inductor", "mmbench", marks=pytest.mark.slow),
+    ],
+)
+def test_compiled_update_matches_eager_on_fixed_batches(backend, preset, monkeypatch):
+    """--compile compiles the whole update (backward and optimiser steps included): the same metrics and weights
+    as eager over steps that include, under original, a period start with a hard copy and an encoder burst.
+
+    aot_eager traces what inductor compiles (dynamo's graphs, graph breaks, AOTAutograd's forward and backward)
+    and runs it with eager kernels: ~30 s on 2 CPU cores, where inductor's C++ build of the same graphs takes ~5
+    min (that case is `slow`, as is the original preset's, which also compiles the burst's encoder step)."""
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend=backend))
+    flags = ("--preset", preset, "--target-update-freq", "2", "--model-size", "small")
+    eager, buf = two_task_agent(*flags)
+    compiled, buf_c = two_task_agent(*flags, "--compile")
+    with torch._inductor.config.patch(fallback_random=True):  # compiled RNG = eager RNG
+        expected, got = update_trace(eager, buf, 3), update_trace(compiled, buf_c, 3)
+    assert_same_trace(expected, got, rtol=1e-4)
+    # Adam divides by the root of tiny second moments: a last-bit difference of a near-zero gradient moves its
+    # weight by up to lr per step, so weights compare at lr-sized tolerance
+    for a, b in zip(eager.state_tensors(), compiled.state_tensors(), strict=True):
+        assert torch.allclose(a, b, atol=3 * eager.args.lr, rtol=1e-4)
+    obs, task = torch.randn(4, 128), torch.tensor([0, 1, 0, 1])
+    assert torch.allclose(eager.act(obs, task, False), compiled.act(obs, task, False), atol=1e-5)
+
+
+def test_bf16_autocast_trains_in_float32_weights():
+    fp32, buf = two_task_agent()
+    bf16, buf_b = two_task_agent("--bf16")
+    a, b = update_trace(fp32, buf, 3), update_trace(bf16, buf_b, 3)
+    assert all(np.isfinite(v) for row in b for v in row.values())
+    assert a[0]["encoder_loss"] != b[0]["encoder_loss"]  # the forward passes did run in bf16
+    assert b[0]["encoder_loss"] == pytest.approx(a[0]["encoder_loss"], rel=0.05)
+    assert all(p.dtype == torch.float32 for p in bf16.state_tensors())
+    assert bf16.act(torch.randn(2, 128), torch.tensor([0, 1]), True).dtype == torch.float32
+
+
+CUDA = torch.device("cuda")
+GPU_MODES = {
+    "compile": ("--compile",),
+    "cudagraphs": ("--cudagraphs",),
+    "both": ("--compile", "--cudagraphs"),
+}
+
+
+@pytest.mark.gpu  # the original preset's graphs (burst, hard copy) without compiling: inductor takes ~1 min a case
+@pytest.mark.parametrize("preset,mode", [("mmbench", m) for m in GPU_MODES] + [("original", "cudagraphs")])
+def test_cuda_compiled_and_captured_updates_match_eager(preset, mode, monkeypatch):
+    """Past the 3 eager warm-up calls and the capture, the replayed graphs give eager's metrics and weights."""
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+    flags = ("--preset", preset, "--target-update-freq", "4")
+    eager, buf = two_task_agent(*flags, device=CUDA)
+    fast, buf_f = two_task_agent(*flags, *GPU_MODES[mode], device=CUDA)
+    with torch._inductor.config.patch(fallback_random=True):
+        assert_same_trace(update_trace(eager, buf, 10), update_trace(fast, buf_f, 10), rtol=1e-3)
+    for a, b in zip(eager.state_tensors(), fast.state_tensors(), strict=True):
+        assert torch.allclose(a, b, atol=3 * eager.args.lr, rtol=1e-3)
+    obs, task = torch.randn(4, 128, device=CUDA), torch.tensor([0, 1, 0, 1], device=CUDA)
+    for _ in range(5):  # warm-up, capture, replays
+        assert torch.allclose(eager.act(obs, task, False), fast.act(obs, task, False), atol=1e-4)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("preset", ["mmbench", "original"])
+def test_cuda_captured_training_step_has_no_host_sync(preset):
+    agent, buf = two_task_agent("--preset", preset, "--target-update-freq", "4", "--cudagraphs", device=CUDA)
+    obs, task = torch.randn(2, 128, device=CUDA), torch.tensor([0, 1], device=CUDA)
+    for _ in range(9):  # warm-up and capture of the update, the burst's encoder step and acting
+        agent.train_step(buf)
+        agent.act(obs, task, True)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(8):  # sampling, replays, and under original a period start with its burst
+            agent.train_step(buf)
+            agent.act(obs, task, True)
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    assert all(torch.isfinite(v).item() for v in agent.metrics.values())
+
+
+@pytest.mark.gpu
+def test_cuda_compile_cudagraphs_run_end_to_end(tmp_path):
+    proc = run_script("--tasks", "cartpole-balance", "walker-walk", "--model-size", "small", "--total-timesteps",
+                      "3000", "--learning-starts", "2000", "--utd", "0.5", "--eval-every", "0", "--eval-episodes",
+                      "1", "--device", "cuda", "--compile", "--cudagraphs", "--run-dir", str(tmp_path / "run"))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = read_csv(tmp_path / "run" / "train.csv")
+    assert rows and all(np.isfinite(float(r["value_loss"])) for r in rows)

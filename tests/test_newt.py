@@ -2,6 +2,7 @@
 
 import contextlib
 import csv
+import functools
 import io
 import json
 import os
@@ -1150,3 +1151,242 @@ def test_missing_vision_weights_exit_2_before_training(tmp_path):
                      "--run-dir", str(run_dir), timeout=300, HF_HUB_OFFLINE="1")  # fmt: skip
     one_line_error(res, "hf download")
     assert not run_dir.exists()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# GPU fast path: --compile (the whole update), --cudagraphs, --bf16, pinned observation transfer
+# ---------------------------------------------------------------------------------------------------------------
+
+TINY_SIZE = dict(enc_dim=16, mlp_dim=32, latent_dim=32, num_enc_layers=2, num_q=3)  # patched in as "small"
+
+
+def fast_path_agent(device="cpu", **kw):
+    """One task, the widths the caller patched in, and a random Q head (TD-MPC2's zero head makes every Q, and so
+    the running scale's percentiles, zero; at these widths std 0.5 spreads Q(z_0) over more than 1): the same start
+    for every mode."""
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(tau=0.5, **kw), fake_vec(num_tasks=1, action_dims=(2,)), torch.device(device))
+    with torch.no_grad():
+        torch.nn.init.normal_(agent.model.qs.weights[-1], std=0.5)
+        agent.model.target_qs.load_state_dict(agent.model.qs.state_dict())
+    return agent
+
+
+def run_updates(agent, calls: int, num_batches: int = 3) -> list[dict[str, float]]:
+    """`calls` updates cycling over the same fixed batches, from one RNG state; every logged metric of each."""
+    batches = [[x.to(agent.device) for x in fixed_batch(num_tasks=1, seed=s)] for s in range(num_batches)]
+    torch.manual_seed(1)
+    return [{k: v.item() for k, v in agent.update(*batches[i % num_batches]).items()} for i in range(calls)]
+
+
+def assert_same_updates(got, expected, got_agent, expected_agent, rel, atol):
+    for i, (g, e) in enumerate(zip(got, expected, strict=True)):
+        assert set(g) == set(nm.TRAIN_METRICS)
+        assert g == pytest.approx(e, rel=rel, abs=1e-6), f"update {i}"
+    for (name, a), b in zip(
+        got_agent.model.state_dict().items(), expected_agent.model.state_dict().values(), strict=True
+    ):
+        assert torch.allclose(a, b, rtol=0, atol=atol), name
+    assert torch.allclose(got_agent.scale, expected_agent.scale, rtol=rel)
+
+
+@pytest.mark.parametrize("backend", ["aot_eager", pytest.param("inductor", marks=pytest.mark.slow)])
+def test_compiled_update_matches_eager(backend, monkeypatch):
+    """--compile compiles the whole update (losses, backward passes, Adam steps, target EMA, running scale): on fixed
+    batches it logs the eager update's losses and ends at its weights (inductor drawing random numbers as eager).
+    aot_eager traces what inductor compiles (dynamo's graphs and breaks, AOTAutograd's forward and backward) and
+    runs it with eager kernels, in seconds; inductor's C++ build of the same graphs takes minutes on 2 cores."""
+    import torch._inductor.config
+
+    monkeypatch.setitem(nm.MODEL_SIZES, "small", TINY_SIZE)
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend=backend))
+    eager, compiled = fast_path_agent(), fast_path_agent(compile=True)
+    try:
+        with torch._inductor.config.patch(fallback_random=True):
+            expected, got = run_updates(eager, 3), run_updates(compiled, 3)
+    finally:
+        torch._dynamo.reset()
+    assert expected[-1]["pi_scale"] > 1.05  # the running scale moved
+    assert_same_updates(got, expected, compiled, eager, rel=1e-4, atol=1e-4)
+
+
+def state_tensors(agent) -> dict[str, torch.Tensor]:
+    """Every tensor an update changes: parameters (target ensemble included), buffers, Adam's state, the scale."""
+    named = {f"model.{k}": v for k, v in agent.model.named_parameters()}
+    named.update({f"buffer.{k}": v for k, v in agent.model.named_buffers()})
+    for label, optim in (("model_optim", agent.model_optim), ("pi_optim", agent.pi_optim)):
+        for i, p in enumerate(p for group in optim.param_groups for p in group["params"]):
+            named.update({f"{label}.{i}.{k}": v for k, v in optim.state[p].items()})
+    named["scale"] = agent.scale
+    return named
+
+
+def test_update_changes_its_state_in_place():
+    """What a CUDA graph needs of the update: after the first step (which creates Adam's state) every state tensor
+    keeps its storage (a rebinding such as `self.scale = new` gives a new one) while its values move."""
+    agent = equivalence_agent(nm.SINGLE_PROCESS)
+    batch = fixed_batch()
+    agent.update(*batch)
+    before = {k: (v.data_ptr(), v.clone()) for k, v in state_tensors(agent).items()}
+    for _ in range(2):
+        agent.update(*batch)
+    after = state_tensors(agent)
+    assert after.keys() == before.keys()
+    assert [k for k, v in after.items() if v.data_ptr() != before[k][0]] == []
+    moved = {k for k, v in after.items() if not torch.equal(v, before[k][1])}
+    assert {"scale", "model.target_qs.weights.0", "model.pi_net.0.0.weight", "pi_optim.0.exp_avg"} <= moved
+    # the target EMA runs without autograd: the targets stay leaves that need no gradient
+    assert all(p.is_leaf and not p.requires_grad for p in agent.model.target_qs.parameters())
+
+
+def test_loaded_optimizer_takes_this_runs_capturable():
+    """A checkpoint written under --cudagraphs (capturable Adam) loads into a run without it, and back."""
+    agent = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
+    agent.update(*fixed_batch())
+    state = agent.state_dict()
+    for group in state["model_optim"]["param_groups"]:
+        group["capturable"] = True
+    restored = nm.Agent(small_args(), fake_vec(), torch.device("cpu"))
+    restored.load_state_dict(state)
+    assert not any(g["capturable"] for g in restored.model_optim.param_groups)
+    steps = [s["step"] for s in restored.model_optim.state.values()]
+    assert steps and all(s.device.type == "cpu" and s.dtype == torch.float32 for s in steps)
+    restored.update(*fixed_batch())
+
+
+def test_cudagraphs_without_cuda_or_under_torchrun_is_one_line(monkeypatch):
+    res = run_script("--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu", timeout=120)
+    one_line_error(res, "--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile")
+    # under torchrun: refused before any env is built, whatever the device
+    monkeypatch.setattr(nm.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
+    args = nm.tyro_cli(["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"])
+    with pytest.raises(
+        ValueError, match=re.escape("--cudagraphs runs in one process; under torchrun use --compile")
+    ):
+        nm.train(args, nm.Dist(0, 2, 0, None))
+
+
+def test_bf16_update_and_planning_keep_float32_state():
+    """--bf16 autocasts the forwards only: the weights, their gradients and Adam's moments stay float32, the losses
+    are finite and planning returns float32 actions with the padded dims zeroed."""
+    torch.manual_seed(0)
+    agent = nm.Agent(small_args(bf16=True), fake_vec(), torch.device("cpu"))
+    metrics = agent.update(*fixed_batch())
+    assert all(torch.isfinite(v) for v in metrics.values())
+    params = list(agent.model.parameters())
+    assert all(p.dtype == torch.float32 for p in params) and agent.scale.dtype == torch.float32
+    assert all(
+        p.grad.dtype == torch.float32 for p in agent.pi_params + agent.model_params if p.grad is not None
+    )
+    assert all(v.dtype == torch.float32 for s in agent.model_optim.state.values() for v in s.values())
+    masks = torch.as_tensor(fake_vec().action_masks)
+    prev, first = torch.zeros(2, 3, A), torch.zeros(2, dtype=torch.bool)
+    for use_plan in (True, False):
+        action, mean = agent.act(
+            torch.randn(2, 128), torch.arange(2), prev, first, torch.tensor(1.0), True, use_plan
+        )
+        assert action.dtype == mean.dtype == torch.float32 and (action * (1 - masks)).abs().max() == 0
+
+
+def test_bf16_smoke_run(tmp_path):
+    """--bf16 (with a lower --matmul-precision) end to end on the CPU, acting from the policy prior (bf16 autocast is
+    several times slower than float32 on a CPU without bf16 units; planning under it is tested above)."""
+    run_dir = tmp_path / "run"
+    res = run_script(
+        *TINY, "--tasks", "cartpole-balance", "--total-timesteps", "400", "--learning-starts", "200", "--utd",
+        "0.05", "--eval-every", "0", "--no-mpc", "--bf16", "--matmul-precision", "medium", "--log-every", "300",
+        "--run-dir", str(run_dir),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=400 avg_score=")
+    rows = [r for r in read_csv(run_dir / "train.csv") if r["value_loss"]]
+    assert rows and all(np.isfinite(float(rows[-1][k])) for k in nm.TRAIN_METRICS)
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["bf16"] and config["matmul_precision"] == "medium" and not config["cudagraphs"]
+
+
+@pytest.mark.gpu
+def test_cuda_fast_path_matches_eager(monkeypatch):
+    """eager, --compile, --cudagraphs and both give the same losses and weights over 7 updates: 3 warm-up calls,
+    the capture (replayed at once) and 3 replays, so the graphs' own updates are compared."""
+    import torch._inductor.config
+
+    monkeypatch.setitem(nm.MODEL_SIZES, "small", TINY_SIZE)
+    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+    calls = 7
+    eager = fast_path_agent("cuda")
+    expected = run_updates(eager, calls)
+    try:
+        for flags in ({"compile": True}, {"cudagraphs": True}, {"compile": True, "cudagraphs": True}):
+            agent = fast_path_agent("cuda", **flags)
+            got = run_updates(agent, calls)
+            if flags.get("cudagraphs"):
+                assert len(agent._update.graphs) == 1  # captured and replayed
+            assert_same_updates(got, expected, agent, eager, rel=1e-3, atol=1e-4)
+    finally:
+        torch._dynamo.reset()
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("compile_flag", [False, True])
+def test_cuda_graphs_replay_without_host_syncs(compile_flag, monkeypatch):
+    """After warm-up and capture, sampling, updates and both kinds of acting (planning, the policy prior) make no host
+    sync; the planner mean fed back each step stays the caller's own tensor."""
+    monkeypatch.setitem(nm.MODEL_SIZES, "small", TINY_SIZE)
+    device = torch.device("cuda")
+    agent = fast_path_agent("cuda", compile=compile_flag, cudagraphs=True)
+    buf = nm.EpisodeReplay(200, np.array([0, 0]), np.array([10]), 128, A, 3, device)
+    buf.start(np.zeros((2, 128), np.float32))
+    fill_replay(buf, np.array([10, 10]), 40)
+    obs, task = torch.randn(2, 128, device=device), torch.zeros(2, dtype=torch.long, device=device)
+    prev_mean = torch.zeros(2, 3, A, device=device)
+    is_first, pi_weight = torch.zeros(2, dtype=torch.bool, device=device), torch.tensor(1.0, device=device)
+
+    def step(prev_mean):
+        metrics = agent.update(*buf.sample(32))
+        action, prev_mean = agent.act(obs, task, prev_mean, is_first, pi_weight, True, True)
+        policy_action, _ = agent.act(obs, task, prev_mean, is_first, pi_weight, False, False)
+        return metrics, action, policy_action, prev_mean
+
+    try:
+        for _ in range(4):  # 3 warm-up calls and the capture of every graph
+            step(prev_mean)
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        for _ in range(3):
+            metrics, action, policy_action, prev_mean = step(prev_mean)
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+        torch._dynamo.reset()
+    assert len(agent._update.graphs) == 1 and len(agent._act.graphs) == 2
+    assert all(torch.isfinite(v) for v in metrics.values())
+    assert action.shape == policy_action.shape == (2, A) and action.abs().max() <= 1
+    assert prev_mean.data_ptr() not in {t.data_ptr() for _, _, out in agent._act.graphs.values() for t in out}
+
+
+@pytest.mark.gpu
+def test_cuda_host_to_device_reuses_one_pinned_buffer():
+    upload = nm.HostToDevice("cuda")
+    arrays = [np.random.default_rng(i).normal(size=(5 - i, 7)).astype(np.float32) for i in range(3)]
+    first = upload(arrays[0])
+    buffer = upload.pinned.data_ptr()
+    out = [first] + [upload(a) for a in arrays[1:]]  # each rewrite waits for the previous copy
+    assert upload.pinned.is_pinned() and upload.pinned.data_ptr() == buffer
+    for a, o in zip(arrays, out, strict=True):
+        assert o.device.type == "cuda" and torch.equal(o.cpu(), torch.from_numpy(a))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize(
+    "flags", [["--compile", "--cudagraphs"], ["--cudagraphs", "--bf16", "--matmul-precision", "high"]]
+)
+def test_cuda_graphs_end_to_end(tmp_path, flags):
+    res = run_script(
+        "--tasks", "cartpole-balance", "--device", "cuda", *flags, "--total-timesteps", "1500",
+        "--learning-starts", "500", "--utd", "0.05", "--eval-every", "0", "--run-dir", str(tmp_path / "run"), *TINY,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=1500 avg_score=")
+    rows = [r for r in read_csv(tmp_path / "run" / "train.csv") if r["value_loss"]]
+    assert rows and all(np.isfinite(float(rows[-1][k])) for k in nm.TRAIN_METRICS)

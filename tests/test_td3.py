@@ -1,6 +1,7 @@
 """Tests of td3_multitask.py: unit tests of the TD3 pieces, smoke runs of the script, and a learning check."""
 
 import csv
+import functools
 import json
 import math
 import os
@@ -24,7 +25,7 @@ import td3_multitask as td3  # noqa: E402
 ACTION_DIMS = (1, 3)  # two tasks with 1 and 3 real action dims
 
 
-def make_agent(hidden: int = 32, num_q: int = 3, **overrides) -> td3.TD3Agent:
+def make_agent(hidden: int = 32, num_q: int = 3, device: str = "cpu", **overrides) -> td3.TD3Agent:
     args = td3.Args(**overrides)
     masks = torch.zeros(len(ACTION_DIMS), 16)
     for i, d in enumerate(ACTION_DIMS):
@@ -32,14 +33,16 @@ def make_agent(hidden: int = 32, num_q: int = 3, **overrides) -> td3.TD3Agent:
     emb = torch.randn(
         len(ACTION_DIMS), 8, generator=torch.Generator().manual_seed(42)
     )  # fixed, as envs give it
-    return td3.TD3Agent(emb, masks, torch.tensor([0.99, 0.95]), args, hidden, 2, num_q)
+    return td3.TD3Agent(emb, masks, torch.tensor([0.99, 0.95]), args, hidden, 2, num_q, device=device)
 
 
-def make_batch(batch: int = 64, horizon: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+def make_batch(
+    batch: int = 64, horizon: int = 3, seed: int = 0, device: str = "cpu"
+) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     obs, next_obs = torch.zeros(batch, 128), torch.zeros(batch, 128)
     obs[:, :5], next_obs[:, :5] = torch.randn(batch, 5, generator=g), torch.randn(batch, 5, generator=g)
-    return {
+    fields = {
         "obs": obs,
         "action": torch.rand(batch, 16, generator=g) * 2
         - 1,  # padded dims non-zero: the agent must mask them
@@ -48,15 +51,24 @@ def make_batch(batch: int = 64, horizon: int = 3, seed: int = 0) -> dict[str, to
         "next_obs": next_obs,
         "task": torch.randint(0, len(ACTION_DIMS), (batch,), generator=g),
     }
+    return {k: v.to(device) for k, v in fields.items()}
 
 
 def make_buffer(
-    lengths, horizon=3, capacity=40, sampling="episodes", obs_dim=4, terminate_p=0.0, steps=0, seed=0
+    lengths,
+    horizon=3,
+    capacity=40,
+    sampling="episodes",
+    obs_dim=4,
+    terminate_p=0.0,
+    steps=0,
+    seed=0,
+    device="cpu",
 ):
     """A buffer with one env per entry of `lengths` (env j = task j), filled for `steps` steps with
     obs[0] = episode id, obs[1] = step in episode, action[0] = step in episode, reward = step in episode."""
     n = len(lengths)
-    buf = td3.ReplayBuffer(n, capacity, horizon, np.arange(n), obs_dim, 2, sampling, "cpu")
+    buf = td3.ReplayBuffer(n, capacity, horizon, np.arange(n), obs_dim, 2, sampling, device)
     rng = np.random.default_rng(seed)
     episode, step = np.arange(n) * 100_000, np.zeros(n, int)
     for _ in range(steps):
@@ -229,6 +241,188 @@ def test_parameter_counts_match_mrq_within_two_percent():
 
 
 # ------------------------------------------------------------------------------------------------------------
+# The fast path: --compile, --cudagraphs, --bf16
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_quantiles_equal_torch_quantile():
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 2, 3, 20, 64, 101, 1000, 1024, 4096):
+        x = torch.randn(n, generator=g) * 10
+        low, high = td3.quantiles(x, td3.Q_SCALE_QUANTILES)
+        assert torch.equal(
+            torch.stack([low, high]), torch.quantile(x, torch.tensor(td3.Q_SCALE_QUANTILES))
+        ), n
+    x = torch.randn(333, generator=g)
+    for q in (0.0, 0.3, 0.5, 0.99, 1.0):
+        assert torch.equal(td3.quantiles(x, (q,))[0], torch.quantile(x, q)), q
+
+
+def scaled_agent(**overrides) -> td3.TD3Agent:
+    """An agent whose Q spread exceeds 1, so that every update moves the running scale."""
+    torch.manual_seed(0)
+    agent = make_agent(**overrides)
+    with torch.no_grad():
+        for net in (agent.critic, agent.critic_target):
+            net.weights[-1].mul_(20.0)
+    return agent
+
+
+def state_pointers(agent: td3.TD3Agent) -> dict[str, int]:
+    """data_ptr() of every tensor an update changes: parameters and targets, buffers (q_scale), optimizer state."""
+    tensors = dict(agent.named_parameters())
+    tensors.update({f"buffer.{k}": v for k, v in agent.named_buffers()})
+    for name, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
+        for i, p in enumerate(opt.param_groups[0]["params"]):
+            tensors.update({f"{name}_opt.{i}.{k}": v for k, v in opt.state[p].items()})
+    return {k: v.data_ptr() for k, v in tensors.items()}
+
+
+def test_update_changes_every_state_tensor_in_place():
+    """What a CUDA graph needs: the tensors an update writes keep their storage across updates (and act)."""
+    agent = scaled_agent(policy_delay=2)
+    batch = make_batch()
+    agent.update(batch)  # an actor step: both optimizers now hold their state
+    before, scale = state_pointers(agent), agent.q_scale.clone()
+    assert sum(k.startswith("actor_opt.") for k in before) == 3 * len(
+        agent.actor_params
+    )  # step, exp_avg(_sq)
+    for i in range(4):  # critic-only and actor steps
+        agent.update(make_batch(seed=i))
+        agent.act(batch["obs"][:4], batch["task"][:4], explore=True)
+    assert state_pointers(agent) == before
+    assert not torch.equal(agent.q_scale, scale), "the running scale must move for the check to mean anything"
+    agent.q_scale = agent.q_scale + 0.0  # a rebinding, as a graph would freeze it, is what the check catches
+    assert state_pointers(agent)["buffer.q_scale"] != before["buffer.q_scale"]
+
+
+@pytest.mark.parametrize("backend", ["aot_eager", pytest.param("inductor", marks=pytest.mark.slow)])
+def test_compiled_update_and_act_equal_eager(backend, monkeypatch):
+    """--compile (whole update and acting) against eager on fixed batches: both update variants (actor step and
+    critic only), every logged loss, the weights, the running scale and the actions. aot_eager traces what
+    inductor compiles (dynamo's graphs and graph breaks, AOTAutograd's forward and backward) with eager kernels,
+    in seconds; inductor's C++ build of the same graphs takes minutes on 2 cores (`slow`)."""
+    import torch._inductor.config as inductor_config
+
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend=backend))
+
+    batches = [make_batch(seed=i) for i in range(3)]
+    obs, task = batches[0]["obs"][:4], batches[0]["task"][:4]
+    saved, inductor_config.fallback_random = inductor_config.fallback_random, True  # compiled RNG = eager's
+    try:
+        runs = []
+        for compile_flag in (False, True):
+            agent = scaled_agent(hidden=16, policy_delay=2, compile=compile_flag)
+            torch.manual_seed(1)
+            metrics = [{k: v.item() for k, v in agent.update(b).items()} for b in batches]
+            actions = [agent.act(obs, task, explore=e) for e in (False, True)]
+            runs.append((metrics, params(agent), agent.q_scale.clone(), actions))
+    finally:
+        inductor_config.fallback_random = saved
+    (eager, eager_w, eager_s, eager_a), (comp, comp_w, comp_s, comp_a) = runs
+    assert [m.keys() for m in eager] == [m.keys() for m in comp] and "policy_loss" not in eager[1]
+    for e, c in zip(eager, comp, strict=True):
+        for k in e:
+            assert c[k] == pytest.approx(e[k], rel=1e-4, abs=1e-6), k
+    for e, c in zip(eager_w, comp_w, strict=True):
+        torch.testing.assert_close(c, e, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(comp_s, eager_s, rtol=1e-5, atol=0)
+    for e, c in zip(eager_a, comp_a, strict=True):
+        torch.testing.assert_close(c, e, atol=1e-5, rtol=1e-4)
+
+
+def test_bf16_autocast_keeps_weights_gradients_and_optimizer_state_float32():
+    agent = make_agent(bf16=True, policy_delay=1)
+    batch = make_batch()
+    before = params(agent.actor) + params(agent.critic)
+    metrics = agent.update(batch)
+    assert all(torch.isfinite(v) for v in metrics.values()) and "policy_loss" in metrics
+    assert not same(before, params(agent.actor) + params(agent.critic))
+    tensors = [*agent.parameters(), *(p.grad for p in agent.actor_params + agent.critic_params)]
+    tensors += [
+        v for opt in (agent.actor_opt, agent.critic_opt) for st in opt.state.values() for v in st.values()
+    ]
+    assert {t.dtype for t in tensors} == {torch.float32}
+    assert agent.act(batch["obs"], batch["task"], explore=False).dtype == torch.float32
+
+
+def test_cudagraphs_is_refused_under_torchrun():
+    args = td3.Args(tasks=["cartpole-balance"], cudagraphs=True)
+    with pytest.raises(ValueError, match="^--cudagraphs runs in one process; under torchrun use --compile$"):
+        td3.validate(args, world_size=2)
+
+
+def test_host_to_device_on_cpu_is_the_observation():
+    obs = np.arange(6, dtype=np.float32).reshape(2, 3)
+    x = td3.HostToDevice(torch.device("cpu"))(obs)
+    assert x.dtype == torch.float32 and torch.equal(x, torch.as_tensor(obs))
+
+
+def cuda_batches(n: int = 3) -> list[dict[str, torch.Tensor]]:
+    return [make_batch(seed=i, device="cuda") for i in range(n)]
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_compile_and_cudagraphs_equal_eager():
+    """eager, --compile, --cudagraphs and both on fixed batches, past the warm-up and the capture of both update
+    graphs (actor step or not: 3 warm-up calls, the capture, then replays), so the replays are compared too."""
+    import torch._inductor.config as inductor_config
+
+    batches = cuda_batches()
+    obs, task = batches[0]["obs"][:4], batches[0]["task"][:4]
+    calls = 2 * (3 + 1 + 3)  # per update graph: 3 warm-up calls, the capture, 3 replays
+    saved = inductor_config.fallback_random, torch.backends.cuda.matmul.allow_tf32
+    inductor_config.fallback_random, torch.backends.cuda.matmul.allow_tf32 = True, False
+    try:
+        runs = {}
+        for flags in ((), ("compile",), ("cudagraphs",), ("compile", "cudagraphs")):
+            agent = scaled_agent(hidden=32, policy_delay=2, device="cuda", **{f: True for f in flags})
+            torch.manual_seed(1)
+            metrics = [{k: v.item() for k, v in agent.update(batches[i % 3]).items()} for i in range(calls)]
+            actions = [agent.act(obs, task, explore=e).clone() for _ in range(6) for e in (False, True)]
+            runs[flags] = (metrics, params(agent), agent.q_scale.clone(), actions)
+    finally:
+        inductor_config.fallback_random, torch.backends.cuda.matmul.allow_tf32 = saved
+    eager_m, eager_w, eager_s, eager_a = runs[()]
+    for flags, (m, w, scale, a) in runs.items():
+        for i, (e, c) in enumerate(zip(eager_m, m, strict=True)):
+            assert c.keys() == e.keys(), (flags, i)
+            for k in e:
+                assert c[k] == pytest.approx(e[k], rel=1e-3, abs=1e-5), (flags, i, k)
+        for e, c in zip(eager_w, w, strict=True):
+            torch.testing.assert_close(c, e, atol=1e-3, rtol=1e-3, msg=str(flags))
+        torch.testing.assert_close(scale, eager_s, rtol=1e-4, atol=0, msg=str(flags))
+        for e, c in zip(eager_a, a, strict=True):
+            torch.testing.assert_close(c, e, atol=1e-3, rtol=1e-3, msg=str(flags))
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("compile_flag", [False, True])
+def test_cudagraphs_sampling_update_and_act_never_sync(compile_flag):
+    agent = make_agent(device="cuda", policy_delay=2, cudagraphs=True, compile=compile_flag)
+    buf = make_buffer([10, 50], horizon=3, capacity=200, steps=300, device="cuda")  # 2 envs = the 2 tasks
+    obs = torch.randn(4, 128, device="cuda")
+    task = torch.tensor([0, 1, 0, 1], device="cuda")
+    for _ in range(2 * (3 + 1 + 1)):  # both update graphs: warm-up, capture, one replay
+        agent.update(buf.sample(32))
+    for explore in (False, True):
+        for _ in range(3 + 1 + 1):
+            agent.act(obs, task, explore=explore)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(4):
+            metrics = agent.update(buf.sample(32))
+            actions = [agent.act(obs, task, explore=e) for e in (False, True)]
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    assert all(torch.isfinite(v).all() for v in metrics.values())
+    assert all(a.shape == (4, 16) for a in actions)
+
+
+# ------------------------------------------------------------------------------------------------------------
 # Unit tests: the replay buffer
 # ------------------------------------------------------------------------------------------------------------
 
@@ -318,6 +512,22 @@ def test_replay_bytes_are_what_is_allocated():
     buf = td3.ReplayBuffer(3, 50, 5, np.arange(3), 78, 12, "episodes", "cpu")
     allocated = sum(getattr(buf, k).nbytes for k in td3.ReplayBuffer.FIELDS)
     assert td3.ReplayBuffer.nbytes(3, 50, 78, 12) == allocated == 3 * 50 * (78 * 4 + 12 * 4 + 4 + 1 + 1 + 4)
+
+
+def test_resumed_optimizers_take_this_runs_capturable_flag(tmp_path):
+    """load_state_dict adopts the saved groups' flags: an eager run's checkpoint resumed under --cudagraphs must
+    come out capturable (a captured step of a non-capturable optimizer fails)."""
+    torch.manual_seed(0)
+    agent = make_agent(hidden=8, batch_size=32)
+    buf = make_buffer([10, 50], horizon=3, capacity=200, obs_dim=128, steps=150)
+    agent.update(buf.sample(32))
+    counters = dict(global_step=8, update_tokens=0.0, next_eval=10, next_save=10, next_log=9, elapsed=1.0)
+    state = td3.checkpoint_state({}, agent, counters) | {"buffer": buf.state_dict()}
+    graphed = make_agent(hidden=8, batch_size=32, cudagraphs=True)  # on the CPU: nothing is captured here
+    td3.restore_checkpoint(
+        state, graphed, td3.ReplayBuffer(2, 200, 3, np.arange(2), 128, 2, "episodes", "cpu")
+    )
+    assert all(g["capturable"] for o in (graphed.actor_opt, graphed.critic_opt) for g in o.param_groups)
 
 
 def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
@@ -607,6 +817,17 @@ def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
     assert {r["task"]: r["success"] != "" for r in rows} == {"mujoco-reacher": False, "mw-reach": True}
 
 
+def test_smoke_bf16(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = run_script("--tasks", "mujoco-reacher", "--model-size", "small", "--batch-size", "32", "--bf16",
+                      "--device", "cpu", "--eval-episodes", "1", "--learning-starts", "100", "--total-timesteps",
+                      "200", "--eval-every", "0", "--log-every", "100", "--run-dir", str(run_dir))  # fmt: skip
+    assert final_line(proc)[0] == 200
+    assert json.loads((run_dir / "config.json").read_text())["args"]["bf16"] is True
+    train = [r for r in read_csv(run_dir / "train.csv") if r["sps"]]
+    assert int(train[-1]["updates"]) == int(100 * 0.075) and math.isfinite(float(train[-1]["value_loss"]))
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -617,6 +838,10 @@ def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
         (["--tasks", "cartpole-balance", "--checkpoint", "/nonexistent/latest.pt"], "does not exist"),
         (["--embedding", "bert"], "mmbench, minilm, clip, onehot"),
         (["--tasks", "cartpole-balance", "--buffer-size", "100"], "--buffer-size"),
+        (
+            ["--tasks", "cartpole-balance", "--device", "cpu", "--cudagraphs"],
+            "--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile",
+        ),  # fmt: skip
     ],
 )
 def test_bad_inputs_exit_2_with_one_line(argv, message):
@@ -657,7 +882,10 @@ def test_foreign_checkpoints_exit_2(smoke_run):
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("compile_flag", [[], ["--compile"]])
+@pytest.mark.parametrize(
+    "compile_flag",
+    [[], ["--compile"], ["--cudagraphs"], ["--compile", "--cudagraphs"], ["--cudagraphs", "--bf16"]],
+)
 def test_smoke_cuda(tmp_path, compile_flag):
     proc = run_script("--tasks", "cartpole-balance", "mujoco-reacher", *TINY, "--device", "cuda", *compile_flag,
                       "--total-timesteps", "2000", "--learning-starts", "500", "--run-dir", str(tmp_path / "run"))  # fmt: skip
