@@ -1440,7 +1440,10 @@ class MRQAgent:
             target_zs_h = target_zs[:, a.q_horizon - 1] if a.q_horizon <= a.enc_horizon else None
         td = self.update_rl(b, target_zs_h)
         if a.target_update == "ema":
-            torch._foreach_lerp_(self.target_params, self.online_params, a.tau)
+            with (
+                torch.no_grad()
+            ):  # else autograd records it: the targets would grow a history, one node per update
+                torch._foreach_lerp_(self.target_params, self.online_params, a.tau)
         return td
 
     def update_encoder(self, b: Batch, terminates: torch.Tensor, target_zs=None):
@@ -1476,7 +1479,8 @@ class MRQAgent:
             if a.value_norm == "mrq":
                 self.refresh_reward_scale(buffer.reward_scale(self.dist))
             if a.target_update == "hard":
-                torch._foreach_copy_(self.target_params, self.online_params)
+                with torch.no_grad():
+                    torch._foreach_copy_(self.target_params, self.online_params)
                 cache = self._target_latents(buffer)
                 for start in buffer.sample_starts(self.batch_share, a.target_update_freq):
                     b = buffer.gather(start, horizon)

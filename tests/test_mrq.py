@@ -1216,6 +1216,8 @@ def test_update_changes_its_state_in_place(preset):
     assert state_pointers(agent) == before
     changed = [not torch.equal(a, b) for a, b in zip(values, agent.state_tensors(), strict=True)]
     assert sum(changed) > len(changed) // 2  # the updates did change them
+    # the target updates ran outside autograd: the targets stay leaves with no history
+    assert all(t.is_leaf and t.grad_fn is None and not t.requires_grad for t in agent.target_params)
 
 
 def test_loaded_optimisers_take_this_runs_capturable_flag():

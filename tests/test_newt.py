@@ -658,10 +658,16 @@ def test_distributed_update_equals_single_process_update(tmp_path):
     expected = agent_result(single)
     assert expected["scale"].item() > 1.1  # the scale moved: its percentiles are tested below
     assert any(not torch.equal(before[k], expected["model"][k]) for k in before)
+    # Adam divides each gradient by its own root mean square: the last-bit difference between the ranks' all-reduced
+    # sum and the single process's gradient of a near-zero entry moves that weight by a fraction of lr (3e-4), so
+    # the weights compare at 1e-5 (1.2e-6 was seen on one machine at atol 1e-6), the running scale at 1e-6
     for got in ranks:
         assert torch.allclose(got["scale"], expected["scale"], atol=1e-6, rtol=1e-5), (got["scale"], expected)
         for k, v in expected["model"].items():
-            assert torch.allclose(got["model"][k], v, atol=1e-6, rtol=1e-5), k
+            assert torch.allclose(got["model"][k], v, atol=1e-5, rtol=1e-5), (
+                k,
+                (got["model"][k] - v).abs().max(),
+            )
     assert torch.equal(ranks[0]["scale"], ranks[1]["scale"])
     assert all(torch.equal(v, ranks[1]["model"][k]) for k, v in ranks[0]["model"].items())
 
@@ -1288,6 +1294,7 @@ def test_bf16_update_and_planning_keep_float32_state():
         assert action.dtype == mean.dtype == torch.float32 and (action * (1 - masks)).abs().max() == 0
 
 
+@pytest.mark.slow  # end to end; the in-process bf16 test covers the update and acting
 def test_bf16_smoke_run(tmp_path):
     """--bf16 (with a lower --matmul-precision) end to end on the CPU, acting from the policy prior (bf16 autocast is
     several times slower than float32 on a CPU without bf16 units; planning under it is tested above)."""
@@ -1312,18 +1319,18 @@ def test_cuda_fast_path_matches_eager(monkeypatch):
     import torch._inductor.config
 
     monkeypatch.setitem(nm.MODEL_SIZES, "small", TINY_SIZE)
-    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     calls = 7
     eager = fast_path_agent("cuda")
     expected = run_updates(eager, calls)
-    try:
-        for flags in ({"compile": True}, {"cudagraphs": True}, {"compile": True, "cudagraphs": True}):
-            agent = fast_path_agent("cuda", **flags)
-            got = run_updates(agent, calls)
-            if flags.get("cudagraphs"):
-                assert len(agent._update.graphs) == 1  # captured and replayed
-            assert_same_updates(got, expected, agent, eager, rel=1e-3, atol=1e-4)
+    try:  # config.patch, not monkeypatch: undoing a monkeypatch of inductor's config deletes the option
+        with torch._inductor.config.patch(fallback_random=True):
+            for flags in ({"compile": True}, {"cudagraphs": True}, {"compile": True, "cudagraphs": True}):
+                agent = fast_path_agent("cuda", **flags)
+                got = run_updates(agent, calls)
+                if flags.get("cudagraphs"):
+                    assert len(agent._update.graphs) == 1  # captured and replayed
+                assert_same_updates(got, expected, agent, eager, rel=1e-3, atol=1e-4)
     finally:
         torch._dynamo.reset()
 

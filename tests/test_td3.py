@@ -817,6 +817,7 @@ def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
     assert {r["task"]: r["success"] != "" for r in rows} == {"mujoco-reacher": False, "mw-reach": True}
 
 
+@pytest.mark.slow  # end to end; the in-process bf16 test covers the update and acting
 def test_smoke_bf16(tmp_path):
     run_dir = tmp_path / "run"
     proc = run_script("--tasks", "mujoco-reacher", "--model-size", "small", "--batch-size", "32", "--bf16",
