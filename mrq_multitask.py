@@ -1138,7 +1138,7 @@ class CudaGraphed:
 
     def __init__(self, fn, warmup: int = 3):
         self.fn, self.warmup = fn, warmup
-        self.graphs: dict = {}  # key -> (graph, static args, static outputs)
+        self.graphs: dict = {}  # key -> (graph, static input leaves, static outputs)
         self.calls: dict = {}  # key -> eager calls so far
 
     @staticmethod
@@ -1156,8 +1156,8 @@ class CudaGraphed:
         leaves = self._leaves(args)
         key = tuple((x.shape, x.dtype) if isinstance(x, torch.Tensor) else x for x in leaves)
         if key in self.graphs:
-            graph, static_args, out = self.graphs[key]
-            for dst, src in zip(self._leaves(static_args), leaves, strict=True):
+            graph, static_leaves, out = self.graphs[key]
+            for dst, src in zip(static_leaves, leaves, strict=True):
                 if isinstance(dst, torch.Tensor):
                     dst.copy_(src)
             graph.replay()
@@ -1174,7 +1174,7 @@ class CudaGraphed:
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
             out = self.fn(*static_args)
-        self.graphs[key] = (graph, static_args, out)
+        self.graphs[key] = (graph, self._leaves(static_args), out)
         graph.replay()  # capturing ran nothing: this call's work
         return out
 

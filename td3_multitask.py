@@ -1158,9 +1158,8 @@ class TD3Agent(nn.Module):
         self.actor_opt = torch.optim.AdamW(self.actor_params, **opt)
         self.critic_opt = torch.optim.AdamW(self.critic_params, **opt)
         self.act_fn, self.update_fn = self._act, self._update
-        if (
-            args.compile
-        ):  # static shapes: one compiled graph per acting shape (train / eval envs), none dynamic
+        # static shapes: one compiled graph per acting shape (train / eval envs), none dynamic
+        if args.compile:
             self.act_fn, self.update_fn = (torch.compile(f, dynamic=False) for f in (self._act, self._update))
         if args.cudagraphs:
             # a private memory pool per graph (pool None): graphs sharing one could hand a buffer one capture
