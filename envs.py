@@ -35,11 +35,11 @@ Command line:
     python envs.py bench --suite S      vector-env steps/s in sync and async mode
     python envs.py bench --obs rgb --suite S [--vision-model PATH]   render and DINOv2 encode frames/s
 
-Pixels (MMBench's `obs=rgb`): `MMBenchEnv.render_rgb(size)` / `MultitaskVectorEnv.render_rgb(size)` render
-224 x 224 uint8 frames offscreen from each domain's MMBench camera (`make_multitask_env(render_size=224)`
-renders inside every step, keeping the last frame of finished episodes); `VisionEncoder` is the frozen DINOv2
-that turns them into 768-d CLS features; `FeatureStack` stacks features per env; `write_video` and
-`tile_frames` make MP4 videos.
+Pixels (MMBench's `obs=rgb`): `make_multitask_env(..., obs="rgb", vision=VisionEncoder(...))` renders every
+sub-env at 224 x 224 from its domain's MMBench camera inside each reset and step, encodes the frames with the
+frozen DINOv2 (one batch per step, on the encoder's device), stacks the features per env (`FeatureStack`) and
+returns [state, stacked features] tensors; `render_rgb(size)` renders on demand. Videos: `record_videos()` /
+`pop_videos()` record the first evaluation episode of each task as MP4 bytes, `write_videos` writes them.
 """
 
 from __future__ import annotations
@@ -81,6 +81,7 @@ from suites import NotAvailableError, TaskSpec, heuristic_discount, require  # n
 MAX_OBS_DIM = 128
 MAX_ACTION_DIM = 16
 EMBEDDING_ENCODERS = ("mmbench", "minilm", "clip", "onehot")
+OBS_MODES = ("state", "rgb")  # what a multitask env returns: padded states, or states and image features
 ASSETS_DIR = Path(__file__).resolve().parent / "assets"
 EMBEDDING_FILE = ASSETS_DIR / "task_embeddings_minilm.npz"
 # MMBench's own task vectors (tasks.json of nicklashansen/newt, MIT License; README "Suites", task conditioning)
@@ -94,9 +95,17 @@ CLIP_MODEL = "openai/clip-vit-base-patch32"
 
 # MMBench's domains in the order of its 200-task mixture (nicklashansen/newt, tdmpc2/common/__init__.py TASK_SET)
 SOUP_DOMAINS = (
-    "dmcontrol", "dmcontrol-ext", "metaworld", "maniskill", "mujoco", "box2d", "robodesk", "ogbench", "pygame",
+    "dmcontrol",
+    "dmcontrol-ext",
+    "metaworld",
+    "maniskill",
+    "mujoco",
+    "box2d",
+    "robodesk",
+    "ogbench",
+    "pygame",
     "atari",
-)  # fmt: skip
+)
 # MMBench's held-out groups, in the order of its tasks.json
 HELDOUT_DOMAINS = ("dmcontrol-heldout", "maniskill-heldout", "ogbench-heldout", "pygame-heldout")
 # the suites/ modules that register tasks (each imports its simulator only when a task is built)
@@ -378,11 +387,18 @@ class MultitaskVectorEnv(gym.vector.VectorWrapper):
     `infos["final_obs"]` is a dense (num_envs, 128) array whose rows flagged by `infos["_final_obs"]` hold the
     last observation of the finished episodes, and `infos["final_info"]` holds their score/success/return.
 
-    Pixels: `render_rgb(size)` renders the current state of every sub-env on demand ((num_envs, H, W, 3)
-    uint8; after an autoreset that is the new episode's first frame, matching `obs`). A vector env made with
-    `render_size` (`make_multitask_env(..., render_size=224)`) instead renders inside every reset and step:
-    `infos["rgb"]` holds the frames of `obs`, and `infos["final_rgb"]` (dense, rows flagged by `_final_obs`)
-    the frames of the finished episodes' last states, which an on-demand render can no longer see.
+    Frames: `render_rgb(size)` renders the current state of every sub-env on demand ((num_envs, H, W, 3) uint8;
+    after an autoreset that is the new episode's first frame, matching `obs`). With `render_size` every reset and
+    step renders inside the sub-envs instead: `infos["rgb"]` holds the frames of `obs`, and `infos["final_rgb"]`
+    (dense, rows flagged by `_final_obs`) those of the finished episodes' last states, which an on-demand render
+    can no longer see.
+
+    `obs="rgb"` (render_size RENDER_SIZE, a `vision` encoder): `obs` is a float32 tensor on the encoder's device,
+    [state[:, :state_dim], the env's last `frame_stack` feature vectors (FeatureStack)], and where an episode
+    ended `infos["final_obs"]` is the same (num_envs, obs_width) tensor of its last observation (rows flagged by
+    `_final_obs`; the other rows are unspecified). Each step makes one `vision.encode` call on the batch [this
+    step's frames; the final frames of the episodes that ended]; `final_obs=False` leaves the final frames out
+    and `infos["final_obs"]` the state array. Videos: see `record_videos`.
     """
 
     def __init__(
@@ -392,6 +408,11 @@ class MultitaskVectorEnv(gym.vector.VectorWrapper):
         task_ids: np.ndarray,
         encoder: str,
         render_size: int | None = None,
+        obs: str = "state",
+        vision=None,
+        frame_stack: int = 1,
+        state_dim: int = MAX_OBS_DIM,
+        final_obs: bool = True,
     ):
         super().__init__(env)
         self.render_size = render_size
@@ -406,9 +427,30 @@ class MultitaskVectorEnv(gym.vector.VectorWrapper):
         self.suites = [s.suite for s in specs]
         self.encoder = encoder
         self.task_embeddings = task_embeddings(tasks, encoder)
+        self.obs_mode, self.vision, self.state_dim, self.encode_final = obs, vision, state_dim, final_obs
+        self.stack, self.feature_dim, self.obs_width = None, 0, MAX_OBS_DIM
+        if obs == "rgb":
+            feature_stack = _feature_stack_class()
+            self.stack = feature_stack(self.num_envs, frame_stack, vision.feature_dim, vision.device_)
+            self.feature_dim, self.obs_width = self.stack.dim, state_dim + self.stack.dim
+            space = gym.spaces.Box(-np.inf, np.inf, (self.obs_width,), np.float32)
+            self.single_observation_space = space
+            self.observation_space = gym.vector.utils.batch_space(space, self.num_envs)
+        self.armed, self.recording, self.clips = False, {}, {}
+
+    def reset(self, **kwargs):
+        obs, infos = self.env.reset(**kwargs)
+        if self.stack is not None:
+            obs = self._with_state(obs, self.stack.reset(self.vision.encode(infos["rgb"])))
+        if self.armed:  # each task's first env records its first episode from here
+            firsts = [int(np.flatnonzero(self.task_ids == k)[0]) for k in np.unique(self.task_ids)]
+            self.recording, self.clips = {j: [] for j in firsts}, {}
+        self._capture(infos, np.zeros(self.num_envs, dtype=bool))
+        return obs, infos
 
     def step(self, actions):
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
+        done = terminations | truncations
         if "final_obs" in infos:
             dense = np.zeros((self.num_envs, MAX_OBS_DIM), dtype=np.float32)
             for j in np.flatnonzero(infos["_final_obs"]):
@@ -418,7 +460,56 @@ class MultitaskVectorEnv(gym.vector.VectorWrapper):
             if "rgb" in final_info:
                 infos["final_rgb"] = final_info.pop("rgb")
                 final_info.pop("_rgb", None)
+        if self.stack is not None:
+            obs = self._encode_step(obs, infos, done)
+        self._capture(infos, done)
         return obs, rewards, terminations, truncations, infos
+
+    def _with_state(self, state: np.ndarray, features):
+        torch = _torch_module()
+        state = torch.as_tensor(state[:, : self.state_dim], dtype=torch.float32, device=features.device)
+        return torch.cat([state, features], 1)
+
+    def _encode_step(self, obs: np.ndarray, infos: dict, done: np.ndarray):
+        # one batch, [new frames; final frames]: the batch the scripts always encoded (kernels that depend on
+        # the batch size can change the features' bits)
+        torch, n = _torch_module(), self.num_envs
+        ended = np.flatnonzero(done) if self.encode_final else np.zeros(0, dtype=np.int64)
+        frames = infos["rgb"] if not len(ended) else np.concatenate([infos["rgb"], infos["final_rgb"][ended]])
+        features = self.vision.encode(frames)
+        last = None
+        if len(ended):
+            last = torch.zeros_like(features[:n])
+            last[torch.as_tensor(ended, device=last.device)] = features[n:]
+        stacked, last_stacked = self.stack.step(features[:n], done, last)
+        if last_stacked is not None:
+            infos["final_obs"] = self._with_state(infos["final_obs"], last_stacked)
+        return self._with_state(obs, stacked)
+
+    def record_videos(self):
+        """Arms the recorder: from the next `reset`, the first episode of each task's first env (of this vector
+        env: under torchrun this rank's tasks) is recorded, T frames of RENDER_SIZE for a T-step episode, the
+        reset frame first and each frame the state an action was taken in (the state after the last action is
+        not shown). Under rgb these are the frames the encoder sees; otherwise only the recorded envs render, on
+        demand, during that episode. Each recording is encoded to MP4 as soon as its episode ends."""
+        self.armed = True
+
+    def pop_videos(self) -> dict[str, bytes]:
+        """{task: MP4 bytes} of the finished recordings, in task order; disarms the recorder."""
+        clips = {name: self.clips[name] for name in self.task_names if name in self.clips}
+        self.armed, self.recording, self.clips = False, {}, {}
+        return clips
+
+    def _capture(self, infos: dict, done: np.ndarray):
+        for j in [j for j in self.recording if done[j]]:
+            self.clips[self.task_names[self.task_ids[j]]] = _mp4_bytes(np.stack(self.recording.pop(j)))
+        ids = list(self.recording)
+        if not ids:
+            return
+        rendered = self.render_size == RENDER_SIZE  # the frames of `obs` are in infos already
+        frames = infos["rgb"][ids] if rendered else self.render_rgb(RENDER_SIZE, ids)
+        for j, frame in zip(ids, frames, strict=True):
+            self.recording[j].append(frame)
 
     def render_rgb(self, size: int = 224, env_ids: list[int] | np.ndarray | None = None) -> np.ndarray:
         """(len(env_ids), size, size, 3) uint8 frames of the sub-envs' current states (all envs by default).
@@ -450,9 +541,26 @@ def shard_tasks(num_tasks: int, rank: int = 0, world_size: int = 1) -> np.ndarra
     if not 0 <= rank < world_size:
         raise ValueError(f"rank must be in [0, {world_size}), got {rank}")
     if world_size > num_tasks:
-        raise ValueError(f"{world_size} processes for {num_tasks} tasks: each process needs a task of its own; "
-                         f"use at most {num_tasks} processes")  # fmt: skip
+        raise ValueError(
+            f"{world_size} processes for {num_tasks} tasks: each process needs a task of its own; "
+            f"use at most {num_tasks} processes"
+        )
     return np.arange(rank, num_tasks, world_size, dtype=np.int64)
+
+
+def _check_pixels(obs: str, vision, frame_stack: int, state_dim: int, render_size: int | None):
+    if obs not in OBS_MODES:
+        raise _unknown("obs", obs, list(OBS_MODES))
+    if obs == "rgb" and vision is None:
+        raise ValueError("obs='rgb' needs vision=envs.VisionEncoder(...), the frozen encoder of the frames")
+    if obs == "rgb" and render_size not in (None, RENDER_SIZE):
+        raise ValueError(
+            f"obs='rgb' renders {RENDER_SIZE} x {RENDER_SIZE} frames, got render_size={render_size}"
+        )
+    if frame_stack < 1:
+        raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+    if not 0 < state_dim <= MAX_OBS_DIM:
+        raise ValueError(f"state_dim must be in [1, {MAX_OBS_DIM}], got {state_dim}")
 
 
 def make_multitask_env(
@@ -464,31 +572,41 @@ def make_multitask_env(
     rank: int = 0,
     world_size: int = 1,
     render_size: int | None = None,
+    obs: str = "state",
+    vision=None,
+    frame_stack: int = 1,
+    state_dim: int | None = None,
+    final_obs: bool = True,
 ) -> MultitaskVectorEnv:
     """`envs_per_task` padded envs per task, sub-env j running task `task_ids[j]`; seeds derived from `seed`.
 
     With `world_size` > 1 only this rank's share of the tasks (`shard_tasks`) is built; task ids, masks, lengths,
     discounts and embeddings stay those of the whole task list, and each env gets the seed it has in a single
     process, so the ranks together step exactly the envs of a single-process run. With `render_size`, every
-    reset and step also renders each sub-env (`infos["rgb"]`, `infos["final_rgb"]`; see MultitaskVectorEnv)."""
+    reset and step also renders each sub-env (`infos["rgb"]`, `infos["final_rgb"]`). `obs="rgb"` returns
+    [state[:, :state_dim], stacked `vision` features] tensors (`state_dim` default MAX_OBS_DIM; `obs="state"`
+    ignores it and keeps the padded arrays); see MultitaskVectorEnv."""
     tasks = resolve_tasks(None, list(tasks))
+    state_dim = MAX_OBS_DIM if state_dim is None else state_dim
+    _check_pixels(obs, vision, frame_stack, state_dim, render_size)
     if envs_per_task < 1:
         raise ValueError(f"envs_per_task must be >= 1, got {envs_per_task}")
     if encoder not in EMBEDDING_ENCODERS:
         raise _unknown("encoder", encoder, list(EMBEDDING_ENCODERS))
+    render_size = RENDER_SIZE if obs == "rgb" else render_size
     all_ids = np.repeat(np.arange(len(tasks), dtype=np.int64), envs_per_task)
     seeds = np.random.SeedSequence(seed).generate_state(len(all_ids)) % (2**31)
     mine = np.isin(all_ids, shard_tasks(len(tasks), rank, world_size))
     task_ids, seeds = all_ids[mine], seeds[mine]
     thunks = [_env_thunk(tasks[i], int(s), render_size) for i, s in zip(task_ids, seeds, strict=True)]
     mode = mode or default_vector_mode(len(thunks))
-    if mode == "sync":
-        vec = gym.vector.SyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    elif mode == "async":
-        vec = gym.vector.AsyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    else:
+    if mode not in ("sync", "async"):
         raise ValueError(f"unknown vector env mode '{mode}'; valid: sync, async")
-    return MultitaskVectorEnv(vec, tasks, task_ids, encoder, render_size)
+    vector = gym.vector.SyncVectorEnv if mode == "sync" else gym.vector.AsyncVectorEnv
+    vec = vector(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    return MultitaskVectorEnv(
+        vec, tasks, task_ids, encoder, render_size, obs, vision, frame_stack, state_dim, final_obs
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -501,6 +619,7 @@ VISION_MODEL = "facebook/dinov2-base"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RENDER_SIZE = 224
+VIDEO_FPS = 15  # the recorder's MP4s
 
 
 def _torch_module():
@@ -539,8 +658,10 @@ def _vision_encoder_class():
             self.autocast = dtype == torch.bfloat16
             folder = Path(path_or_name).expanduser()
             if folder.is_dir() and not (folder / "config.json").is_file():
-                raise NotAvailableError(f"{folder} holds no config.json: pass a folder with config.json and the "
-                                        "weights (e.g. a huggingface snapshot of facebook/dinov2-base)")  # fmt: skip
+                raise NotAvailableError(
+                    f"{folder} holds no config.json: pass a folder with config.json and the "
+                    "weights (e.g. a huggingface snapshot of facebook/dinov2-base)"
+                )
             source = str(folder) if folder.is_dir() else path_or_name
             transformers.utils.logging.disable_progress_bar()  # no "Loading weights" bar per encoder
             try:
@@ -580,8 +701,8 @@ def _vision_encoder_class():
                 return self.image_size, self.image_size
             if h % self.patch_size == 0 and w % self.patch_size == 0:
                 return h, w
-            return (max(1, round(h / self.patch_size)) * self.patch_size,
-                    max(1, round(w / self.patch_size)) * self.patch_size)  # fmt: skip
+            p = self.patch_size
+            return max(1, round(h / p)) * p, max(1, round(w / p)) * p
 
         def preprocess(self, frames) -> torch.Tensor:
             """(B, H, W, 3) uint8 -> the model's (B, 3, H', W') float32 input."""
@@ -637,9 +758,13 @@ def make_tiny_dinov2(folder: str | Path, image_size: int = RENDER_SIZE, seed: in
     torch = _torch_module()
 
     config = transformers.Dinov2Config(
-        hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, patch_size=14,
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        patch_size=14,
         image_size=image_size,
-    )  # fmt: skip
+    )
     torch.manual_seed(seed)
     transformers.utils.logging.disable_progress_bar()
     transformers.Dinov2Model(config).save_pretrained(str(folder))
@@ -720,11 +845,39 @@ def write_video(path: str | Path, frames: np.ndarray, fps: int = 15) -> Path:
         raise ValueError(f"expected uint8 frames (T, H, W, 3), got {frames.shape} {frames.dtype}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with imageio.get_writer(str(path), format="FFMPEG", mode="I", fps=fps, codec="libx264",
-                            pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error") as writer:  # fmt: skip
+    with imageio.get_writer(
+        str(path),
+        format="FFMPEG",
+        mode="I",
+        fps=fps,
+        codec="libx264",
+        pixelformat="yuv420p",
+        macro_block_size=16,
+        ffmpeg_log_level="error",
+    ) as writer:
         for frame in frames:
             writer.append_data(frame)
     return path
+
+
+def _mp4_bytes(frames: np.ndarray) -> bytes:
+    """A recorded episode as MP4 bytes, encoded in a scratch folder: the recording process (under torchrun its
+    rank) encodes its own clips, and only these small files travel to the one that writes them."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        return write_video(Path(folder) / "episode.mp4", frames, VIDEO_FPS).read_bytes()
+
+
+def write_videos(folder: str | Path, step: int, clips: dict[str, bytes]) -> dict[str, Path]:
+    """Writes `clips` ({task: MP4 bytes}, e.g. `pop_videos()` of every rank) as folder/<task>/step_<step>.mp4;
+    returns {task: path}."""
+    paths = {}
+    for task, clip in clips.items():
+        paths[task] = Path(folder) / task / f"step_{step}.mp4"
+        paths[task].parent.mkdir(parents=True, exist_ok=True)
+        paths[task].write_bytes(clip)
+    return paths
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -830,8 +983,11 @@ def _cmd_bench(suite: str, steps: int, seed: int, modes: tuple[str, ...] = ("syn
             vec.step(a)
         elapsed = time.perf_counter() - start
         vec.close()
-        print(f"{suite} {mode:5s}: {vec.num_envs} envs, {(steps - 1) * vec.num_envs / elapsed:8.0f} env steps/s "
-              f"({(steps - 1) / elapsed:6.1f} vector steps/s, {os.cpu_count()} cores)", flush=True)  # fmt: skip
+        print(
+            f"{suite} {mode:5s}: {vec.num_envs} envs, {(steps - 1) * vec.num_envs / elapsed:8.0f} env steps/s "
+            f"({(steps - 1) / elapsed:6.1f} vector steps/s, {os.cpu_count()} cores)",
+            flush=True,
+        )
     return 0
 
 
@@ -851,9 +1007,12 @@ def _bench_encoder(label: str, path: str, frames: np.ndarray, device: str, chunk
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     elapsed = time.perf_counter() - start
-    print(f"encode {label}: {len(frames) / elapsed:8.1f} frames/s ({encoder.num_parameters:,} parameters, "
-          f"{tuple(features.shape[1:])} features, batch {len(frames)}, {device}, "
-          f"{torch.get_num_threads()} threads)", flush=True)  # fmt: skip
+    print(
+        f"encode {label}: {len(frames) / elapsed:8.1f} frames/s ({encoder.num_parameters:,} parameters, "
+        f"{tuple(features.shape[1:])} features, batch {len(frames)}, {device}, "
+        f"{torch.get_num_threads()} threads)",
+        flush=True,
+    )
 
 
 def _cmd_bench_rgb(
@@ -891,9 +1050,12 @@ def _cmd_bench_rgb(
     render_only = time.perf_counter() - start
     vec.close()
     n = steps * vec.num_envs
-    print(f"{suite} render: {vec.num_envs} envs, {n / render_only:8.1f} frames/s rendering alone, "
-          f"{n / elapsed:8.1f} env steps/s stepping and rendering ({size}x{size}, MUJOCO_GL="
-          f"{os.environ.get('MUJOCO_GL')}, {os.cpu_count()} cores)", flush=True)  # fmt: skip
+    print(
+        f"{suite} render: {vec.num_envs} envs, {n / render_only:8.1f} frames/s rendering alone, "
+        f"{n / elapsed:8.1f} env steps/s stepping and rendering ({size}x{size}, MUJOCO_GL="
+        f"{os.environ.get('MUJOCO_GL')}, {os.cpu_count()} cores)",
+        flush=True,
+    )
     frames = np.concatenate(frames)
     import tempfile
 
@@ -953,8 +1115,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.obs == "rgb":
             if not (args.suite or args.tasks):
                 raise ValueError("bench --obs rgb needs --suite or --tasks")
-            return _cmd_bench_rgb(args.suite, args.steps or 10, args.seed, args.size, args.vision_model,
-                                  args.device, args.tasks)  # fmt: skip
+            return _cmd_bench_rgb(
+                args.suite, args.steps or 10, args.seed, args.size, args.vision_model, args.device, args.tasks
+            )
         if not args.suite:
             raise ValueError("bench needs --suite")
         modes = ("sync", "async") if args.mode == "both" else (args.mode,)

@@ -46,13 +46,9 @@ Model sizes (`--model-size`): enc_dim / mlp_dim / latent_dim / encoder layers / 
 small 128/256/384/2/3, base 256/512/512/2/5, large 1024/1024/512/3/5, xlarge 2048/2048/704/4/7.
 
 Replay (as Newt's torchrl buffer): records of T + 1 per episode (the reset observation first), windows of H + 1
-records never crossing episodes; `--sampling episodes` (default) draws a
-stored episode uniformly and then a window inside it, so a task's share of a batch is proportional to 1 / its
-episode length (on `--suite mujoco` reacher, 50 steps, gets 69%); `--sampling windows` is uniform over
-windows. The buffer's size in bytes and its device are printed at start, and a run whose buffer does not fit
-in the device's free memory stops before any env is built. Checkpoints: `latest.pt` holds everything a resume
-needs (replay, RNG states, probe); `step_N.pt` only networks, optimizers, scale and counters (enough for
---finetune and --eval-only).
+records never crossing episodes; `--sampling episodes` (default) draws a stored episode uniformly and then a
+window inside it, so a task's share of a batch is proportional to 1 / its episode length (on `--suite mujoco`
+reacher, 50 steps, gets 69%); `--sampling windows` is uniform over windows.
 
 Deviations from Newt, all deliberate: the replay keeps whole episodes per env in one ring each (capacity /
 num_envs transitions per env, plus the episode being written) instead of one shared ring, stores observations
@@ -60,87 +56,21 @@ at the mixture's largest native size and actions at its largest native action si
 sampling) and keeps task ids and masks per env instead of per record; the episode being written is sampled
 too, as one more episode once it holds a window (Newt adds an episode at its end; MR.Q and TD3 here count the
 open one, and the three scripts share one rule); actions are stored masked (seeding actions included) so padded
-dims never enter a network; `--embedding minilm|clip|onehot` condition on this
-project's instructions (or a one-hot) for tasks MMBench has no vector for.
-
-Pixels (`--obs rgb`, as Newt's `obs=rgb`; nicklashansen/newt `common/world_model.py` encode, `common/layers.py`
-enc, `envs/wrappers/embedding.py`): every env renders a 224 x 224 frame of each new observation, the frozen
-DINOv2 (`--vision-model`, default facebook/dinov2-base from the local Hugging Face cache, never downloaded; float32
-on the training device as Newt's PretrainedEncoder) turns each frame into its 768-d CLS feature once per env step,
-in one no-grad batch with the final frames of the episodes that just ended, and `--frame-stack` k stacks the last
-k feature vectors per env (Newt stacks features, default 1). The networks see what Newt's see: the encoder's
-input is the padded state beside the stacked features, [s (128), f (768 k), e] (Newt: [s, e, f]; the task block
-last here as in every first layer, the same function up to a permutation of the weight's columns); dynamics,
-reward, policy and Q see only latents and are unchanged, and MPPI plans from the encoded [s, f]. The replay
-stores the features, never pixels: records of native state + 768 k floats (`--suite dmcontrol` at k = 1: 3,436
-instead of 364 bytes per transition). `config.json` records the vision model's name, parameter count and feature
-dimension; checkpoints record obs, frame_stack and the feature dimension and refuse a run that differs. Missing
-weights stop the run before anything is built with one line saying how to place them (exit 2). `--obs state`
-computes exactly what it did before the flag existed.
-
-Videos (`--capture-video`, every `--video-every` k-th evaluation): the first evaluation episode of each task's
-first env as runs/<run>/videos/<task>/step_N.mp4 at 15 fps (Newt's VideoRecorder rate), one 224 x 224 frame per
-action (the observation acted on: the reset frame first, the final state not shown, so T frames for a T-step
-episode); to TensorBoard (`videos/<task>`, a GIF through moviepy 1.x, which torch's add_video needs: without it
-one line at start and MP4 files only) and to wandb (the MP4) when they are on. Under --obs rgb the frames are the
-ones the encoder sees; state runs render the recorded envs on demand during that episode only, and pay nothing
-otherwise.
-
-Compute: MPPI plans every env at once as one (num_envs, num_samples, horizon, 16) batch, with no host syncs in
-the planner or the update; the Q ensemble is one batched matmul per layer. Every first layer applies its
-task-embedding block once per task (TaskLinear), not once per sampled row, and SimNorm and Mish use CPU-friendly
-forms of the same functions (on a 2-core CPU together 1.6-1.9x faster planning, 1.4x faster updates). Planning
-dominates on a CPU (one acting step at the defaults on 2 cores: ~0.1 s for one env with the small model, ~5.4 s
-for the 21 dmcontrol envs with the base model); use a GPU for suite runs, or `--no-mpc` to act from the policy prior.
-
-GPU fast path (every flag off by default; without them the script computes exactly what it did before them):
-`--compile` torch.compiles the whole update, one function that runs the world-model loss, zero_grad, backward,
-gradient clip, Adam step and target EMA, then the same for the policy prior and the running scale's in-place
-update (dynamo graph-breaks around zero_grad and backward, and under torchrun around the gradient all-reduce), and
-acting (MPPI or the policy prior), in torch.compile's default mode. `--cudagraphs` (CUDA and one process only:
-refused on the CPU and under torchrun, in one line) replays the update and acting as CUDA graphs, with or without
---compile (CudaGraphed: 3 eager warm-up calls on a side stream, then one capture per explore / use_plan / input
-shape; one memory pool per agent; capturable Adam): every state tensor (weights, targets, Adam moments and steps,
-the running scale) is updated in place, the Q-ensemble members come from the default CUDA generator, and what the
-loop keeps (the planner mean fed back each step, the metrics read at log steps) is copied out of the graphs'
-buffers. `--bf16` runs the networks' forwards in update and acting under bf16 autocast, CPU or CUDA (weights,
-gradients and optimizer state stay float32); `--matmul-precision high` allows TF32. Each vector step's states
-reach the device in one transfer, shared by acting and the replay (on CUDA through a pinned host buffer: a
-non-blocking copy whose event is waited for before the buffer is rewritten), and sampling stays on the device
-without host syncs.
-
-Several GPUs (torchrun, data parallel; without torchrun nothing changes):
-
-    torchrun --nproc-per-node 4 newt_multitask.py --suite dmcontrol
-    torchrun --nnodes 2 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST:29500 newt_multitask.py --suite dmcontrol
-
-One process per GPU (LOCAL_RANK; NCCL, or gloo with `--device cpu`). Of W ranks, rank r steps tasks r, r + W, ...
-(every env reset with the seed it has in a single process) into its own replay, which holds the per-env share a
-single process gives those envs, and plans with MPPI for its own envs only. The networks start from rank 0's
-weights and every update is the single-process update of the global batch: `--batch-size` is the global batch,
-each rank samples `--batch-size / W` windows from its own replay (so each rank's tasks get 1/W of every batch, as
-in Newt's multi-GPU trainer: the deviation from a single process, whose sampling rule spans all tasks), gradients
-are averaged in one flat all-reduce per optimizer step, the running scale's P5 and P95 are taken over the gathered
-Q(z_0) of the whole batch, and the two random Q-ensemble members of the TD target and the policy loss come from a
-generator seeded alike on every rank. `--utd`, `--learning-starts`, evaluation and checkpoint intervals and the
-constrained-planning schedule count env steps over all ranks, as in one process. Rank 0 alone prints and writes
-files: eval.csv gathers every rank's evaluation of its own tasks, train metrics are the mean over the ranks, the
-probe is drawn by each rank for its tasks and gathered. step_N.pt holds rank 0's networks, optimizers, scale and
-counters (the same on every rank) and `world_size`; latest.pt stores the replay and RNG states as lists indexed
-by rank, so a resume needs the same world size (only rank 0 reads the file and scatters the rest), while
-`--finetune` and `--eval-only` from either file also work in one process. At the end every rank's weights are
-compared with rank 0's bit for bit (`weights identical on all W ranks`). Under --obs rgb each rank loads the
-frozen encoder on its own GPU and renders and encodes frames for its own envs; with --capture-video each rank
-records its own tasks and encodes their MP4s (a temporary file each, outside the run dir) and only the small MP4
-files are gathered to rank 0, which writes them and logs them (the simpler of the correct choices: gathering raw
-frames would move T x 150 KB per task).
+dims never enter a network; `--embedding minilm|clip|onehot` condition on this project's instructions (or a
+one-hot) for tasks MMBench has no vector for. Pixels (`--obs rgb`, as Newt's obs=rgb: the frozen DINOv2's CLS
+features of a 224 x 224 render, `--frame-stack` k of them stacked per env): the encoder's input is [padded state
+(128), features (768 k), e] (Newt: [s, e, f]; the task block last here as in every first layer, the same
+function up to a permutation of the weight's columns); every other network sees only latents. The replay
+stores the features, never pixels.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
+import dataclasses
+import difflib
+import importlib.util
 import io
 import json
 import math
@@ -151,7 +81,7 @@ import sys
 import time
 import typing
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import timedelta
 from pathlib import Path
 from typing import Literal
@@ -305,44 +235,6 @@ class Args:
     """write the probe latents z with their task ids to <run_dir>/features.npz at the end of the run"""
 
 
-def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
-    """tyro.cli with its boxed error message (unknown flag, unparsable value) squeezed into one line."""
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            args = tyro.cli(Args, args=argv, **kwargs)
-        sys.stderr.write(captured.getvalue())  # a successful parse keeps its warnings
-        return args
-    except SystemExit as e:
-        if not e.code:  # --help
-            sys.stderr.write(captured.getvalue())
-            raise
-        # the box's first section is the message; later sections are help text
-        body = [line.strip().strip("│").strip() for line in captured.getvalue().splitlines()[1:]]
-        end = next((i for i, line in enumerate(body) if set(line) <= set("─╰╯ ")), len(body))
-        print(f"error: {' '.join(dict.fromkeys(body[:end]))} (see --help)", file=sys.stderr)
-        sys.exit(2)
-
-
-def parse_args() -> Args:
-    """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
-    pre = argparse.ArgumentParser(add_help=False)
-    choices = {
-        f"--{name.replace('_', '-')}": [str(c) for c in typing.get_args(hint)]
-        for name, hint in typing.get_type_hints(Args).items()
-        if typing.get_origin(hint) is Literal
-    }
-    for flag in choices:
-        pre.add_argument(flag)
-    known, _ = pre.parse_known_args()
-    for flag, valid in choices.items():
-        value = getattr(known, flag[2:].replace("-", "_"))
-        if value is not None and value not in valid:
-            print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
-            sys.exit(2)
-    return tyro_cli()
-
-
 MODEL_SIZES = {
     "small": dict(enc_dim=128, mlp_dim=256, latent_dim=384, num_enc_layers=2, num_q=3),
     "base": dict(enc_dim=256, mlp_dim=512, latent_dim=512, num_enc_layers=2, num_q=5),
@@ -351,21 +243,13 @@ MODEL_SIZES = {
 }
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 EVAL_SEED_OFFSET = 10_000
-# Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them).
-CHECKPOINT_KEYS = (
-    "model_size", "embedding", "embedding_dim", "horizon", "num_bins", "simnorm_dim", "obs", "frame_stack",
-    "vision_feature_dim",
-)  # fmt: skip
-# What checkpoints written before --obs rgb existed held (state observations)
-OBS_DEFAULTS = {"obs": "state", "frame_stack": 1, "vision_feature_dim": 0}
-VIDEO_FPS = 15  # Newt's VideoRecorder
-# First-layer input order [x, action, task embedding]; checkpoints of the earlier [x, e, a] order have no tag and
-# would load without a shape error, so they are refused by it.
-NET_LAYOUT = "task-embedding-last"
+LOSSES = ("total_loss", "consistency_loss", "reward_loss", "value_loss", "policy_loss")
+CHARTS = ("q_mean", "pi_entropy", "pi_scale")  # TensorBoard's charts/ (the other metrics go under losses/)
+TRAIN_METRICS = (*LOSSES, *CHARTS, "grad_norm", "pi_grad_norm")  # train.csv's columns
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Building blocks
+# Networks
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -424,16 +308,13 @@ class TaskLinear(nn.Linear):
         x, task_emb, task = inputs
         w_x, w_e = self.weight.split([self.x_dim, task_emb.shape[-1]], dim=1)
         # an embedding lookup: its backward is a fast dense scatter (index_put's is serial on CPU)
-        per_task = F.embedding(
-            expand_task(task, x.shape[:-1]).reshape(-1), F.linear(task_emb, w_e, self.bias)
-        )
+        rows = expand_task(task, x.shape[:-1]).reshape(-1)
+        per_task = F.embedding(rows, F.linear(task_emb, w_e, self.bias))
         out = torch.addmm(per_task, x.reshape(-1, self.x_dim), w_x.T)
         return out.view(*x.shape[:-1], self.out_features)
 
 
-def mlp(
-    in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None, task_dim: int = 0
-) -> nn.Sequential:
+def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None, task_dim: int = 0):
     """NormedLinear hidden layers; the output is NormedLinear with `out_act` if given, else a plain Linear.
 
     With `task_dim`, the first layer is a TaskLinear and the network is called as `net((x, task_emb, task))`.
@@ -442,10 +323,8 @@ def mlp(
     layers = [NormedLinear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)]
     if task_dim:
         layers[0][0] = TaskLinear(in_dim, task_dim, hidden[0])
-    layers.append(
-        NormedLinear(dims[-1], out_dim, out_act) if out_act is not None else nn.Linear(dims[-1], out_dim)
-    )
-    return nn.Sequential(*layers)
+    last = nn.Linear(dims[-1], out_dim) if out_act is None else NormedLinear(dims[-1], out_dim, out_act)
+    return nn.Sequential(*layers, last)
 
 
 class QEnsemble(nn.Module):
@@ -506,7 +385,6 @@ class TwoHot(nn.Module):
     def __init__(self, num_bins: int, vmin: float, vmax: float):
         super().__init__()
         self.num_bins, self.vmin, self.bin_size = num_bins, vmin, (vmax - vmin) / (num_bins - 1)
-        self.vmax = vmax
         self.register_buffer("bins", torch.linspace(vmin, vmax, num_bins), persistent=False)
 
     @staticmethod
@@ -522,10 +400,8 @@ class TwoHot(nn.Module):
         y = ((self.symlog(x.squeeze(-1)) - self.vmin) / self.bin_size).clamp(0, self.num_bins - 1)
         low = y.floor().long()
         frac = (y - low).unsqueeze(-1)
-        return (
-            F.one_hot(low, self.num_bins) * (1 - frac)
-            + F.one_hot((low + 1) % self.num_bins, self.num_bins) * frac
-        )
+        upper = F.one_hot((low + 1) % self.num_bins, self.num_bins)
+        return F.one_hot(low, self.num_bins) * (1 - frac) + upper * frac
 
     def decode(self, logits):
         """(..., num_bins) logits -> (..., 1) scalars."""
@@ -542,11 +418,6 @@ def init_linear(m: nn.Module):
         nn.init.zeros_(m.bias)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# World model
-# ---------------------------------------------------------------------------------------------------------------
-
-
 class WorldModel(nn.Module):
     """Encoder, latent dynamics, reward, policy prior and Q ensemble (+ EMA target), all task-conditioned.
 
@@ -556,14 +427,7 @@ class WorldModel(nn.Module):
     every other network sees only latents and is unchanged.
     """
 
-    def __init__(
-        self,
-        args: Args,
-        task_emb: np.ndarray,
-        action_masks: np.ndarray,
-        discounts: np.ndarray,
-        rgb_dim: int = 0,
-    ):
+    def __init__(self, args: Args, task_emb: np.ndarray, action_masks, discounts, rgb_dim: int = 0):
         super().__init__()
         size = MODEL_SIZES[args.model_size]
         obs_dim, act_dim, emb_dim = envs.MAX_OBS_DIM, envs.MAX_ACTION_DIM, task_emb.shape[1]
@@ -623,16 +487,7 @@ class WorldModel(nn.Module):
     def q_logits(self, z, a, task):
         return self.qs(*self._in(z, task, a))
 
-    def q(
-        self,
-        z,
-        a,
-        task,
-        reduce: Literal["min", "avg"],
-        target: bool = False,
-        detach: bool = False,
-        generator: torch.Generator | None = None,
-    ):
+    def q(self, z, a, task, reduce: Literal["min", "avg"], target=False, detach=False, generator=None):
         """Decoded Q of two distinct random ensemble members (drawn from `generator`, default the global RNG),
         reduced by min or mean -> (..., 1)."""
         members = torch.randperm(self.num_q, device=z.device, generator=generator)[:2]
@@ -642,7 +497,263 @@ class WorldModel(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Replay buffer
+# The losses and the update
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class Agent:
+    """World model, its two Adam optimizers and the running Q scale S; `update` and `act` make no host sync.
+
+    `update` is one function (model loss and step, target EMA, policy prior loss and step, running scale),
+    compiled whole under --compile and replayed as one CUDA graph under --cudagraphs, as is acting (a graph per
+    explore / use_plan / shape): every state tensor is updated in place, so a captured graph updates the live
+    state. Under torchrun `update` takes this rank's share of the global batch and makes the single-process update
+    of the whole batch: gradients averaged over the ranks, the scale's percentiles over the gathered Q(z_0), and
+    the two random ensemble members from `update_rng`, seeded alike on every rank (one process: the global RNG).
+    """
+
+    def __init__(self, args: Args, vec, device, dist: Dist | None = None, rgb_dim: int = 0):
+        self.args, self.device, self.dist = args, device, dist or SINGLE_PROCESS
+        tables = (vec.task_embeddings, vec.action_masks, vec.discounts)  # per task: embedding, mask, discount
+        self.model = WorldModel(args, *tables, rgb_dim).to(device)
+        m = self.model
+        # capturable: the Adam step counters live on the device, so a captured step advances them
+        self.capturable = args.cudagraphs
+        groups = [
+            {"params": m.encoder.parameters(), "lr": args.lr * args.enc_lr_scale},
+            {"params": [*m.dynamics.parameters(), *m.reward_net.parameters(), *m.qs.parameters()]},
+        ]
+        self.model_optim = torch.optim.Adam(groups, lr=args.lr, capturable=self.capturable)
+        self.pi_params = list(m.pi_net.parameters())
+        self.pi_optim = torch.optim.Adam(self.pi_params, lr=args.lr, eps=1e-5, capturable=self.capturable)
+        self.model_params = [p for g in self.model_optim.param_groups for p in g["params"]]
+        self.target_params, self.online_q_params = list(m.target_qs.parameters()), list(m.qs.parameters())
+        self.scale = torch.ones((), device=device)
+        self.update_rng = (
+            None if self.dist.world_size == 1 else torch.Generator(device).manual_seed(args.seed)
+        )
+        rho = args.rho ** torch.arange(args.horizon + 1, dtype=torch.float32, device=device)
+        self.rho = rho / rho.sum()
+        self._update, self._act = self._update_impl, self._act_impl
+        if args.compile:  # default mode: the graphs, if any, are CudaGraphed's
+            self._update, self._act = torch.compile(self._update), torch.compile(self._act)
+        if args.cudagraphs:
+            self._update, self._act = CudaGraphed(self._update), CudaGraphed(self._act)
+
+    def autocast(self):
+        """--bf16: bf16 autocast of the networks' forwards (weights, gradients and optimizer state stay float32)."""
+        return torch.autocast(self.device.type, torch.bfloat16, enabled=self.args.bf16)
+
+    def model_loss(self, obs, action, reward, task):
+        """L_model over the latent rollout: (total, rollout latents (detached: the policy prior loss's input),
+        (consistency, reward, value) terms)."""
+        a, m, rho, horizon = self.args, self.model, self.rho, action.shape[1]
+        reward = reward.unsqueeze(-1)
+        gamma = m.discount[task].view(-1, 1, 1)
+        with torch.no_grad():
+            next_z = m.encode(obs[:, 1:], task)
+            next_q = m.q(next_z, m.pi(next_z, task)[0], task, "min", target=True, generator=self.update_rng)
+            td_target = reward + gamma * next_q
+        z, zs, consistency = m.encode(obs[:, 0], task), [], 0.0
+        zs.append(z)
+        for t in range(horizon):
+            z = m.next(z, action[:, t], task)
+            consistency = consistency + rho[t] * F.mse_loss(z, next_z[:, t])
+            zs.append(z)
+        zs = torch.stack(zs, dim=1)
+        reward_ce = m.twohot.loss(m.reward_logits(zs[:, :-1], action, task), reward)  # (B, H)
+        q_logits = m.q_logits(zs[:, :-1], action, task)
+        value_ce = m.twohot.loss(q_logits, td_target.unsqueeze(0))  # (num_q, B, H)
+        reward_loss = (reward_ce.mean(0) * rho[:-1]).sum()
+        value_loss = (value_ce.mean(1) * rho[:-1]).sum(-1).mean()
+        total = a.consistency_coef * consistency + a.reward_coef * reward_loss + a.value_coef * value_loss
+        return total, zs.detach(), (consistency, reward_loss, value_loss)
+
+    def policy_prior_loss(self, zs, action, task):
+        """L_pi on detached latents: max-Q + entropy + behaviour prior, Q weights frozen (gradient only through the
+        actions). Returns (loss, Q(z_0) of the batch, mean scaled entropy)."""
+        a, m, rho = self.args, self.model, self.rho
+        pi_action, _, entropy = m.pi(zs, task)
+        q = m.q(zs, pi_action, task, "avg", detach=True, generator=self.update_rng)
+        max_q = (-a.entropy_coef * entropy - q / self.scale).squeeze(-1)
+        mask = m.mask(task, action)
+        prior = ((pi_action[:, :-1] - action).pow(2) * mask).sum(-1) / mask.sum(-1)
+        loss = ((max_q * rho).sum(1) + a.prior_coef * (prior * rho[:-1]).sum(1)).mean()
+        return loss, q[:, 0, 0].detach(), entropy.detach().mean()
+
+    def update_scale(self, q0: torch.Tensor):
+        """S <- lerp(S, max(P95 - P5 of Q(z_0), 1), tau): Newt's RunningScale moves at the target rate `tau`. The
+        percentiles are those of the global batch (all ranks' rows, gathered here, once per update)."""
+        q0 = all_gather_batch(q0, self.dist)
+        self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), self.args.tau)
+
+    def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
+        """One gradient update of the world model and the policy prior on a sampled batch; returns its metrics
+        (0-dim tensors, read by the loop at log steps; under --cudagraphs valid until the next update)."""
+        return self._update(obs, action, reward, task)
+
+    def _update_impl(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
+        with self.autocast():
+            total, zs, (consistency, reward_loss, value_loss) = self.model_loss(obs, action, reward, task)
+        grad_norm = self._step(total, self.model_optim, self.model_params)
+        # without no_grad the targets would turn into non-leaves holding an ever longer autograd history
+        with torch.no_grad():
+            torch._foreach_lerp_(self.target_params, self.online_q_params, self.args.tau)
+        with self.autocast():
+            pi_loss, q0, entropy = self.policy_prior_loss(zs, action, task)
+        pi_grad_norm = self._step(pi_loss, self.pi_optim, self.pi_params)
+        self.update_scale(q0.float())
+        return {
+            "total_loss": total.detach(),
+            "consistency_loss": consistency.detach(),
+            "reward_loss": reward_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "policy_loss": pi_loss.detach(),
+            "q_mean": q0.mean(),
+            "pi_entropy": entropy,
+            "pi_scale": self.scale.clone(),
+            "grad_norm": grad_norm,
+            "pi_grad_norm": pi_grad_norm,
+        }
+
+    def _step(self, loss, optim, params):
+        """zero_grad, backward, the ranks' mean gradient, clip, Adam step; returns the gradient norm."""
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        average_gradients(params, self.dist)
+        grad_norm = nn.utils.clip_grad_norm_(params, self.args.grad_clip_norm)
+        optim.step()
+        return grad_norm
+
+    def act(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
+        """(action (N, A), planner mean (N, H, A)); the mean is fed back as the next step's `prev_mean`."""
+        return self._act(obs, task, prev_mean, is_first, pi_weight, explore, use_plan)
+
+    def _act_impl(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
+        with self.autocast():
+            if use_plan:
+                action, mean = plan(self.model, obs, task, prev_mean, is_first, pi_weight, explore, self.args)
+            else:
+                with torch.no_grad():
+                    sample, deterministic, _ = self.model.pi(self.model.encode(obs, task), task)
+                action, mean = (sample if explore else deterministic), prev_mean
+        return action.float(), mean.float()
+
+    def pi_weight(self, step: int) -> float:
+        """Newt's constrained-planning blend towards the policy prior (1 until `start`, then linear decay)."""
+        a = self.args
+        if not a.constrained_planning:
+            return 0.0
+        if step < a.constrained_start:
+            return 1.0
+        # Newt divides by max(1, final) (common/math.py interp_dist): final = 0 switches the prior off at once
+        return max(0.0, 1.0 - (step - a.constrained_start) / max(1, a.constrained_final))
+
+    def state_dict(self):
+        state = {"model": self.model.state_dict(), "scale": self.scale.clone()}
+        state.update(model_optim=self.model_optim.state_dict(), pi_optim=self.pi_optim.state_dict())
+        if self.update_rng is not None:
+            state["update_rng"] = self.update_rng.get_state()
+        return state
+
+    def load_state_dict(self, state, weights_only: bool = False):
+        self.model.load_state_dict(state["model"])
+        if weights_only:
+            return
+        for optim, key in ((self.model_optim, "model_optim"), (self.pi_optim, "pi_optim")):
+            optim.load_state_dict(state[key])
+            match_capturable(optim, self.capturable)
+        self.scale.copy_(state["scale"])
+        if self.update_rng is not None and "update_rng" in state:
+            self.update_rng.set_state(state["update_rng"])
+
+
+def percentile(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Linearly interpolated percentile of a 1-D tensor (torch.quantile's rule) with host-side indices only."""
+    pos = p / 100 * (x.shape[0] - 1)
+    low = int(pos)
+    ordered = x.sort().values
+    return torch.lerp(ordered[low], ordered[min(low + 1, x.shape[0] - 1)], pos - low)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The planner: MPPI in latent space
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def estimate_value(wm, z, actions, task):
+    """sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H)) for z (..., L), actions (..., H, A) -> (...)."""
+    gamma = wm.discount[task].view(*task.shape, *([1] * (z.dim() - task.dim())))
+    value, discount = 0.0, 1.0
+    for t in range(actions.shape[-2]):
+        a = actions[..., t, :]
+        value = value + discount * wm.reward(z, a, task)
+        z = wm.next(z, a, task)
+        discount = discount * gamma
+    return (value + discount * wm.q(z, wm.pi(z, task)[0], task, "avg")).squeeze(-1)
+
+
+def initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg):
+    """MPPI's starting mean and std (N, H, A). Warm start: the last step's mean shifted one step earlier (zeros
+    appended; envs at an episode start begin from zero), std = max_std. Constrained planning blends both with the
+    policy trajectories' (N, P, H, A) mean and std by `pi_weight`; the std is the unbiased one (torch's default,
+    as Newt), clamped to [min_std, max_std]."""
+    n = prev_mean.shape[0]
+    mean = torch.cat([prev_mean[:, 1:], torch.zeros_like(prev_mean[:, :1])], dim=1)
+    mean = torch.where(is_first.view(n, 1, 1), torch.zeros_like(mean), mean)
+    std = torch.full_like(mean, cfg.max_std)
+    if cfg.constrained_planning and pi_actions.shape[1] > 1:
+        pi_std = pi_actions.std(1).clamp(cfg.min_std, cfg.max_std)
+        mean = torch.lerp(mean, pi_actions.mean(1), pi_weight)
+        std = torch.lerp(std, pi_std, pi_weight)
+    return mean, std
+
+
+@torch.no_grad()
+def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg):
+    """MPPI over all envs at once. obs (N, 128), task (N,), prev_mean (N, H, A), is_first (N,) bool,
+    pi_weight: 0-dim tensor (constrained-planning blend). Returns (action (N, A), mean (N, H, A)).
+
+    `wm` needs encode/next/reward/pi/q and action_mask/discount tables (the WorldModel, or a hand-made model);
+    `cfg` the MPPI settings of Args (iterations, num_samples, num_elites, num_pi_trajs, min/max std, temperature,
+    constrained_planning)."""
+    n, h, a_dim = prev_mean.shape
+    s, p, k = cfg.num_samples, cfg.num_pi_trajs, cfg.num_elites
+    mask = wm.action_mask[task].view(n, 1, 1, a_dim)
+    z = wm.encode(obs, task)
+    z_s = z.unsqueeze(1).expand(n, s, z.shape[-1])
+    task_s = task.unsqueeze(1).expand(n, s)
+    pi_actions = torch.empty(n, 0, h, a_dim, device=obs.device)
+    if p > 0:
+        zp, steps = z_s[:, :p], []
+        for t in range(h):
+            steps.append(wm.pi(zp, task_s[:, :p])[0])
+            if t < h - 1:
+                zp = wm.next(zp, steps[-1], task_s[:, :p])
+        pi_actions = torch.stack(steps, dim=2)
+    mean, std = initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg)
+    for _ in range(cfg.iterations):
+        noise = torch.randn(n, s - p, h, a_dim, device=obs.device)
+        sampled = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
+        actions = torch.cat([pi_actions, sampled], dim=1) * mask
+        value = estimate_value(wm, z_s, actions, task_s).nan_to_num(0.0)
+        elite_value, elite_idx = value.topk(k, dim=1)
+        elites = actions.gather(1, elite_idx.view(n, k, 1, 1).expand(n, k, h, a_dim))
+        weight = F.softmax(cfg.temperature * elite_value, dim=1).view(n, k, 1, 1)
+        mean = (weight * elites).sum(1)
+        std = (weight * (elites - mean.unsqueeze(1)).pow(2)).sum(1).sqrt().clamp(cfg.min_std, cfg.max_std)
+        mean, std = mean * mask[:, 0], std * mask[:, 0]
+    # Execute one elite drawn from the MPPI weights (Gumbel-max, no host sync).
+    gumbel = -torch.log(-torch.log(torch.rand(n, k, device=obs.device).clamp(1e-20, 1.0)))
+    choice = (weight.view(n, k).log() + gumbel).argmax(1)
+    action = elites[torch.arange(n, device=obs.device), choice, 0].clamp(-1, 1)
+    if explore:
+        action = (action + std[:, 0] * torch.randn_like(action)).clamp(-1, 1)
+    return action, mean
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Replay
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -653,20 +764,11 @@ def replay_slots(capacity: int, env_lengths: np.ndarray, total_envs: int | None 
 
 
 def replay_bytes(
-    capacity: int, env_lengths: np.ndarray, obs_dim: int, action_dim: int, total_envs: int | None = None
+    capacity: int, env_lengths, obs_dim: int, action_dim: int, total_envs: int | None = None
 ) -> int:
     """Bytes of an EpisodeReplay's storage: float32 observation, action and reward per record."""
     rows = int((replay_slots(capacity, env_lengths, total_envs) * (env_lengths + 1)).sum())
     return rows * (obs_dim + action_dim + 1) * 4
-
-
-def free_memory(device: torch.device) -> int:
-    """Bytes free for new allocations: CUDA's free memory, or the kernel's MemAvailable on the CPU."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    with open("/proc/meminfo") as f:
-        fields = dict(line.split(":", 1) for line in f)
-    return int(fields["MemAvailable"].split()[0]) * 1024
 
 
 class EpisodeReplay:
@@ -675,36 +777,29 @@ class EpisodeReplay:
     Env i owns one contiguous region of the storage: `slots[i]` episode slots of T_i + 1 records (as Newt): record
     0 is the reset observation, record k holds (obs_k, a_{k-1}, r_{k-1}); the final record of an episode holds the
     true last observation. Every MMBench episode has exactly T_i steps, so all indexing is arithmetic on per-env
-    counters (kept on the host and mirrored on the device when an episode ends). Observations are stored at the
-    mixture's largest native size and actions at its largest native action size (the padding is zeros and is
-    restored at sampling); task ids and action masks belong to the env, not to the record. Under --obs rgb each
-    record also holds `feature_dim` image-feature columns (the stacked DINOv2 features, never pixels) after the
-    state: observations come in and go out as [padded state (128), features].
+    counters (kept on the host and mirrored on the device when an episode ends). Observations come in and go out
+    as [padded state (128), `feature_dim` image features (--obs rgb)] and are stored at the mixture's largest
+    native state size; actions at its largest native action size (the padding is restored at sampling).
 
     Sampling follows torchrl's SliceSampler as Newt uses it: a window never crosses episodes, a finished episode
-    has T_i - H + 1 windows and the episode being written has pos_i - H + 1 (its records so far), so it counts as
-    one more episode once it has a window (the rule of all three multitask scripts here; Newt adds an episode to
-    its buffer when it ends, so there the open one is not sampled: at most one episode per env differs).
-    `episodes`: one stored episode uniformly, then a window start uniformly inside it (a task's share of a batch
-    is proportional to its number of stored episodes, i.e. to 1 / T_i); `windows`: uniformly over all windows (a
-    share proportional to its stored records).
-
-    `capacity` counts transitions over `total_envs` envs (default: these); under torchrun each rank's buffer holds
-    its envs with the per-env share a single process gives them.
+    has T_i - H + 1 windows and the episode being written pos_i - H + 1, so it counts as one more episode once it
+    has a window (Newt adds an episode when it ends: at most one episode per env differs). `episodes`: a stored
+    episode uniformly, then a window in it; `windows`: uniformly over all windows. `capacity` counts transitions
+    over `total_envs` envs (default: these; under torchrun each rank holds its envs' single-process share).
     """
 
     def __init__(
         self,
-        capacity: int,
-        task_ids: np.ndarray,
-        episode_lengths: np.ndarray,
-        obs_dim: int,
-        action_dim: int,
-        horizon: int,
+        capacity,
+        task_ids,
+        episode_lengths,
+        obs_dim,
+        action_dim,
+        horizon,
         device,
-        sampling: str = "episodes",
-        total_envs: int | None = None,
-        feature_dim: int = 0,
+        sampling="episodes",
+        total_envs=None,
+        feature_dim=0,
     ):
         n = len(task_ids)
         self.T = episode_lengths[task_ids].astype(np.int64)
@@ -746,17 +841,12 @@ class EpisodeReplay:
         finished = self.available * np.maximum(self.T - self.horizon + 1, 0)
         self.ready = bool(finished.sum() > 0 or (self.pos >= self.horizon).any())
 
-    def _rows(self, env):
-        return self.base[env] + (self.episodes[env] % self.slots[env]) * (self.T[env] + 1) + self.pos[env]
-
-    def start(self, obs):
-        """Begin a new episode in every env (run start or resume) with its reset observation."""
-        self.pos[:] = 0
-        self._write(self.env_ids, obs, np.zeros((len(obs), self.action_dim), np.float32), np.zeros(len(obs)))
-        self._sync_open()  # the open episodes restart empty (a resume drops the interrupted ones)
-
-    def _write(self, env, obs, action, reward):
-        rows = torch.as_tensor(self._rows(env), device=self.device)
+    def _write(self, env, obs, action=None, reward=None):
+        """Records at each env's position; without action and reward, an episode's first (zeros for both)."""
+        episode_start = self.base[env] + (self.episodes[env] % self.slots[env]) * (self.T[env] + 1)
+        rows = torch.as_tensor(episode_start + self.pos[env], device=self.device)
+        if action is None:
+            action, reward = np.zeros((len(env), self.action_dim), np.float32), np.zeros(len(env))
         if self.feature_dim:  # [state, features]: the state's zero padding is dropped
             obs = torch.cat([obs[:, : self.obs_dim], obs[:, envs.MAX_OBS_DIM :]], dim=-1)
         else:
@@ -767,23 +857,23 @@ class EpisodeReplay:
         )
         self.reward[rows] = torch.as_tensor(reward, dtype=torch.float32, device=self.device)
 
+    def start(self, obs):
+        """Begin a new episode in every env (run start or resume) with its reset observation."""
+        self.pos[:] = 0
+        self._write(self.env_ids, obs)
+        self._sync_open()  # the open episodes restart empty (a resume drops the interrupted ones)
+
     def add(self, last_obs, action, reward, done, reset_obs):
         """One vector step: `last_obs` is the true next obs (final obs where done), `reset_obs` the env's obs."""
         self.pos += 1
         self._write(self.env_ids, last_obs, action, reward)
-        if done.any():
-            ended = np.flatnonzero(done)
-            self.episodes[ended] += 1
-            self.pos[ended] = 0
-            self._write(
-                ended,
-                reset_obs[ended],
-                np.zeros((len(ended), self.action_dim), np.float32),
-                np.zeros(len(ended)),
-            )
-            self._sync_counts()
-        else:
-            self._sync_open()
+        if not done.any():
+            return self._sync_open()
+        ended = np.flatnonzero(done)
+        self.episodes[ended] += 1
+        self.pos[ended] = 0
+        self._write(ended, reset_obs[ended])
+        self._sync_counts()
 
     def padded_obs(self, rows: torch.Tensor) -> torch.Tensor:
         """Stored observations at `rows`, the state zero-padded back to MAX_OBS_DIM (features after it)."""
@@ -825,29 +915,29 @@ class EpisodeReplay:
         dims = [self.obs_dim, self.action_dim] + ([self.feature_dim] if self.feature_dim else [])
         return {"slots": self.slots.tolist(), "T": self.T.tolist(), "dims": dims}
 
+    def _prefix_rows(self, used) -> torch.Tensor:
+        """The first `used[i]` rows of every env's region (the rows written so far)."""
+        rows = np.concatenate([b + np.arange(u) for b, u in zip(self.base, used, strict=True)])
+        return torch.as_tensor(rows, device=self.device)
+
     def state_dict(self):
-        """The layout, the counters and, per env, only the rows written so far (its region's prefix), on the CPU."""
+        """The layout, the counters and, per env, only the rows written so far, on the CPU."""
         used = np.minimum(self.episodes + 1, self.slots) * (self.T + 1)
-        rows = torch.as_tensor(
-            np.concatenate([b + np.arange(u) for b, u in zip(self.base, used, strict=True)])
-        )
-        rows = rows.to(self.device)
-        return {
-            "layout": self._layout(),
+        rows, layout = self._prefix_rows(used), self._layout()
+        state = {
+            "layout": layout,
             "used": used,
             "episodes": self.episodes.copy(),
             "obs": self.obs[rows].cpu(),
-            "action": self.action[rows].cpu(),
-            "reward": self.reward[rows].cpu(),
         }
+        return {**state, "action": self.action[rows].cpu(), "reward": self.reward[rows].cpu()}
 
     def load_state_dict(self, state):
-        if state.get("layout") != self._layout():
+        if not isinstance(state, dict) or state.get("layout") != self._layout():  # c157852's torchrun: a list
             raise ValueError(
                 "checkpoint replay layout differs from this run's (tasks, buffer size or version)"
             )
-        rows = np.concatenate([b + np.arange(u) for b, u in zip(self.base, state["used"], strict=True)])
-        rows = torch.as_tensor(rows, device=self.device)
+        rows = self._prefix_rows(state["used"])
         self.obs[rows] = state["obs"].to(self.device)
         self.action[rows] = state["action"].to(self.device)
         self.reward[rows] = state["reward"].to(self.device)
@@ -856,634 +946,9 @@ class EpisodeReplay:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Observations: the padded state, under --obs rgb followed by frozen DINOv2 features; evaluation videos
+# Evaluation, and representation metrics on a fixed probe set of replay states
 # ---------------------------------------------------------------------------------------------------------------
 
-
-def load_vision_encoder(args: Args, device):
-    """The frozen DINOv2 of --obs rgb on the training device (float32, as Newt's PretrainedEncoder), or None for
-    state runs. Missing weights raise envs.NotAvailableError (a ValueError: one line, exit 2) before anything is
-    built; what the libraries print on the way is dropped then (passed on after a successful load)."""
-    if args.obs != "rgb":
-        return None
-    captured = io.StringIO()
-    with contextlib.redirect_stderr(captured):
-        encoder = envs.VisionEncoder(args.vision_model, device=device)
-    sys.stderr.write(captured.getvalue())
-    return encoder
-
-
-class HostToDevice:
-    """float32 host rows -> a new tensor on `device`. On CUDA through one pinned host buffer and a non_blocking
-    copy, whose event is waited for before the buffer is rewritten (the next call): the copy overlaps the host's
-    work and never reads rows the host is already overwriting. On the CPU a plain torch.as_tensor."""
-
-    def __init__(self, device):
-        self.device = torch.device(device)
-        self.pinned: torch.Tensor | None = None  # flat, grown to the largest call
-        self.copied = torch.cuda.Event() if self.device.type == "cuda" else None
-
-    def __call__(self, array: np.ndarray) -> torch.Tensor:
-        if self.copied is None:
-            return torch.as_tensor(array, dtype=torch.float32, device=self.device)
-        self.copied.synchronize()  # the last copy out of the buffer is done (returns at once before the first)
-        if self.pinned is None or self.pinned.numel() < array.size:
-            self.pinned = torch.empty(array.size, dtype=torch.float32, pin_memory=True)
-        host = self.pinned[: array.size].view(array.shape)
-        host.numpy()[...] = array
-        out = host.to(self.device, non_blocking=True)
-        self.copied.record()
-        return out
-
-
-class Observer:
-    """Turns a vector env's observations into the networks' input, a float32 tensor on the training device.
-
-    --obs state: the padded state (N, 128). --obs rgb: [padded state (N, 128), stacked features (N, F x k)], the
-    features being the frozen encoder's CLS token of `infos["rgb"]` (the frame of each env's new observation),
-    stacked per env by envs.FeatureStack (k = --frame-stack). Every step's frames are encoded in one batch under
-    no_grad together with the `infos["final_rgb"]` rows of the envs that finished, whose features close the
-    finished episode (the true last observation of the bootstrap target). Each step's states travel to the device
-    in one transfer (HostToDevice: pinned on CUDA), with the true last states when an episode ended.
-    """
-
-    def __init__(self, device, encoder=None, num_envs: int = 0, frame_stack: int = 1):
-        self.device, self.encoder = device, encoder
-        self.upload = HostToDevice(device)
-        self.stack = None
-        if encoder is not None:
-            self.stack = envs.FeatureStack(num_envs, frame_stack, encoder.feature_dim, device)
-
-    @property
-    def feature_dim(self) -> int:
-        """Image-feature columns after the state (0 for --obs state)."""
-        return 0 if self.stack is None else self.stack.dim
-
-    def reset(self, obs, infos) -> torch.Tensor:
-        if self.stack is None:
-            return self.upload(obs)
-        return torch.cat([self.upload(obs), self.stack.reset(self.encoder.encode(infos["rgb"]))], dim=-1)
-
-    def step(self, obs, infos, done: np.ndarray, with_last: bool = True):
-        """(input of `obs`, input of the true last observation: the final one where `done`). With
-        `with_last=False` (evaluation) the second is None and the final frames are not encoded."""
-        n = len(obs)
-        ended = np.flatnonzero(done) if with_last else np.zeros(0, dtype=np.int64)
-        rows = obs  # one transfer: the last states follow when they differ (an episode ended)
-        if len(ended):
-            rows = np.concatenate([obs, np.where(done[:, None], infos["final_obs"], obs)])
-        states = self.upload(rows)
-        state = states[:n]
-        last_state = (states[n:] if len(ended) else state) if with_last else None
-        if self.stack is None:
-            return state, last_state
-        frames = infos["rgb"]
-        if len(ended):
-            frames = np.concatenate([frames, infos["final_rgb"][ended]])
-        features = self.encoder.encode(frames)
-        final = None
-        if len(ended):
-            final = torch.zeros_like(features[:n])
-            final[torch.as_tensor(ended, device=final.device)] = features[n:]
-        stacked, final_stacked = self.stack.step(features[:n], done, final)
-        next_in = torch.cat([state, stacked], dim=-1)
-        if not with_last:
-            return next_in, None
-        if final_stacked is not None:
-            is_done = torch.as_tensor(done, device=stacked.device).unsqueeze(-1)
-            stacked = torch.where(is_done, final_stacked, stacked)
-        return next_in, torch.cat([last_state, stacked], dim=-1)
-
-
-def tensorboard_video_available() -> bool:
-    """Whether SummaryWriter.add_video can write: torch's summary encodes a GIF with `moviepy.editor`, which only
-    moviepy 1.x has (2.x removed it; then add_video prints a warning and writes nothing)."""
-    import importlib.util
-
-    try:
-        return importlib.util.find_spec("moviepy.editor") is not None
-    except ImportError:  # moviepy itself missing
-        return False
-
-
-def mp4_bytes(frames: np.ndarray) -> bytes:
-    """(T, H, W, 3) uint8 frames as an H.264 MP4 (envs.write_video through a temporary file, not in the run dir):
-    the recording rank encodes its own tasks' videos and only the small files travel to rank 0."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as folder:
-        return envs.write_video(Path(folder) / "episode.mp4", frames, fps=VIDEO_FPS).read_bytes()
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# MPPI planning
-# ---------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PlanConfig:
-    horizon: int
-    iterations: int
-    num_samples: int
-    num_elites: int
-    num_pi_trajs: int
-    min_std: float
-    max_std: float
-    temperature: float
-    constrained: bool
-
-
-def estimate_value(wm, z, actions, task):
-    """sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H)) for z (..., L), actions (..., H, A) -> (...)."""
-    gamma = wm.discount[task].view(*task.shape, *([1] * (z.dim() - task.dim())))
-    value, discount = 0.0, 1.0
-    for t in range(actions.shape[-2]):
-        a = actions[..., t, :]
-        value = value + discount * wm.reward(z, a, task)
-        z = wm.next(z, a, task)
-        discount = discount * gamma
-    return (value + discount * wm.q(z, wm.pi(z, task)[0], task, "avg")).squeeze(-1)
-
-
-def initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg: PlanConfig):
-    """MPPI's starting mean and std (N, H, A). Warm start: the last step's mean shifted one step earlier (zeros
-    appended; envs at an episode start begin from zero), std = max_std. Constrained planning blends both with the
-    policy trajectories' (N, P, H, A) mean and std by `pi_weight`; the std is the unbiased one (torch's default,
-    as Newt), clamped to [min_std, max_std]."""
-    n = prev_mean.shape[0]
-    mean = torch.cat([prev_mean[:, 1:], torch.zeros_like(prev_mean[:, :1])], dim=1)
-    mean = torch.where(is_first.view(n, 1, 1), torch.zeros_like(mean), mean)
-    std = torch.full_like(mean, cfg.max_std)
-    if cfg.constrained and pi_actions.shape[1] > 1:
-        pi_std = pi_actions.std(1).clamp(cfg.min_std, cfg.max_std)
-        mean = torch.lerp(mean, pi_actions.mean(1), pi_weight)
-        std = torch.lerp(std, pi_std, pi_weight)
-    return mean, std
-
-
-@torch.no_grad()
-def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg: PlanConfig):
-    """MPPI over all envs at once. obs (N, 128), task (N,), prev_mean (N, H, A), is_first (N,) bool,
-    pi_weight: 0-dim tensor (constrained-planning blend). Returns (action (N, A), mean (N, H, A)).
-
-    `wm` needs encode/next/reward/pi/q and action_mask/discount tables (the WorldModel, or a hand-made model).
-    """
-    n, h, a_dim = prev_mean.shape
-    s, p, k = cfg.num_samples, cfg.num_pi_trajs, cfg.num_elites
-    mask = wm.action_mask[task].view(n, 1, 1, a_dim)
-    z = wm.encode(obs, task)
-    z_s = z.unsqueeze(1).expand(n, s, z.shape[-1])
-    task_s = task.unsqueeze(1).expand(n, s)
-    pi_actions = torch.empty(n, 0, h, a_dim, device=obs.device)
-    if p > 0:
-        zp, steps = z_s[:, :p], []
-        for t in range(h):
-            steps.append(wm.pi(zp, task_s[:, :p])[0])
-            if t < h - 1:
-                zp = wm.next(zp, steps[-1], task_s[:, :p])
-        pi_actions = torch.stack(steps, dim=2)
-    mean, std = initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg)
-    for _ in range(cfg.iterations):
-        noise = torch.randn(n, s - p, h, a_dim, device=obs.device)
-        sampled = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
-        actions = torch.cat([pi_actions, sampled], dim=1) * mask
-        value = estimate_value(wm, z_s, actions, task_s).nan_to_num(0.0)
-        elite_value, elite_idx = value.topk(k, dim=1)
-        elites = actions.gather(1, elite_idx.view(n, k, 1, 1).expand(n, k, h, a_dim))
-        weight = F.softmax(cfg.temperature * elite_value, dim=1).view(n, k, 1, 1)
-        mean = (weight * elites).sum(1)
-        std = (weight * (elites - mean.unsqueeze(1)).pow(2)).sum(1).sqrt().clamp(cfg.min_std, cfg.max_std)
-        mean, std = mean * mask[:, 0], std * mask[:, 0]
-    # Execute one elite drawn from the MPPI weights (Gumbel-max, no host sync).
-    gumbel = -torch.log(-torch.log(torch.rand(n, k, device=obs.device).clamp(1e-20, 1.0)))
-    choice = (weight.view(n, k).log() + gumbel).argmax(1)
-    action = elites[torch.arange(n, device=obs.device), choice, 0].clamp(-1, 1)
-    if explore:
-        action = (action + std[:, 0] * torch.randn_like(action)).clamp(-1, 1)
-    return action, mean
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Data parallelism (torchrun)
-# ---------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Dist:
-    """This process's place in a torchrun job; `group` is a gloo group for object and flag collectives (None in a
-    single process)."""
-
-    rank: int
-    world_size: int
-    local_rank: int
-    group: object | None
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-SINGLE_PROCESS = Dist(0, 1, 0, None)
-
-
-def init_distributed(args: Args) -> Dist:
-    """Joins the torchrun job (NCCL on CUDA, gloo on the CPU, the collectives' timeout --dist-timeout); without
-    torchrun (no WORLD_SIZE, or 1) a single process and nothing else changes."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size == 1:
-        return SINGLE_PROCESS
-    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    cuda = args.device != "cpu" and torch.cuda.is_available()
-    if cuda:
-        torch.cuda.set_device(local_rank)
-    timeout = timedelta(seconds=args.dist_timeout)
-    torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
-    group = torch_dist.new_group(backend="gloo", timeout=timeout) if cuda else torch_dist.group.WORLD
-    return Dist(rank, world_size, local_rank, group)
-
-
-def broadcast_state(tensors: list[torch.Tensor], dist: Dist):
-    """Rank 0's values into every rank's `tensors` (once, at start-up: each rank initialised from its own seed)."""
-    if dist.world_size == 1:
-        return
-    with torch.no_grad():
-        for t in tensors:
-            torch_dist.broadcast(t, src=0)
-
-
-def average_gradients(params: list[torch.Tensor], dist: Dist):
-    """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
-    of the batch, so the average is the gradient of the global-batch mean loss (the single-process update)."""
-    if dist.world_size > 1:  # checked first: a single process's compiled update has no graph break here
-        _all_reduce_gradients(params, dist)
-
-
-@torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
-def _all_reduce_gradients(params: list[torch.Tensor], dist: Dist):
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-    grads = [p.grad for p in params]
-    flat = torch._utils._flatten_dense_tensors(grads)
-    torch_dist.all_reduce(flat)
-    flat.div_(dist.world_size)
-    torch._foreach_copy_(grads, torch._utils._unflatten_dense_tensors(flat, grads))
-
-
-def all_gather_batch(x: torch.Tensor, dist: Dist) -> torch.Tensor:
-    """A per-row tensor of the global batch: every rank's rows, concatenated in rank order (no host sync)."""
-    return x if dist.world_size == 1 else _all_gather_rows(x, dist)
-
-
-@torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
-def _all_gather_rows(x: torch.Tensor, dist: Dist) -> torch.Tensor:
-    out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
-    torch_dist.all_gather_single(out, x.contiguous())
-    return out
-
-
-def mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:
-    """Scalar metrics averaged over the ranks (one all-reduce; called at log steps only)."""
-    stacked = torch.stack([v.detach().float().reshape(()) for v in values.values()])
-    if dist.world_size > 1:
-        torch_dist.all_reduce(stacked)
-        stacked = stacked / dist.world_size
-    return dict(zip(values, stacked.tolist(), strict=True))
-
-
-def all_ranks(flag: bool, dist: Dist) -> bool:
-    """Whether `flag` holds on every rank (a host flag: one tiny all-reduce on the gloo group)."""
-    if dist.world_size == 1:
-        return bool(flag)
-    t = torch.tensor(int(flag))
-    torch_dist.all_reduce(t, op=torch_dist.ReduceOp.MIN, group=dist.group)
-    return bool(t)
-
-
-def broadcast_object(obj, dist: Dist):
-    """Rank 0's `obj` on every rank."""
-    if dist.world_size == 1:
-        return obj
-    box = [obj]
-    torch_dist.broadcast_object_list(box, src=0, group=dist.group)
-    return box[0]
-
-
-def gather_object(obj, dist: Dist) -> list | None:
-    """Every rank's `obj` in rank order on rank 0, None elsewhere."""
-    if dist.world_size == 1:
-        return [obj]
-    out = [None] * dist.world_size if dist.is_main else None
-    torch_dist.gather_object(obj, out, dst=0, group=dist.group)
-    return out
-
-
-def scatter_object(objs: list | None, dist: Dist):
-    """Rank r receives rank 0's `objs[r]`."""
-    if dist.world_size == 1:
-        return objs[0]
-    out = [None]
-    torch_dist.scatter_object_list(out, objs if dist.is_main else None, src=0, group=dist.group)
-    return out[0]
-
-
-def weights_identical(tensors: list[torch.Tensor], dist: Dist) -> bool:
-    """Whether every rank's `tensors` equal rank 0's bit for bit."""
-    flat = torch.cat([t.detach().reshape(-1).float() for t in tensors])
-    reference = flat.clone()
-    torch_dist.broadcast(reference, src=0)
-    return all_ranks(torch.equal(flat, reference), dist)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Agent
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def percentile(x: torch.Tensor, p: float) -> torch.Tensor:
-    """Linearly interpolated percentile of a 1-D tensor (torch.quantile's rule) with host-side indices only."""
-    pos = p / 100 * (x.shape[0] - 1)
-    low = int(pos)
-    ordered = x.sort().values
-    return torch.lerp(ordered[low], ordered[min(low + 1, x.shape[0] - 1)], pos - low)
-
-
-class CudaGraphed:
-    """fn(*args) replayed as a CUDA graph per key (the non-tensor arguments and the tensor shapes): the first
-    `warmup` calls run eagerly on a side stream (lazy optimizer state, cuBLAS workspaces, compilation), the next one
-    captures, later ones copy the tensor arguments into the graph's static inputs and replay. Outputs are the
-    graph's own tensors: valid until the next call with the same key, and, since the graphs of one agent share
-    `pool` (replayed one at a time on one stream, so one graph's temporaries may lie where another's outputs are),
-    until any of them replays: callers copy what they keep.
-
-    `fn` must update every piece of state in place (a rebound attribute would be frozen in the graph) and make no
-    host sync; its RNG is the default CUDA generator, which the graphs advance on every replay."""
-
-    def __init__(self, fn, pool, warmup: int = 3):
-        self.fn, self.pool, self.warmup = fn, pool, warmup
-        self.eager_calls: dict[tuple, int] = {}
-        self.graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple, object]] = {}
-
-    def __call__(self, *args):
-        key = tuple((a.shape, a.dtype, a.device) if isinstance(a, torch.Tensor) else a for a in args)
-        if key in self.graphs:
-            graph, static_args, static_out = self.graphs[key]
-            for static, arg in zip(static_args, args, strict=True):
-                if isinstance(static, torch.Tensor):
-                    static.copy_(arg)
-            graph.replay()
-            return static_out
-        if self.eager_calls.get(key, 0) < self.warmup:
-            self.eager_calls[key] = self.eager_calls.get(key, 0) + 1
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):
-                out = self.fn(*args)
-            torch.cuda.current_stream().wait_stream(side)
-            return out
-        static_args = tuple(a.clone() if isinstance(a, torch.Tensor) else a for a in args)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, pool=self.pool):
-            static_out = self.fn(*static_args)
-        graph.replay()  # capturing records the kernels without running them: this call's work happens here
-        self.graphs[key] = (graph, static_args, static_out)
-        return static_out
-
-
-def match_capturable(optim: torch.optim.Optimizer, capturable: bool):
-    """A loaded optimizer state takes this run's `capturable` (the checkpoint may come from a run with or without
-    --cudagraphs, and load_state_dict adopts the saved flag): every group's flag, and each step counter where
-    torch.optim keeps it (on the parameter's device when capturable, else on the CPU)."""
-    for group in optim.param_groups:
-        group["capturable"] = capturable
-        for p in group["params"]:
-            state = optim.state.get(p, {})
-            if "step" in state:
-                state["step"] = state["step"].to(p.device if capturable else "cpu", torch.float32)
-
-
-class Agent:
-    """World model + optimizers + running Q scale; `act` and `update` are free of host syncs.
-
-    Under torchrun (`dist`) `update` takes this rank's share of the global batch and performs the single-process
-    update of the whole batch: gradients are averaged over the ranks, the running scale's percentiles are taken
-    over the gathered Q(z_0) of all ranks, and the two random ensemble members come from `update_rng`, a generator
-    seeded alike on every rank (in a single process they come from the global RNG, as without torchrun).
-
-    `update` is one function (world-model step, target EMA, policy step, running scale), compiled whole under
-    --compile and replayed as one CUDA graph under --cudagraphs, as is acting (a graph per explore / use_plan /
-    shape); every state tensor is updated in place so that a captured graph keeps updating the live state.
-    """
-
-    def __init__(self, args: Args, vec, device, dist: Dist = SINGLE_PROCESS, rgb_dim: int = 0):
-        self.args, self.device, self.dist = args, device, dist
-        self.model = WorldModel(args, vec.task_embeddings, vec.action_masks, vec.discounts, rgb_dim).to(
-            device
-        )
-        m = self.model
-        # capturable: the Adam step counters live on the device, so a captured step advances them
-        self.capturable = args.cudagraphs
-        self.model_optim = torch.optim.Adam(
-            [
-                {"params": m.encoder.parameters(), "lr": args.lr * args.enc_lr_scale},
-                {"params": [*m.dynamics.parameters(), *m.reward_net.parameters(), *m.qs.parameters()]},
-            ],
-            lr=args.lr,
-            capturable=self.capturable,
-        )
-        self.pi_params = list(m.pi_net.parameters())
-        self.pi_optim = torch.optim.Adam(self.pi_params, lr=args.lr, eps=1e-5, capturable=self.capturable)
-        self.model_params = [p for g in self.model_optim.param_groups for p in g["params"]]
-        self.scale = torch.ones((), device=device)
-        self.update_rng = None if dist.world_size == 1 else torch.Generator(device).manual_seed(args.seed)
-        rho = args.rho ** torch.arange(args.horizon + 1, dtype=torch.float32, device=device)
-        self.rho = rho / rho.sum()
-        self.plan_cfg = PlanConfig(
-            args.horizon,
-            args.iterations,
-            args.num_samples,
-            args.num_elites,
-            args.num_pi_trajs,
-            args.min_std,
-            args.max_std,
-            args.temperature,
-            args.constrained_planning,
-        )
-        self.target_params, self.online_q_params = list(m.target_qs.parameters()), list(m.qs.parameters())
-        self._update, self._act = self._update_impl, self._act_impl
-        if args.compile:  # default mode: the graphs, if any, are CudaGraphed's
-            self._update, self._act = torch.compile(self._update), torch.compile(self._act)
-        if args.cudagraphs:
-            pool = torch.cuda.graph_pool_handle()
-            self._update, self._act = CudaGraphed(self._update, pool), CudaGraphed(self._act, pool)
-
-    def autocast(self):
-        """--bf16: bf16 autocast of the networks' forwards (the weights, their gradients and the optimizer state stay
-        float32); otherwise nothing."""
-        return (
-            torch.autocast(self.device.type, torch.bfloat16) if self.args.bf16 else contextlib.nullcontext()
-        )
-
-    def _act_impl(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
-        with self.autocast():
-            if use_plan:
-                action, mean = plan(
-                    self.model, obs, task, prev_mean, is_first, pi_weight, explore, self.plan_cfg
-                )
-            else:
-                with torch.no_grad():
-                    sample, deterministic, _ = self.model.pi(self.model.encode(obs, task), task)
-                action, mean = (sample if explore else deterministic), prev_mean
-        return action.float(), mean.float()
-
-    def act(self, obs, task, prev_mean, is_first, pi_weight, explore: bool, use_plan: bool):
-        """(action (N, A), planner mean (N, H, A)); the mean is fed back as the next step's `prev_mean`."""
-        action, mean = self._act(obs, task, prev_mean, is_first, pi_weight, explore, use_plan)
-        # graph outputs: the mean is fed back next step, and other graphs' replays overwrite both
-        if self.args.cudagraphs:
-            action, mean = action.clone(), mean.clone()
-        return action, mean
-
-    def pi_weight(self, step: int) -> float:
-        """Newt's constrained-planning blend towards the policy prior (1 until `start`, then linear decay)."""
-        a = self.args
-        if not a.constrained_planning:
-            return 0.0
-        if step < a.constrained_start:
-            return 1.0
-        # Newt divides by max(1, final) (common/math.py interp_dist): final = 0 switches the prior off at once
-        return max(0.0, 1.0 - (step - a.constrained_start) / max(1, a.constrained_final))
-
-    def _model_loss(self, obs, action, reward, task):
-        """Joint world-model loss over the latent rollout; returns (total, rollout latents (detached: the policy
-        loss's input), loss terms)."""
-        a, m, rho, horizon = self.args, self.model, self.rho, action.shape[1]
-        reward = reward.unsqueeze(-1)
-        gamma = m.discount[task].view(-1, 1, 1)
-        with torch.no_grad():
-            next_z = m.encode(obs[:, 1:], task)
-            next_q = m.q(next_z, m.pi(next_z, task)[0], task, "min", target=True, generator=self.update_rng)
-            td_target = reward + gamma * next_q
-        z, zs, consistency = m.encode(obs[:, 0], task), [], 0.0
-        zs.append(z)
-        for t in range(horizon):
-            z = m.next(z, action[:, t], task)
-            consistency = consistency + rho[t] * F.mse_loss(z, next_z[:, t])
-            zs.append(z)
-        zs = torch.stack(zs, dim=1)
-        reward_ce = m.twohot.loss(m.reward_logits(zs[:, :-1], action, task), reward)  # (B, H)
-        value_ce = m.twohot.loss(
-            m.q_logits(zs[:, :-1], action, task), td_target.unsqueeze(0)
-        )  # (num_q, B, H)
-        reward_loss = (reward_ce.mean(0) * rho[:-1]).sum()
-        value_loss = (value_ce.mean(1) * rho[:-1]).sum(-1).mean()
-        total = a.consistency_coef * consistency + a.reward_coef * reward_loss + a.value_coef * value_loss
-        return total, zs.detach(), (consistency, reward_loss, value_loss)
-
-    def _pi_loss(self, zs, action, task):
-        """Max-Q + entropy + behaviour prior on detached latents; Q weights frozen (gradient only via actions)."""
-        a, m, rho = self.args, self.model, self.rho
-        pi_action, _, entropy = m.pi(zs, task)
-        q = m.q(zs, pi_action, task, "avg", detach=True, generator=self.update_rng)
-        max_q = (-a.entropy_coef * entropy - q / self.scale).squeeze(-1)
-        mask = m.mask(task, action)
-        prior = ((pi_action[:, :-1] - action).pow(2) * mask).sum(-1) / mask.sum(-1)
-        loss = ((max_q * rho).sum(1) + a.prior_coef * (prior * rho[:-1]).sum(1)).mean()
-        return loss, q[:, 0, 0].detach(), entropy.detach().mean()
-
-    def update_scale(self, q0: torch.Tensor):
-        """S <- lerp(S, max(P95 - P5 of Q(z_0), 1), tau): Newt's RunningScale moves at the target rate `tau`. The
-        percentiles are those of the global batch (all ranks' rows)."""
-        q0 = all_gather_batch(q0, self.dist)
-        self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), self.args.tau)
-
-    def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
-        """One gradient update of the world model and the policy prior on a sampled batch; returns its metrics
-        (0-dim tensors, read by the loop at log steps)."""
-        metrics = self._update(obs, action, reward, task)
-        # graph outputs, overwritten by later replays: one copy, read (at log steps) as views of it
-        if self.args.cudagraphs:
-            metrics = dict(zip(metrics, torch.stack(list(metrics.values())).unbind(), strict=True))
-        return metrics
-
-    def _update_impl(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
-        a = self.args
-        with self.autocast():
-            total, zs, (consistency, reward_loss, value_loss) = self._model_loss(obs, action, reward, task)
-        self.model_optim.zero_grad(set_to_none=True)
-        total.backward()
-        average_gradients(self.model_params, self.dist)
-        grad_norm = nn.utils.clip_grad_norm_(self.model_params, a.grad_clip_norm)
-        self.model_optim.step()
-        # without no_grad the targets would turn into non-leaves holding an ever longer autograd history
-        with torch.no_grad():
-            torch._foreach_lerp_(self.target_params, self.online_q_params, a.tau)
-
-        with self.autocast():
-            pi_loss, q0, entropy = self._pi_loss(zs, action, task)
-        self.pi_optim.zero_grad(set_to_none=True)
-        pi_loss.backward()
-        average_gradients(self.pi_params, self.dist)
-        pi_grad_norm = nn.utils.clip_grad_norm_(self.pi_params, a.grad_clip_norm)
-        self.pi_optim.step()
-        self.update_scale(q0.float())
-        return {
-            "total_loss": total.detach(),
-            "consistency_loss": consistency.detach(),
-            "reward_loss": reward_loss.detach(),
-            "value_loss": value_loss.detach(),
-            "policy_loss": pi_loss.detach(),
-            "q_mean": q0.mean(),
-            "pi_entropy": entropy,
-            "pi_scale": self.scale.clone(),
-            "grad_norm": grad_norm,
-            "pi_grad_norm": pi_grad_norm,
-        }
-
-    def state_dict(self):
-        state = {
-            "model": self.model.state_dict(),
-            "model_optim": self.model_optim.state_dict(),
-            "pi_optim": self.pi_optim.state_dict(),
-            "scale": self.scale.clone(),
-        }
-        if self.update_rng is not None:
-            state["update_rng"] = self.update_rng.get_state()
-        return state
-
-    def load_state_dict(self, state, weights_only: bool = False):
-        self.model.load_state_dict(state["model"])
-        if not weights_only:
-            for optim, key in ((self.model_optim, "model_optim"), (self.pi_optim, "pi_optim")):
-                optim.load_state_dict(state[key])
-                match_capturable(optim, self.capturable)
-            self.scale.copy_(state["scale"])
-            if self.update_rng is not None and "update_rng" in state:
-                self.update_rng.set_state(state["update_rng"])
-
-    def tensors(self) -> list[torch.Tensor]:
-        """Every parameter and buffer of the networks (target Q ensemble included) and the running scale: what the
-        ranks must hold identically."""
-        return [*self.model.parameters(), *self.model.buffers(), self.scale]
-
-
-TRAIN_METRICS = (
-    "total_loss",
-    "consistency_loss",
-    "reward_loss",
-    "value_loss",
-    "policy_loss",
-    "q_mean",
-    "pi_entropy",
-    "pi_scale",
-    "grad_norm",
-    "pi_grad_norm",
-)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Representation and training-dynamics metrics (at each evaluation, on a fixed probe set of replay states)
-# ---------------------------------------------------------------------------------------------------------------
 
 DORMANT_TAUS = (0.0, 0.025)
 REPR_NETS = ("actor", "critic", "model")
@@ -1550,11 +1015,12 @@ def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, size: int, seed: in
         envs_t = [e for e in np.flatnonzero(env_tasks == t) if buffer.available[e] > 0]
         if not envs_t:
             return None
-        rows = np.concatenate([
-            buffer.base[e] + (slot[:, None] * (buffer.T[e] + 1) + np.arange(buffer.T[e] + 1)).ravel()
-            for e in envs_t
-            for slot in [(buffer.episodes[e] - 1 - np.arange(buffer.available[e])) % buffer.slots[e]]
-        ])  # fmt: skip
+        rows = []
+        for e in envs_t:  # the records of env e's stored finished episodes, newest first
+            slots = (buffer.episodes[e] - 1 - np.arange(buffer.available[e])) % buffer.slots[e]
+            records = slots[:, None] * (buffer.T[e] + 1) + np.arange(buffer.T[e] + 1)
+            rows.append(buffer.base[e] + records.ravel())
+        rows = np.concatenate(rows)
         picked.append(rng.choice(rows, min(size, len(rows)), replace=False))
     rows = np.concatenate(picked)
     env = np.searchsorted(buffer.base, rows, side="right") - 1  # the region each row lies in
@@ -1562,9 +1028,7 @@ def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, size: int, seed: in
     return buffer.padded_obs(rows), buffer.task[env]
 
 
-def probe_metrics(
-    model: WorldModel, obs: torch.Tensor, task: torch.Tensor
-) -> tuple[dict[str, float], torch.Tensor]:
+def probe_metrics(model: WorldModel, obs: torch.Tensor, task: torch.Tensor) -> tuple[dict, torch.Tensor]:
     """SRank / 95%-d of the latent z and dormant fractions of actor, critic and model on the probe, in eval mode.
 
     The policy's action is its deterministic tanh(mean) (no sampling, so the global RNG is not consumed)."""
@@ -1594,60 +1058,26 @@ def probe_metrics(
     return out, z
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Evaluation
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def evaluate(
-    agent: Agent,
-    vec,
-    episodes: int,
-    seed: int | list[int],
-    step: int,
-    use_plan: bool,
-    observer: Observer | None = None,
-    videos: dict | None = None,
-) -> list[dict]:
-    """Deterministic actions until every sub-env finished `episodes` episodes; one row per task of `vec`'s envs, in
-    task-list order (means; success is None for tasks without a success notion). `seed`: the vector env's reset
-    seed(s); `observer`: what the networks see (default: the state).
-
-    With `videos` (a dict), the first episode of each task's first env is recorded into videos[task] as MP4 bytes:
-    one 224 x 224 frame per action, the observation acted on (the reset frame first, the episode's final state not
-    shown), so a video has exactly the episode's length in frames. Under --obs rgb the frames are the ones the
-    encoder sees (`infos["rgb"]`); state runs render the recorded envs on demand during that episode only."""
+def evaluate(agent: Agent, vec, episodes: int, seed, step: int, use_plan: bool) -> list[dict]:
+    """Deterministic actions until every env of `vec` finished `episodes` episodes; one row per task of its envs,
+    in task-list order (means; success None for tasks without a success notion). `seed`: the envs' reset seeds."""
     device, n, h = agent.device, vec.num_envs, agent.args.horizon
-    observer = observer or Observer(device)
-    obs, infos = vec.reset(seed=seed)
-    obs_t = observer.reset(obs, infos)
+    upload = HostToDevice(device)
+    obs = upload(vec.reset(seed=seed)[0])
     task = torch.as_tensor(vec.task_ids, device=device)
     prev_mean = torch.zeros(n, h, envs.MAX_ACTION_DIM, device=device)
     is_first = torch.ones(n, dtype=torch.bool, device=device)
     pi_weight = torch.tensor(agent.pi_weight(step), device=device)
     done_count = np.zeros(n, dtype=np.int64)
     results = {k: [[] for _ in range(n)] for k in ("episode_return", "score", "success")}
-    recording = {}  # env -> its frames so far
-    if videos is not None:
-        recording = {int(np.flatnonzero(vec.task_ids == k)[0]): [] for k in np.unique(vec.task_ids)}
     while (done_count < episodes).any():
-        live = [i for i in recording if done_count[i] == 0]
-        if live:
-            shots = infos["rgb"][live] if "rgb" in infos else vec.render_rgb(envs.RENDER_SIZE, env_ids=live)
-            for i, frame in zip(live, shots, strict=True):
-                recording[i].append(frame)
-        action, prev_mean = agent.act(obs_t, task, prev_mean, is_first, pi_weight, False, use_plan)
+        action, prev_mean = agent.act(obs, task, prev_mean, is_first, pi_weight, False, use_plan)
         obs, _, term, trunc, infos = vec.step(action.cpu().numpy())
-        done = term | trunc
-        obs_t, _ = observer.step(obs, infos, done, with_last=False)
+        obs, done = upload(obs), term | trunc
         for i in np.flatnonzero(done):
             if done_count[i] < episodes:
                 for key in results:
                     results[key][i].append(float(infos["final_info"][key][i]))
-            if (
-                done_count[i] == 0 and i in recording
-            ):  # encoded at once: only unfinished videos stay in memory
-                videos[vec.task_names[vec.task_ids[i]]] = mp4_bytes(np.stack(recording.pop(i)))
             done_count[i] += 1
         is_first = torch.as_tensor(done, device=device)
     rows = []
@@ -1661,8 +1091,440 @@ def evaluate(
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Run bookkeeping
+# The training loop
 # ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    """What the loop works on: the pieces setup() builds, the schedule (env steps over all ranks' envs) and the
+    counters a checkpoint keeps."""
+
+    args: Args
+    dist: Dist
+    device: torch.device
+    tasks: list[str]
+    config: dict  # the settings a checkpoint must share with the run that loads it (and the tasks)
+    capacity: int  # replay transitions over all ranks' envs
+    resumed: bool = False
+    vec: envs.MultitaskVectorEnv | None = None
+    eval_vec: envs.MultitaskVectorEnv | None = None
+    upload: HostToDevice | None = None  # host observations to the device
+    agent: Agent | None = None
+    buffer: EpisodeReplay | None = None  # None under --eval-only
+    env_index: np.ndarray | None = None  # this rank's envs among all ranks' envs (env j resets with seed + j)
+    n_global: int = 0  # the envs of all ranks together
+    learning_starts: int = 0
+    eval_every: int = 0
+    save_every: int = 0
+    summary: dict | None = None  # what config.json adds to the flags
+    run_dir: Path | None = None
+    writer: object = None  # rank 0 alone writes files
+    eval_log: CsvLog | None = None
+    train_log: CsvLog | None = None
+    bar: object = None
+    global_step: int = 0
+    num_updates: int = 0
+    utd_tokens: float = 0.0
+    wallclock_offset: float = 0.0  # a resumed run's wallclock so far
+    start_time: float = 0.0
+    train_scores: deque = field(default_factory=deque)  # recent episodes' scores (this rank's)
+    probe: tuple | None = None  # rank 0: every task's probe states (obs, task); other ranks: their own part
+    metrics: dict | None = None  # the last update's
+    replay_ready: bool = False  # every rank's replay holds a window (never reverts)
+    evaluations: int = 0
+    last_avg: float = float("nan")
+    last_eval_step: int = -1
+    sps_step: int = 0
+    sps_time: float = 0.0
+
+    def wallclock(self) -> float:
+        return self.wallclock_offset + time.time() - self.start_time
+
+    def print(self, message: str):
+        if self.dist.is_main:  # the other ranks print only errors
+            print(message)
+
+    def env_seeds(self, seed: int) -> list[int]:
+        return [seed + int(j) for j in self.env_index]
+
+
+def main(argv: list[str] | None = None):
+    args = parse_args(argv)
+    try:  # every input is checked before torchrun's process group is joined: a bad one fails every rank alike
+        run = setup(args)
+    except ValueError as err:  # one line, exit 2 (torchrun then stops the other ranks)
+        fail(str(err))
+    if args.eval_only:
+        return teardown(run)  # which evaluates the checkpoint
+    if not run.resumed:
+        log_eval(run)  # the untrained agent
+    n, device = run.vec.num_envs, run.device
+    obs = run.upload(run.vec.reset(seed=run.env_seeds(args.seed + run.global_step))[0])
+    run.buffer.start(obs)
+    task, masks = torch.as_tensor(run.vec.task_ids, device=device), run.vec.action_masks[run.vec.task_ids]
+    prev_mean = torch.zeros(n, args.horizon, envs.MAX_ACTION_DIM, device=device)
+    is_first, pi_weight = torch.ones(n, dtype=torch.bool, device=device), torch.zeros((), device=device)
+    next_log, next_eval, next_save = (
+        (run.global_step // every + 1) * every
+        for every in (args.log_every, run.eval_every or 1, run.save_every)
+    )
+    while run.global_step < args.total_timesteps:
+        if run.global_step < run.learning_starts and not args.finetune:  # seeding the replay
+            actions = np.random.uniform(-1, 1, (n, envs.MAX_ACTION_DIM)).astype(np.float32)
+        else:  # MPPI (--no-mpc: the policy prior) from the end of seeding, exploring
+            pi_weight.fill_(run.agent.pi_weight(run.global_step))
+            use_plan = args.mpc and run.global_step >= run.learning_starts
+            action, prev_mean = run.agent.act(obs, task, prev_mean, is_first, pi_weight, True, use_plan)
+            actions = action.cpu().numpy()
+        next_obs, rewards, term, trunc, infos = run.vec.step(actions)
+        done = term | trunc
+        next_obs, last_obs = observe(run.upload, next_obs, infos, done)  # last: the final one where done
+        run.buffer.add(last_obs, actions * masks, rewards, done, next_obs)
+        if done.any():
+            run.train_scores.extend(infos["final_info"]["score"][done].tolist())
+        obs, is_first = next_obs, torch.as_tensor(done, device=device)
+        run.global_step += run.n_global
+        run.bar.update(run.n_global)
+        learn(run)
+        if run.global_step >= next_log:
+            next_log += args.log_every
+            log_train(run)
+        if run.eval_every and run.global_step >= next_eval:
+            next_eval += run.eval_every
+            log_eval(run)
+        if next_save <= run.global_step < args.total_timesteps:
+            next_save += run.save_every
+            save(run)
+    teardown(run)
+
+
+def observe(upload, next_obs, infos: dict, done: np.ndarray):
+    """(next observations on the device, the true next ones: where an episode ended, its last observation)."""
+    next_obs = upload(next_obs)
+    if not done.any():
+        return next_obs, next_obs
+    is_done = torch.as_tensor(done, device=next_obs.device).unsqueeze(-1)
+    return next_obs, torch.where(is_done, upload(infos["final_obs"]), next_obs)
+
+
+def learn(run: Run):
+    """--utd updates per env step (fractions accumulate), from the end of seeding once every rank's replay holds a
+    window (asked of the ranks until it does, so that all ranks update at the same vector steps)."""
+    args = run.args
+    if run.global_step < run.learning_starts:
+        return
+    run.replay_ready = run.replay_ready or all_ranks(run.buffer.ready, run.dist)
+    if not run.replay_ready:
+        return
+    run.utd_tokens += run.n_global * args.utd
+    for _ in range(int(run.utd_tokens)):
+        run.metrics = run.agent.update(*run.buffer.sample(args.batch_size // run.dist.world_size))
+        run.num_updates += 1
+    run.utd_tokens -= int(run.utd_tokens)
+
+
+def log_train(run: Run):
+    """A train.csv and TensorBoard row: the last update's metrics (the mean over the ranks), recent scores, sps."""
+    values = mean_over_ranks(run.metrics, run.dist) if run.metrics is not None else {}
+    if not run.dist.is_main:
+        return
+    step, now = run.global_step, time.time()
+    sps = (step - run.sps_step) / max(now - run.sps_time, 1e-9)
+    run.sps_step, run.sps_time = step, now
+    avg_score = float(np.mean(run.train_scores)) if run.train_scores else float("nan")
+    run.writer.add_scalar("charts/sps", sps, step)
+    run.writer.add_scalar("charts/avg_score", avg_score, step)
+    run.writer.add_scalar("charts/num_updates", run.num_updates, step)
+    for k, v in values.items():
+        run.writer.add_scalar(f"charts/{k}" if k in CHARTS else f"losses/{k}", v, step)
+    metrics = [fmt(values.get(k)) for k in TRAIN_METRICS]
+    row = [step, f"{run.wallclock():.1f}", f"{sps:.1f}", fmt(avg_score), *metrics]
+    run.train_log.write([*row, *[""] * len(REPR_METRICS)])
+    run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.last_avg:.3f}")
+
+
+def log_eval(run: Run):
+    """Every rank evaluates its own tasks; rank 0 writes all rows in task-list order (eval.csv, TensorBoard) and,
+    with --capture-video (every --video-every-th evaluation), the videos every rank recorded of its tasks. Then the
+    probe's metrics."""
+    args, dist, step = run.args, run.dist, run.global_step
+    record = args.capture_video and run.evaluations % args.video_every == 0
+    run.evaluations += 1
+    if record:  # the first episode of each task's first env (this rank's tasks), as MP4 bytes
+        run.eval_vec.record_videos()
+    seeds, use_plan = run.env_seeds(args.seed + EVAL_SEED_OFFSET + step), args.mpc and step > 0
+    rows = evaluate(run.agent, run.eval_vec, args.eval_episodes, seeds, step, use_plan)
+    gathered = gather_to_main((rows, run.eval_vec.pop_videos() if record else {}), dist)
+    run.last_eval_step = step
+    if dist.is_main:
+        rows = sorted((r for part, _ in gathered for r in part), key=lambda r: run.tasks.index(r["task"]))
+        if record:
+            write_videos(run, {name: mp4 for _, part in gathered for name, mp4 in part.items()})
+        wall = f"{run.wallclock():.1f}"
+        for r in rows:
+            cells = [fmt(r["episode_return"]), fmt(r["score"]), fmt(r["success"])]
+            run.eval_log.write([step, wall, r["task"], r["suite"], *cells])
+            run.writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
+            run.writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
+        for suite in sorted({r["suite"] for r in rows}):
+            suite_score = np.mean([r["score"] for r in rows if r["suite"] == suite])
+            run.writer.add_scalar(f"eval/suite_score/{suite}", suite_score, step)
+        run.last_avg = float(np.mean([r["score"] for r in rows]))
+        run.writer.add_scalar("eval/avg_score", run.last_avg, step)
+        run.bar.set_postfix(score=f"{run.last_avg:.3f}")
+    log_probe(run)
+
+
+def log_probe(run: Run):
+    """The probe's representation metrics (rank 0, a train.csv row of their own). The probe is drawn once, at the
+    first evaluation past seeding with a finished episode of every task: each rank draws its own tasks' states and
+    rank 0 gathers them in task order."""
+    args, dist = run.args, run.dist
+    if run.probe is None and run.buffer is not None and run.global_step >= run.learning_starts:
+        local = draw_probe(run.buffer, run.vec.task_ids, args.probe_size, args.seed + EVAL_SEED_OFFSET)
+        if all_ranks(local is not None, dist):
+            run.probe = local
+            parts = gather_to_main(tuple(x.cpu() for x in local), dist)
+            if dist.is_main:
+                obs, task = (torch.cat(xs) for xs in zip(*parts, strict=True))
+                order = torch.argsort(task, stable=True)  # a single process's order: task by task
+                run.probe = (obs[order].to(run.device), task[order].to(run.device))
+    if run.probe is None or not dist.is_main:
+        return
+    values, _ = probe_metrics(run.agent.model, *run.probe)
+    for k, v in values.items():
+        run.writer.add_scalar(f"repr/{k}", v, run.global_step)
+    cells = [*[""] * (2 + len(TRAIN_METRICS)), *[fmt(values[k]) for k in REPR_METRICS]]
+    run.train_log.write([run.global_step, f"{run.wallclock():.1f}", *cells])
+
+
+def teardown(run: Run):
+    """The last evaluation (unless the loop just made it), --save-features, the last checkpoint; closes the run."""
+    args = run.args
+    run.bar.close()
+    if run.last_eval_step != run.global_step:
+        log_eval(run)
+    if not args.eval_only:
+        if args.save_features and run.probe is not None and run.dist.is_main:
+            z = probe_metrics(run.agent.model, *run.probe)[1].float().cpu().numpy()
+            task_ids, names = run.probe[1].cpu().numpy().astype(np.int64), np.array(run.tasks, dtype=str)
+            np.savez(run.run_dir / "features.npz", z=z, task_ids=task_ids, task_names=names)
+        save(run)
+    if run.writer is not None:
+        run.writer.close()
+    run.vec.close()
+    run.eval_vec.close()
+    if run.dist.world_size > 1:
+        torch_dist.destroy_process_group()
+    run.print(f"final: step={run.global_step} avg_score={run.last_avg:.3f}")
+
+
+# ==============================================================================================================
+# Running it: checkpoints, torchrun, CUDA graphs, validation (a reader may skip this part)
+# ==============================================================================================================
+
+
+def setup(args: Args) -> Run:
+    """Checks every input and builds the run before torchrun's process group is joined (a bad input raises a
+    one-line ValueError on every rank alike), then joins it and opens rank 0's files."""
+    dist = read_dist()
+    validate(args, dist)
+    device = pick_device(args, dist)
+    torch.set_float32_matmul_precision(args.matmul_precision)
+    tasks = envs.resolve_tasks(args.suite, args.tasks)
+    envs.shard_tasks(len(tasks), dist.rank, dist.world_size)  # more processes than tasks: one line
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights & Biases: pip install wandb")
+    # The task vectors and the frozen image encoder first: a missing optional model fails here, in one line
+    embedding_dim = int(quietly(envs.task_embeddings, tasks, args.embedding).shape[1])
+    # (DINOv2 in float32 on the training device, as Newt's PretrainedEncoder)
+    vision = quietly(envs.VisionEncoder, args.vision_model, device=device) if args.obs == "rgb" else None
+    feature_dim = 0 if vision is None else vision.feature_dim
+    config = dict(asdict(args), tasks=tasks, embedding_dim=embedding_dim, vision_feature_dim=feature_dim)
+    ckpt = read_checkpoint(args, dist, device, config) if args.checkpoint else None
+    resumed = ckpt is not None and not (args.finetune or args.eval_only)
+    # a resumed run keeps its replay's layout, even when it extends the budget (the rings then wrap)
+    capacity = ckpt["buffer_capacity"] if resumed else min(args.buffer_size, max(args.total_timesteps, 1))
+    run = build(args, dist, device, tasks, vision, config, capacity)
+    run.resumed = resumed
+    if ckpt is not None:
+        try:
+            run.agent.load_state_dict(ckpt["agent"], weights_only=args.finetune)
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0]
+            raise ValueError(f"checkpoint networks do not fit this configuration ({first})") from None
+        if args.eval_only:
+            run.global_step = ckpt["global_step"]
+    if resumed:
+        resume(run, ckpt)
+    join(dist, args, device)
+    open_outputs(run, vision)
+    if resumed:  # last, so that nothing draws from them before the loop
+        set_rng_state(ckpt["rng"])
+    return run
+
+
+def build(args: Args, dist: Dist, device, tasks: list[str], vision, config: dict, capacity: int) -> Run:
+    """The replay is sized (and refused if it does not fit) before any env is built; then, in the order of their
+    random draws: the seed, the envs, the networks (identical on every rank: ranks > 0 then take seed + rank)."""
+    run = Run(args, dist, device, tasks, config=config, capacity=capacity)
+    specs = [envs.TASKS[t] for t in tasks]
+    local_tasks = envs.shard_tasks(len(tasks), dist.rank, dist.world_size)
+    run.n_global = len(tasks) * args.envs_per_task  # the envs a single process steps
+    lengths = np.repeat([specs[t].episode_length for t in local_tasks], args.envs_per_task).astype(np.int64)
+    obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
+    rgb_dim = config["vision_feature_dim"] * args.frame_stack  # image-feature columns after the state
+    buffer_bytes = replay_bytes(capacity, lengths, obs_dim + rgb_dim, action_dim, run.n_global)
+    if not args.eval_only and buffer_bytes > free_memory(device):
+        raise ValueError(
+            f"the replay buffer needs {buffer_bytes / 1e9:.2f} GB for {capacity:,} transitions but {device} has "
+            f"{free_memory(device) / 1e9:.2f} GB free; lower --buffer-size"
+        )
+    seed_everything(args.seed)
+    # --obs rgb: observations are [padded state, the frozen encoder's stacked features], a tensor on the device
+    pixels = dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack, encoder=args.embedding)
+    shard = dict(rank=dist.rank, world_size=dist.world_size, **pixels)
+    run.vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, **shard)
+    eval_seed = args.seed + EVAL_SEED_OFFSET  # its final frames are not encoded (evaluation never reads them)
+    run.eval_vec = envs.make_multitask_env(tasks, eval_seed, args.envs_per_task, final_obs=False, **shard)
+    run.agent = Agent(args, run.vec, device, dist, rgb_dim)
+    if dist.rank:  # the networks above are every rank's; from here each rank draws numbers of its own
+        seed_everything(args.seed + dist.rank)
+    run.upload = HostToDevice(device)
+    if not args.eval_only:
+        dims = (obs_dim, action_dim, args.horizon, device, args.sampling)
+        run.buffer = EpisodeReplay(
+            capacity, run.vec.task_ids, run.vec.episode_lengths, *dims, run.n_global, rgb_dim
+        )
+    # each env's index among all ranks' envs: its reset seed is seed + that index, as in a single process
+    run.env_index = np.flatnonzero(np.isin(np.repeat(np.arange(len(tasks)), args.envs_per_task), local_tasks))
+    run.train_scores = deque(maxlen=max(run.vec.num_envs, 10))
+    max_len = int(run.vec.episode_lengths.max())
+    run.learning_starts = 5 * run.n_global * max_len if args.learning_starts is None else args.learning_starts
+    run.eval_every = 20 * 500 * run.n_global if args.eval_every is None else args.eval_every
+    run.save_every = args.save_every or (5 * run.eval_every if run.eval_every else args.total_timesteps or 1)
+    run.summary = dict(
+        learning_starts=run.learning_starts,
+        eval_every=run.eval_every,
+        save_every=run.save_every,
+        embedding_dim=config["embedding_dim"],
+        buffer_capacity=capacity,
+        buffer_bytes=buffer_bytes,
+        world_size=dist.world_size,
+        bytes_per_transition=(obs_dim + rgb_dim + action_dim + 1) * 4,  # float32 observation, action, reward
+        vision_model_name=None if vision is None else vision.name,
+        vision_num_parameters=None if vision is None else vision.num_parameters,
+        vision_feature_dim=None if vision is None else vision.feature_dim,
+    )
+    return run
+
+
+def open_outputs(run: Run, vision):
+    """The run dir (rank 0's clock names a default one), the start-up lines and rank 0's files: config.json,
+    TensorBoard (and W&B with --track), eval.csv and train.csv."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    args, dist = run.args, run.dist
+    run.run_dir = default_run_dir(run) if args.run_dir is None else Path(args.run_dir)
+    num_params = sum(p.numel() for p in run.agent.model.parameters() if p.requires_grad)
+    announce(run, num_params, vision)
+    hide = not dist.is_main or args.eval_only
+    run.bar = tqdm(
+        total=args.total_timesteps, initial=run.global_step, unit="step", dynamic_ncols=True, disable=hide
+    )
+    run.start_time = run.sps_time = time.time()
+    run.sps_step = run.global_step
+    if not dist.is_main:
+        return
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    meta = {**asdict(args), "resolved_tasks": run.tasks, "device": str(run.device), **run_versions()}
+    meta.update(model=MODEL_SIZES[args.model_size], num_params=num_params, **run.summary)
+    if not args.eval_only:
+        (run.run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project, config=meta, name=run.run_dir.name, sync_tensorboard=True)
+    run.writer = SummaryWriter(str(run.run_dir))
+    header = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
+    run.eval_log = CsvLog(run.run_dir / "eval.csv", header)
+    if not args.eval_only:
+        header = ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
+        run.train_log = CsvLog(run.run_dir / "train.csv", header)
+
+
+def default_run_dir(run: Run) -> Path:
+    """A resume's or an evaluation's: the checkpoint's run; else runs/{exp_name}__{suite or tasks}__{seed}__{unix
+    time}, named by rank 0's clock."""
+    args, tasks = run.args, run.tasks
+    if run.resumed or args.eval_only:
+        return Path(args.checkpoint).resolve().parent.parent
+    label = args.suite if args.tasks is None else "-".join(tasks) if len(tasks) <= 2 else f"{len(tasks)}tasks"
+    return Path("runs") / broadcast_object(
+        f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}", run.dist
+    )
+
+
+def announce(run: Run, num_params: int, vision):
+    """The start-up lines (rank 0): tasks, model, device, run dir, processes, observations, replay."""
+    args, n, cap, world = run.args, run.vec.num_envs, run.capacity, run.dist.world_size
+    specs = [envs.TASKS[t] for t in run.tasks]
+    obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
+    params = f"{num_params / 1e6:.2f}M params"
+    run.print(
+        f"newt: {len(run.tasks)} tasks, {run.n_global} envs, model {args.model_size} ({params}), device "
+        f"{run.device}, run dir {run.run_dir}"
+    )
+    if world > 1:
+        run.print(
+            f"torchrun: {world} processes, {n} envs on rank 0 (task i on rank i mod {world}), "
+            f"{args.batch_size // world} of every {args.batch_size} windows from each rank's replay"
+        )
+    run.print(f"task embedding: {args.embedding} ({run.config['embedding_dim']}-d)")
+    if vision is not None:
+        run.print(
+            f"observations: rgb: state ({obs_dim} of {envs.MAX_OBS_DIM} dims) + {args.frame_stack} x "
+            f"{vision.feature_dim}-d CLS features of {vision.name} ({vision.num_parameters:,} params, frozen) on "
+            f"{run.device}, {envs.RENDER_SIZE}x{envs.RENDER_SIZE} frames encoded once per env step"
+        )
+    if args.capture_video and not tensorboard_video_available():
+        run.print(
+            "--capture-video: MP4 files only; TensorBoard's add_video needs moviepy 1.x (pip install moviepy==1.0.3)"
+        )
+    if args.eval_only:
+        return
+    held = f": {cap:,} transitions"
+    if world > 1:  # each rank sizes and checks its own
+        held = f" per rank: {cap * n // run.n_global:,} of {cap:,} transitions on rank 0 ({n} of {run.n_global} envs)"
+    rgb_dim, size = run.buffer.feature_dim, run.summary["buffer_bytes"]
+    images = f", {rgb_dim} of them image features" if rgb_dim else ""
+    run.print(
+        f"replay{held}, {size:,} bytes ({size / 1e9:.2f} GB) on {run.device}; observations stored at {obs_dim} of "
+        f"{envs.MAX_OBS_DIM} dims, actions at {action_dim} of {envs.MAX_ACTION_DIM}; sampling {args.sampling}; "
+        f"{run.summary['bytes_per_transition']:,} bytes per transition ({obs_dim + rgb_dim} observation "
+        f"floats{images})"
+    )
+
+
+def run_versions() -> dict:
+    """The library versions and the git commit (config.json)."""
+    import dm_control
+    import gymnasium
+    import mujoco
+
+    try:
+        git = ["git", "rev-parse", "HEAD"]
+        commit = subprocess.run(
+            git, capture_output=True, text=True, cwd=Path(__file__).parent, timeout=10
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    versions = {"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__}
+    versions.update(gymnasium=gymnasium.__version__, mujoco=mujoco.__version__)
+    versions["dm_control"] = getattr(dm_control, "__version__", "unknown")
+    return {"versions": versions, "git_commit": commit.strip() or None}
 
 
 class CsvLog:
@@ -1673,8 +1535,7 @@ class CsvLog:
         self.file = open(path, "a", newline="")
         self.writer = csv.writer(self.file)
         if new:
-            self.writer.writerow(header)
-            self.file.flush()
+            self.write(header)
 
     def write(self, row: list):
         self.writer.writerow(row)
@@ -1685,75 +1546,169 @@ def fmt(x: float) -> str:
     return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.6g}"
 
 
-def run_metadata(args: Args, device, tasks: list[str]) -> dict:
-    import dm_control
-    import gymnasium
-    import mujoco
+def write_videos(run: Run, clips: dict[str, bytes]):
+    """runs/<run>/videos/<task>/step_N.mp4 (rank 0), and each to TensorBoard (a GIF, when moviepy 1.x is there)
+    and W&B (the MP4) when they are on."""
+    clips = {t: clips[t] for t in run.tasks if t in clips}
+    for name, path in envs.write_videos(run.run_dir / "videos", run.global_step, clips).items():
+        if tensorboard_video_available():
+            import imageio
 
+            frames = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+            clip = frames.transpose(0, 3, 1, 2)[None]
+            run.writer.add_video(f"videos/{name}", clip, run.global_step, fps=envs.VIDEO_FPS)
+        if run.args.track:
+            import wandb
+
+            wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4")})
+
+
+def tensorboard_video_available() -> bool:
+    """Whether SummaryWriter.add_video can write: torch's summary encodes a GIF with `moviepy.editor`, which only
+    moviepy 1.x has (2.x removed it; then add_video prints a warning and writes nothing)."""
     try:
-        commit = (
-            subprocess.run(
-                ["git", "rev-parse", "HEAD"],
-                capture_output=True,
-                text=True,
-                cwd=Path(__file__).parent,
-                timeout=10,
-            ).stdout.strip()
-            or None
-        )
-    except (OSError, subprocess.SubprocessError):
-        commit = None
-    versions = {
-        "python": sys.version.split()[0],
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "gymnasium": gymnasium.__version__,
-        "mujoco": mujoco.__version__,
-        "dm_control": getattr(dm_control, "__version__", "unknown"),
+        return importlib.util.find_spec("moviepy.editor") is not None
+    except ImportError:  # moviepy itself missing
+        return False
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------------------------------------------
+
+# Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them)
+CHECKPOINT_KEYS = ("model_size", "embedding", "embedding_dim", "horizon", "num_bins", "simnorm_dim", "obs")
+CHECKPOINT_KEYS += ("frame_stack", "vision_feature_dim")
+# What checkpoints written before --obs rgb existed held (state observations)
+OBS_DEFAULTS = {"obs": "state", "frame_stack": 1, "vision_feature_dim": 0}
+# First-layer input order [x, action, task embedding]; checkpoints of the earlier [x, e, a] order have no tag and
+# would load without a shape error, so they are refused by it.
+NET_LAYOUT = "task-embedding-last"
+
+
+def save(run: Run):
+    """step_N.pt (rank 0): networks, optimizers, scale and counters, enough for --finetune and --eval-only.
+    latest.pt (rank 0) and latest.rank{r}.pt (rank r > 0) add what a resume of that rank needs: its replay (GBs at
+    the references' 10M transitions), RNG states, recent scores and probe. Each rank writes its own: no gather."""
+    dist, step = run.dist, run.global_step
+    state = {
+        "config": run.config,
+        "layout": NET_LAYOUT,
+        "world_size": dist.world_size,
+        "global_step": step,
+        "num_updates": run.num_updates,
+        "utd_tokens": run.utd_tokens,
+        "wallclock_s": run.wallclock(),
+        "agent": run.agent.state_dict(),
     }
-    return {
-        **asdict(args),
-        "resolved_tasks": tasks,
-        "device": str(device),
-        "versions": versions,
-        "git_commit": commit,
-        "model": MODEL_SIZES[args.model_size],
+    folder = run.run_dir / "checkpoints"
+    if dist.is_main:
+        save_checkpoint(folder / f"step_{step}.pt", state)
+    latest = {
+        **state,
+        "rng": rng_state(all_devices=dist.world_size == 1),  # under torchrun each process owns one GPU
+        "buffer_capacity": run.capacity,
+        "train_scores": list(run.train_scores),
+        "probe": None if run.probe is None else tuple(x.cpu() for x in run.probe),
+        "buffer": run.buffer.state_dict(),
     }
+    save_checkpoint(rank_file(folder / "latest.pt", dist.rank), latest)
 
 
 def save_checkpoint(path: Path, state: dict):
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
-    os.replace(tmp, path)
+    os.replace(tmp, path)  # a run killed while writing keeps the previous file
 
 
-# latest.pt entries that under torchrun are lists indexed by rank
-PER_RANK_KEYS = ("buffer", "rng")
+def rank_file(latest: Path, rank: int) -> Path:
+    """Rank r's latest file: latest.pt itself on rank 0, latest.rank{r}.pt next to it on rank r > 0."""
+    return latest if rank == 0 else latest.with_name(f"{latest.stem}.rank{rank}{latest.suffix}")
 
 
-def checkpoint_states(
-    agent: Agent,
-    buffer: EpisodeReplay,
-    state: dict,
-    resume_state: dict,
-    rank_states: list[dict] | None = None,
-) -> tuple[dict, dict]:
-    """Contents of (step_N.pt, latest.pt): networks, optimizers, scale and the counters in `state` in both; the
-    replay (GBs at the references' 10M transitions) and the rest of a resume's needs (`resume_state`) only in
-    latest.pt. Under torchrun `rank_states` holds every rank's {"buffer": ..., "rng": ...} in rank order (rank 0's
-    own included) and latest.pt stores each of PER_RANK_KEYS as that list."""
-    step = {**state, "agent": agent.state_dict()}
-    if rank_states is None:
-        per_rank = {"buffer": buffer.state_dict()}
-    else:
-        per_rank = {k: [r[k] for r in rank_states] for k in PER_RANK_KEYS}
-    return step, {**step, **resume_state, **per_rank}
+def load_checkpoint(path: Path, device, mmap: bool = False) -> dict:
+    if not path.is_file():
+        raise ValueError(f"checkpoint '{path}' does not exist")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False, mmap=mmap)
+        valid = isinstance(ckpt, dict) and {"config", "agent", "global_step"} <= set(ckpt)
+    except Exception:  # unreadable or not a torch file
+        valid = False
+    if not valid:
+        raise ValueError(f"'{path}' is not a newt_multitask checkpoint")
+    if ckpt.get("layout") != NET_LAYOUT:
+        raise ValueError(f"'{path}' was written by an older newt_multitask.py (other layer layout)")
+    return ckpt
+
+
+def read_checkpoint(args: Args, dist: Dist, device, config: dict) -> dict:
+    """The checkpoint this rank starts from, if it fits this run (else a one-line ValueError). A resume needs the
+    tasks and world size it was written with, and reads rank r's own file (latest.rank{r}.pt, its replay and RNG
+    states) of the same save; --finetune and --eval-only read the file named, on every rank, in any world size."""
+    path, resume = Path(args.checkpoint), not (args.finetune or args.eval_only)
+    ckpt = load_checkpoint(path, "cpu" if resume and dist.rank else device, mmap=resume and dist.rank > 0)
+    # "task_encoder": the --embedding flag's former name; OBS_DEFAULTS: what checkpoints before --obs rgb held
+    saved = {"embedding": ckpt["config"].get("task_encoder"), **OBS_DEFAULTS, **ckpt["config"]}
+    for key in CHECKPOINT_KEYS:
+        if key in saved and saved[key] != config[key]:
+            hint = f"; pass --{key.replace('_', '-')} {saved[key]}" if key in asdict(args) else ""
+            raise ValueError(f"checkpoint has {key}={saved[key]!r}, this run {config[key]!r}{hint}")
+    if not args.finetune and saved["tasks"] != config["tasks"]:
+        raise ValueError(
+            f"checkpoint was trained on tasks {saved['tasks']}; resume/eval needs the same tasks (use --finetune "
+            "for new tasks)"
+        )
+    if not resume:
+        return ckpt
+    if "buffer" not in ckpt:
+        raise ValueError(
+            f"'{path}' holds no replay buffer (only latest.pt does); resume from checkpoints/latest.pt, or use it "
+            "with --finetune or --eval-only"
+        )
+    written = ckpt.get("world_size", 1)
+    if written != dist.world_size:
+        how = "without torchrun (one process)"
+        if written > 1:
+            how = (
+                f"with torchrun --nproc-per-node {written} newt_multitask.py ... ({written} processes in all)"
+            )
+        raise ValueError(
+            f"'{path}' was written with world size {written} and this run has world size {dist.world_size}; "
+            f"resume it {how}, or use it with --finetune or --eval-only"
+        )
+    if dist.rank:
+        own = rank_file(path, dist.rank)
+        if not own.is_file():
+            raise ValueError(
+                f"'{own}' does not exist: rank {dist.rank} resumes from the replay it wrote there"
+            )
+        mine = load_checkpoint(own, device)
+        if mine["global_step"] != ckpt["global_step"] or mine.get("world_size") != written:
+            raise ValueError(
+                f"'{own}' is of step {mine['global_step']} and '{path}' of step {ckpt['global_step']}: resume "
+                "from the latest files of one save"
+            )
+        ckpt = mine
+    return ckpt
+
+
+def resume(run: Run, ckpt: dict):
+    """A resume's counters, this rank's replay, recent scores and probe (its RNG states last, in setup)."""
+    run.global_step, run.num_updates = ckpt["global_step"], ckpt["num_updates"]
+    run.utd_tokens, run.wallclock_offset = ckpt["utd_tokens"], ckpt["wallclock_s"]
+    try:
+        run.buffer.load_state_dict(ckpt["buffer"])
+    except (ValueError, RuntimeError) as exc:
+        raise ValueError(str(exc).splitlines()[0]) from None
+    run.train_scores.extend(ckpt["train_scores"])
+    if ckpt.get("probe") is not None:
+        run.probe = tuple(x.to(run.device) for x in ckpt["probe"])
 
 
 def rng_state(all_devices: bool = True) -> dict:
     """Python, numpy, torch and CUDA RNG states; CUDA's of every device, or with all_devices=False of this process's
-    device only (under torchrun, where each process owns one GPU)."""
+    device only."""
     cuda = None
     if torch.cuda.is_available():
         cuda = torch.cuda.get_rng_state_all() if all_devices else torch.cuda.get_rng_state()
@@ -1776,608 +1731,334 @@ def set_rng_state(state: dict):
             torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def validate(args: Args):
-    checks = [
-        (args.total_timesteps >= 0, f"--total-timesteps must be >= 0, got {args.total_timesteps}"),
-        (args.utd >= 0, f"--utd must be >= 0, got {args.utd}"),
-        (args.learning_starts is None or args.learning_starts >= 0, "--learning-starts must be >= 0"),
-        (args.eval_every is None or args.eval_every >= 0, "--eval-every must be >= 0"),
-        (args.save_every is None or args.save_every > 0, "--save-every must be > 0"),
-        (args.eval_episodes >= 1, "--eval-episodes must be >= 1"),
-        (args.envs_per_task >= 1, "--envs-per-task must be >= 1"),
-        (
-            args.batch_size >= 1 and args.buffer_size >= 1 and args.log_every >= 1,
-            "--batch-size, --buffer-size and --log-every must be >= 1",
-        ),
-        (args.horizon >= 1 and args.iterations >= 1, "--horizon and --iterations must be >= 1"),
-        (0 <= args.num_pi_trajs < args.num_samples, "--num-pi-trajs must be in [0, --num-samples)"),
-        (1 <= args.num_elites <= args.num_samples, "--num-elites must be in [1, --num-samples]"),
-        (0 < args.min_std <= args.max_std, "need 0 < --min-std <= --max-std"),
-        (
-            args.constrained_start >= 0 and args.constrained_final >= 0,
-            "--constrained-start and --constrained-final must be >= 0",
-        ),
-        (0 <= args.tau <= 1, "--tau must be in [0, 1]"),
-        (args.num_bins >= 2, "--num-bins must be >= 2"),
-        (
-            MODEL_SIZES[args.model_size]["latent_dim"] % args.simnorm_dim == 0,
-            "--simnorm-dim must divide the latent dim",
-        ),
-        (
-            not (args.finetune or args.eval_only) or args.checkpoint,
-            "--finetune and --eval-only need --checkpoint",
-        ),
-        (not (args.finetune and args.eval_only), "--finetune and --eval-only are exclusive"),
-        (args.dist_timeout > 0, "--dist-timeout must be > 0"),
-        (args.frame_stack >= 1 and args.video_every >= 1, "--frame-stack and --video-every must be >= 1"),
-    ]
-    for ok, message in checks:
+def seed_everything(seed: int):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# torchrun: data parallelism
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Dist:
+    """This process's place in a torchrun job (rank 0 of 1 without torchrun); `group` is the gloo group of the
+    object and flag collectives, set when the job is joined."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    group: object = None
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+SINGLE_PROCESS = Dist()
+
+
+def read_dist() -> Dist:
+    """torchrun's RANK, WORLD_SIZE and LOCAL_RANK, read before anything else (nothing is joined yet)."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size == 1:
+        return SINGLE_PROCESS
+    return Dist(int(os.environ["RANK"]), world_size, int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def join(dist: Dist, args: Args, device: torch.device):
+    """Joins the torchrun job once everything is checked and built: NCCL on CUDA, gloo on the CPU, the collectives'
+    timeout --dist-timeout."""
+    if dist.world_size == 1:
+        return
+    timeout = timedelta(seconds=args.dist_timeout)
+    cuda = device.type == "cuda"
+    torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+    dist.group = torch_dist.new_group(backend="gloo", timeout=timeout) if cuda else torch_dist.group.WORLD
+
+
+def average_gradients(params: list[torch.Tensor], dist: Dist):
+    """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
+    of the batch, so the average is the gradient of the global-batch mean loss (the single-process update)."""
+    if dist.world_size > 1:  # checked first: a single process's compiled update has no graph break here
+        _all_reduce_gradients(params, dist)
+
+
+@torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
+def _all_reduce_gradients(params: list[torch.Tensor], dist: Dist):
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    grads = [p.grad for p in params]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    torch_dist.all_reduce(flat)
+    flat.div_(dist.world_size)
+    for g, mean in zip(grads, flat.split([g.numel() for g in grads]), strict=True):
+        g.copy_(mean.view_as(g))
+
+
+def all_gather_batch(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    """A per-row tensor of the global batch: every rank's rows, concatenated in rank order (no host sync)."""
+    return x if dist.world_size == 1 else _all_gather_rows(x, dist)
+
+
+@torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
+def _all_gather_rows(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
+    torch_dist.all_gather_single(out, x.contiguous())
+    return out
+
+
+def mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:
+    """Scalar metrics averaged over the ranks (one all-reduce; called at log steps only)."""
+    stacked = torch.stack([v.detach().float().reshape(()) for v in values.values()])
+    if dist.world_size > 1:
+        torch_dist.all_reduce(stacked)
+        stacked = stacked / dist.world_size
+    return dict(zip(values, stacked.tolist(), strict=True))
+
+
+def all_ranks(flag: bool, dist: Dist) -> bool:
+    """Whether `flag` holds on every rank (a host flag: one tiny all-reduce on the gloo group)."""
+    if dist.world_size == 1:
+        return bool(flag)
+    t = torch.tensor(int(flag))
+    torch_dist.all_reduce(t, op=torch_dist.ReduceOp.MIN, group=dist.group)
+    return bool(t)
+
+
+def broadcast_object(obj, dist: Dist):
+    """Rank 0's `obj` on every rank."""
+    if dist.world_size == 1:
+        return obj
+    box = [obj]
+    torch_dist.broadcast_object_list(box, src=0, group=dist.group)
+    return box[0]
+
+
+def gather_to_main(obj, dist: Dist) -> list | None:
+    """Every rank's `obj` in rank order on rank 0, None elsewhere."""
+    if dist.world_size == 1:
+        return [obj]
+    out = [None] * dist.world_size if dist.is_main else None
+    torch_dist.gather_object(obj, out, dst=0, group=dist.group)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# CUDA graphs, host-to-device copies
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class CudaGraphed:
+    """`fn(*args)` replayed as one CUDA graph per key: the non-tensor arguments and the tensors' shapes and dtypes.
+
+    The first `warmup` calls of a key run eagerly on a side stream (they create the optimizers' lazy state and the
+    cuBLAS workspaces, and compile under --compile); the next call captures fn on static copies of its tensor
+    arguments and replays the graph, so it updates as any call; later calls copy their tensors into those static
+    inputs and replay. The outputs are the graph's own tensors, overwritten by the next call of the same key: read
+    them before (a planner mean fed back is copied into the static input before the replay overwrites it). fn must
+    update its state in place (a rebound attribute would stay frozen in the graph) and must not sync with the host.
+    Each graph has a memory pool of its own: graphs that share one could hand one graph's live buffers (a gradient
+    another capture freed) to another's outputs; private pools cost memory, not correctness, and need no copies.
+    """
+
+    def __init__(self, fn, warmup: int = 3):
+        self.fn, self.warmup = fn, warmup
+        self.graphs: dict = {}  # key -> (graph, static inputs, static outputs)
+        self.calls: dict = {}  # key -> eager calls so far
+
+    def __call__(self, *args):
+        key = tuple((a.shape, a.dtype) if isinstance(a, torch.Tensor) else a for a in args)
+        if key in self.graphs:
+            graph, static_args, out = self.graphs[key]
+            for static, arg in zip(static_args, args, strict=True):
+                if isinstance(static, torch.Tensor):
+                    static.copy_(arg)
+            graph.replay()
+            return out
+        if self.calls.get(key, 0) < self.warmup:
+            self.calls[key] = self.calls.get(key, 0) + 1
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                out = self.fn(*args)
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        static_args = tuple(a.clone() if isinstance(a, torch.Tensor) else a for a in args)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = self.fn(*static_args)
+        self.graphs[key] = (graph, static_args, out)
+        graph.replay()  # capturing ran nothing: this call's work
+        return out
+
+
+class HostToDevice:
+    """Host observations to the training device, in one place. On CUDA through a pinned buffer and a non-blocking
+    copy (the buffer is rewritten only once the previous copy has read it); elsewhere a copy (the tensor outlives
+    the env's next step). A torch tensor (what an --obs rgb env returns) passes through unchanged."""
+
+    def __init__(self, device):
+        self.device = torch.device(device)
+        self.pinned: torch.Tensor | None = None  # flat, grown to the largest call
+        self.copied = torch.cuda.Event() if self.device.type == "cuda" else None
+
+    def __call__(self, array) -> torch.Tensor:
+        if isinstance(array, torch.Tensor):
+            return array
+        if self.copied is None:
+            return torch.tensor(array, dtype=torch.float32, device=self.device)
+        self.copied.synchronize()  # the last copy out of the buffer is done (returns at once before the first)
+        if self.pinned is None or self.pinned.numel() < array.size:
+            self.pinned = torch.empty(array.size, dtype=torch.float32, pin_memory=True)
+        host = self.pinned[: array.size].view(array.shape)
+        host.numpy()[...] = array
+        out = host.to(self.device, non_blocking=True)
+        self.copied.record()
+        return out
+
+
+def match_capturable(optim: torch.optim.Optimizer, capturable: bool):
+    """A loaded optimizer state takes this run's `capturable` (the checkpoint may come from a run with or without
+    --cudagraphs, and load_state_dict adopts the saved flag): every group's flag, and each step counter where
+    torch.optim keeps it (on the parameter's device when capturable, else on the CPU)."""
+    for group in optim.param_groups:
+        group["capturable"] = capturable
+        for p in group["params"]:
+            state = optim.state.get(p, {})
+            if "step" in state:
+                state["step"] = state["step"].to(p.device if capturable else "cpu", torch.float32)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Validation and the command line
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def validate(args: Args, dist: Dist):
+    """Every range and combination of flags, before anything is built (a one-line ValueError)."""
+    a = args
+    least = dict(total_timesteps=0, utd=0, learning_starts=0, eval_every=0, constrained_start=0)
+    least.update(constrained_final=0, save_every=1, eval_episodes=1, envs_per_task=1, batch_size=1)
+    least.update(
+        buffer_size=1, log_every=1, horizon=1, iterations=1, frame_stack=1, video_every=1, num_bins=2
+    )
+    for name, minimum in least.items():
+        value = getattr(args, name)
+        if value is not None and value < minimum:  # None: the default
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
+    latent_dim = MODEL_SIZES[a.model_size]["latent_dim"]
+    checks = {
+        "--num-pi-trajs must be in [0, --num-samples)": 0 <= a.num_pi_trajs < a.num_samples,
+        "--num-elites must be in [1, --num-samples]": 1 <= a.num_elites <= a.num_samples,
+        "need 0 < --min-std <= --max-std": 0 < a.min_std <= a.max_std,
+        "--tau must be in [0, 1]": 0 <= a.tau <= 1,
+        "--simnorm-dim must divide the latent dim": latent_dim % a.simnorm_dim == 0,
+        "--finetune and --eval-only need --checkpoint": not (a.finetune or a.eval_only) or a.checkpoint,
+        "--finetune and --eval-only are exclusive": not (a.finetune and a.eval_only),
+        "--dist-timeout must be > 0": a.dist_timeout > 0,
+        f"--batch-size {a.batch_size} is not divisible by the {dist.world_size} processes (each rank samples an "
+        "equal share of the global batch)": a.batch_size % dist.world_size == 0,
+    }
+    for message, ok in checks.items():
         if not ok:
             raise ValueError(message)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Main
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def load_checkpoint(
-    path: str,
-    device,
-    args: Args,
-    tasks: list[str],
-    embedding_dim: int,
-    world_size: int = 1,
-    vision_feature_dim: int = 0,
-) -> dict:
-    """A checkpoint that fits this run (one-line ValueError otherwise). latest.pt holds the replay buffer and the
-    resume state; step_N.pt only networks, optimizers, scale and counters (enough to finetune or evaluate). A
-    resume needs the world size the checkpoint was written with (its replay and RNG states are per rank;
-    checkpoints from before torchrun support have none and count as 1); finetuning and evaluation do not."""
-    if not Path(path).is_file():
-        raise ValueError(f"checkpoint '{path}' does not exist")
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
-        valid = isinstance(ckpt, dict) and {"config", "agent", "global_step"} <= set(ckpt)
-    except Exception:  # unreadable or not a torch file
-        valid = False
-    if not valid:
-        raise ValueError(f"'{path}' is not a newt_multitask checkpoint")
-    if ckpt.get("layout") != NET_LAYOUT:
-        raise ValueError(f"'{path}' was written by an older newt_multitask.py (other layer layout)")
-    # "task_encoder": the --embedding flag's former name; OBS_DEFAULTS: what checkpoints before --obs rgb held
-    config = {"embedding": ckpt["config"].get("task_encoder"), **OBS_DEFAULTS, **ckpt["config"]}
-    this_run = {**asdict(args), "embedding_dim": embedding_dim, "vision_feature_dim": vision_feature_dim}
-    for key in CHECKPOINT_KEYS:
-        if key in config and config[key] != this_run[key]:
-            flag = key in asdict(args)
-            hint = f"; pass --{key.replace('_', '-')} {config[key]}" if flag else ""
-            raise ValueError(f"checkpoint has {key}={config[key]!r}, this run {this_run[key]!r}{hint}")
-    if not args.finetune and config["tasks"] != tasks:
-        raise ValueError(
-            f"checkpoint was trained on tasks {config['tasks']}; resume/eval needs the same tasks (use --finetune "
-            "for new tasks)"
-        )
-    if not (args.finetune or args.eval_only) and "buffer" not in ckpt:
-        raise ValueError(
-            f"'{path}' holds no replay buffer (only latest.pt does); resume from checkpoints/latest.pt, or use it "
-            "with --finetune or --eval-only"
-        )
-    written = ckpt.get("world_size", 1)
-    if not (args.finetune or args.eval_only) and written != world_size:
-        how = (
-            "without torchrun (one process)"
-            if written == 1
-            else f"with torchrun --nproc-per-node {written} newt_multitask.py ... ({written} processes in all)"
-        )
-        raise ValueError(
-            f"'{path}' was written with world size {written} and this run has world size {world_size}; resume it "
-            f"{how}, or use it with --finetune or --eval-only"
-        )
-    return ckpt
-
-
-def read_checkpoint(
-    args: Args, device, tasks: list[str], embedding_dim: int, dist: Dist, vision_feature_dim: int = 0
-) -> dict:
-    """load_checkpoint; under torchrun only rank 0 reads the file, and its one-line error or the checkpoint (less
-    the per-rank replay and RNG lists, which rank 0 keeps to scatter) reach every rank, so no other machine needs
-    the file."""
-    if dist.world_size == 1:
-        return load_checkpoint(
-            args.checkpoint, device, args, tasks, embedding_dim, vision_feature_dim=vision_feature_dim
-        )
-    ckpt, error = None, None
-    if dist.is_main:
-        try:  # on the CPU: the objects sent to the other ranks must not name rank 0's GPU
-            ckpt = load_checkpoint(
-                args.checkpoint, "cpu", args, tasks, embedding_dim, dist.world_size, vision_feature_dim
-            )
-        except ValueError as exc:
-            error = str(exc)
-    error = broadcast_object(error, dist)
-    if error is not None:
-        raise ValueError(error)
-    shared = broadcast_object(
-        {k: v for k, v in ckpt.items() if k not in PER_RANK_KEYS} if ckpt else None, dist
-    )
-    return ckpt if dist.is_main else shared
-
-
-def main(args: Args):
-    validate(args)
-    dist = init_distributed(args)
-    try:
-        train(args, dist)
-    finally:
-        if dist.world_size > 1:
-            torch_dist.destroy_process_group()
-
-
-def train(args: Args, dist: Dist):
-    tasks = envs.resolve_tasks(args.suite, args.tasks)
-    if args.cudagraphs and dist.world_size > 1:  # the update's collectives cannot be captured
+def pick_device(args: Args, dist: Dist) -> torch.device:
+    """The training device: under torchrun this process's GPU (LOCAL_RANK). --cudagraphs needs CUDA and one
+    process (the update's collectives cannot be captured)."""
+    if args.cudagraphs and dist.world_size > 1:
         raise ValueError("--cudagraphs runs in one process; under torchrun use --compile")
-    auto = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(auto if args.device == "auto" else args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
+    if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but CUDA is not available; valid: auto, cpu")
-    if device.type == "cuda" and dist.world_size > 1:
-        device = torch.device("cuda", dist.local_rank)
-    if args.cudagraphs and device.type != "cuda":
-        raise ValueError(
-            f"--cudagraphs needs CUDA (this run's device is {device.type}); on CPU use --compile"
-        )
-    torch.set_float32_matmul_precision(args.matmul_precision)
-    if args.batch_size % dist.world_size:
-        raise ValueError(
-            f"--batch-size {args.batch_size} is not divisible by the {dist.world_size} processes (each rank samples "
-            "an equal share of the global batch)"
-        )
-    local_tasks = envs.shard_tasks(
-        len(tasks), dist.rank, dist.world_size
-    )  # more processes than tasks: one line
-    # The task vectors first: a missing optional model fails here, before anything is built, with one line (what
-    # the libraries print on the way, e.g. download retries, is dropped then; on success it is passed on).
+    cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
+    if args.cudagraphs and not cuda:
+        raise ValueError("--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile")
+    if not cuda:
+        return torch.device("cpu")
+    if dist.world_size == 1:
+        return torch.device("cuda")
+    torch.cuda.set_device(dist.local_rank)
+    return torch.device("cuda", dist.local_rank)
+
+
+def free_memory(device: torch.device) -> int:
+    """Bytes free for new allocations: CUDA's free memory, or the kernel's MemAvailable on the CPU."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    with open("/proc/meminfo") as f:
+        fields = dict(line.split(":", 1) for line in f)
+    return int(fields["MemAvailable"].split()[0]) * 1024
+
+
+def quietly(fn, *args, **kwargs):
+    """fn(*args, **kwargs), with what libraries print to stderr on the way passed on only if it succeeds: a missing
+    model's one-line error then stands alone (without, e.g., huggingface_hub's download retries)."""
     captured = io.StringIO()
     with contextlib.redirect_stderr(captured):
-        task_emb = envs.task_embeddings(tasks, args.embedding)
+        out = fn(*args, **kwargs)
     sys.stderr.write(captured.getvalue())
-    embedding_dim = int(task_emb.shape[1])
-    # --obs rgb: the frozen image encoder next (missing weights: one line, before anything is built)
-    vision = load_vision_encoder(args, device)
-    vision_feature_dim = 0 if vision is None else vision.feature_dim
-    rgb_dim = vision_feature_dim * args.frame_stack  # image-feature columns after the state
-    ckpt = None
-    if args.checkpoint:
-        ckpt = read_checkpoint(args, device, tasks, embedding_dim, dist, vision_feature_dim)
-    resume = ckpt is not None and not (args.finetune or args.eval_only)
+    return out
 
-    # The replay must fit before any env is built or stepped. A resumed run keeps its replay layout even when it
-    # extends the budget (the ring then wraps). Under torchrun each rank holds its own envs' share.
-    specs = [envs.TASKS[t] for t in tasks]
-    n_global = len(tasks) * args.envs_per_task  # the envs a single process steps
-    local_lengths = np.repeat([specs[t].episode_length for t in local_tasks], args.envs_per_task).astype(
-        np.int64
-    )
-    obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
-    capacity = ckpt["buffer_capacity"] if resume else min(args.buffer_size, max(args.total_timesteps, 1))
-    buffer_bytes = replay_bytes(capacity, local_lengths, obs_dim + rgb_dim, action_dim, n_global)
-    record_bytes = (obs_dim + rgb_dim + action_dim + 1) * 4  # float32 observation, action, reward
-    if not args.eval_only and buffer_bytes > free_memory(device):
-        raise ValueError(
-            f"the replay buffer needs {buffer_bytes / 1e9:.2f} GB for {capacity:,} transitions but {device} has "
-            f"{free_memory(device) / 1e9:.2f} GB free; lower --buffer-size"
-        )
 
-    random.seed(args.seed + dist.rank)
-    np.random.seed(args.seed + dist.rank)
-    torch.manual_seed(args.seed + dist.rank)
-    # --obs rgb: every env renders its new observation inside each reset and step (infos["rgb"], "final_rgb")
-    shard = dict(rank=dist.rank, world_size=dist.world_size, render_size=envs.RENDER_SIZE if vision else None)
-    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, encoder=args.embedding, **shard)
-    eval_vec = envs.make_multitask_env(
-        tasks, args.seed + EVAL_SEED_OFFSET, args.envs_per_task, encoder=args.embedding, **shard
-    )
-    n = vec.num_envs
-    # Each env's index among all ranks' envs: reset seeds are seed + that index, so every env resets as it would in
-    # a single process (whose vector env gives env j the seed + j).
-    env_index = np.flatnonzero(np.isin(np.repeat(np.arange(len(tasks)), args.envs_per_task), local_tasks))
+# Every flag or value tyro would refuse is refused here first, in one line with exit 2 (an unknown flag with a
+# "did you mean", a value outside a Literal's choices, a number that does not parse); tyro then parses with its
+# console output off, so no box of help text reaches the terminal, whatever COLUMNS or PYTHON_TYRO_UTF8_BOXES say.
 
-    def env_seeds(seed: int) -> list[int]:
-        return [seed + int(j) for j in env_index]
 
-    max_len = int(vec.episode_lengths.max())
-    learning_starts = 5 * n_global * max_len if args.learning_starts is None else args.learning_starts
-    eval_every = 20 * 500 * n_global if args.eval_every is None else args.eval_every
-    save_every = args.save_every or (5 * eval_every if eval_every else args.total_timesteps or 1)
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
-    if args.run_dir:
-        run_dir = Path(args.run_dir)
-    elif resume or args.eval_only:
-        run_dir = Path(args.checkpoint).resolve().parent.parent
-    else:
-        label = (
-            args.suite if args.tasks is None else "-".join(tasks) if len(tasks) <= 2 else f"{len(tasks)}tasks"
-        )
-        run_dir = Path("runs") / f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
-    run_dir = Path(broadcast_object(str(run_dir), dist))  # rank 0's clock names it
-    if dist.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
 
-    agent = Agent(args, vec, device, dist, rgb_dim)
-    observer = Observer(device, vision, n, args.frame_stack)
-    eval_observer = Observer(device, vision, eval_vec.num_envs, args.frame_stack)
-    if ckpt is not None:
-        try:
-            agent.load_state_dict(ckpt["agent"], weights_only=args.finetune)
-        except RuntimeError as exc:
-            raise ValueError(
-                f"checkpoint networks do not fit this configuration ({str(exc).splitlines()[0]})"
-            ) from None
-    broadcast_state(agent.tensors(), dist)  # each rank initialised from its own seed; rank 0's weights win
-    num_params = sum(p.numel() for p in agent.model.parameters() if p.requires_grad)
-    log = print if dist.is_main else lambda *_: None  # other ranks print only errors
-    log(
-        f"newt: {len(tasks)} tasks, {n_global} envs, model {args.model_size} ({num_params / 1e6:.2f}M params), "
-        f"device {device}, run dir {run_dir}"
-    )
-    if dist.world_size > 1:
-        log(
-            f"torchrun: {dist.world_size} processes, {n} envs on rank 0 (task i on rank i mod {dist.world_size}), "
-            f"{args.batch_size // dist.world_size} of every {args.batch_size} windows from each rank's replay"
-        )
-    log(f"task embedding: {args.embedding} ({embedding_dim}-d)")
-    if vision is not None:
-        log(
-            f"observations: rgb: state ({obs_dim} of {envs.MAX_OBS_DIM} dims) + {args.frame_stack} x "
-            f"{vision_feature_dim}-d CLS features of {vision.name} ({vision.num_parameters:,} params, frozen) on "
-            f"{device}, {envs.RENDER_SIZE}x{envs.RENDER_SIZE} frames encoded once per env step"
-        )
-    tb_video = args.capture_video and tensorboard_video_available()
-    if args.capture_video and not tb_video:
-        log(
-            "--capture-video: MP4 files only; TensorBoard's add_video needs moviepy 1.x (pip install "
-            "moviepy==1.0.3)"
-        )
-    if not args.eval_only:
-        held = f": {capacity:,} transitions"
-        if dist.world_size > 1:  # each rank sizes and checks its own
-            held = (
-                f" per rank: {capacity * n // n_global:,} of {capacity:,} transitions on rank 0 ({n} of "
-                f"{n_global} envs)"
-            )
-        log(
-            f"replay{held}, {buffer_bytes:,} bytes ({buffer_bytes / 1e9:.2f} GB) on {device}; observations stored "
-            f"at {obs_dim} of {envs.MAX_OBS_DIM} dims, actions at {action_dim} of {envs.MAX_ACTION_DIM}; "
-            f"sampling {args.sampling}; {record_bytes:,} bytes per transition ({obs_dim + rgb_dim} observation "
-            f"floats{f', {rgb_dim} of them image features' if rgb_dim else ''})"
-        )
-
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
-    writer = eval_log = None
-    if dist.is_main:  # rank 0 alone writes files
-        meta = run_metadata(args, device, tasks)
-        meta.update(
-            learning_starts=learning_starts,
-            eval_every=eval_every,
-            save_every=save_every,
-            num_params=num_params,
-            embedding_dim=embedding_dim,
-            buffer_capacity=capacity,
-            buffer_bytes=buffer_bytes,
-            world_size=dist.world_size,
-            bytes_per_transition=record_bytes,
-            vision_model_name=None if vision is None else vision.name,
-            vision_num_parameters=None if vision is None else vision.num_parameters,
-            vision_feature_dim=None if vision is None else vision_feature_dim,
-        )
-        if not args.eval_only:
-            (run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
-        if args.track:
+def check_flags(argv: list[str]) -> None:
+    """Exits 2 with one line at the first flag or value of argv that Args does not take."""
+    hints = typing.get_type_hints(Args)
+    kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
+    switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
+    switches |= {"--no-" + flag[2:] for flag in switches}
+    for i, token in enumerate(argv):
+        if not token.startswith("--") or token == "--help":
+            continue
+        flag, _, value = token.partition("=")
+        flag = flag.replace("_", "-")
+        if flag not in kinds and flag not in switches:
+            close = difflib.get_close_matches(flag, [*kinds, *switches], n=1)
+            fail(f"unknown flag {flag}{f'; did you mean {close[0]}?' if close else ''} (see --help)")
+        if flag in switches:
+            continue
+        kind, value = kinds[flag], value or (argv[i + 1] if i + 1 < len(argv) else "")
+        if type(None) in typing.get_args(kind):  # X | None also takes "None"
+            if value == "None":
+                continue
+            kind = next(t for t in typing.get_args(kind) if t is not type(None))
+        choices = typing.get_args(kind) if typing.get_origin(kind) is Literal else None
+        if kind is bool:  # bool | None takes a value
+            choices = ("True", "False")
+        if choices and value not in choices:
+            fail(f"invalid {flag} '{value}'; valid: {', '.join(map(str, choices))}")
+        if kind in (int, float):
             try:
-                import wandb
-            except ImportError:
-                raise ValueError("--track needs Weights & Biases: pip install wandb") from None
-            wandb.init(project=args.wandb_project, config=meta, name=run_dir.name, sync_tensorboard=True)
-        writer = SummaryWriter(str(run_dir))
-        eval_log = CsvLog(
-            run_dir / "eval.csv",
-            ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"],
-        )
-    start_time = time.time()
-    global_step, num_updates, utd_tokens, wallclock_offset = 0, 0, 0.0, 0.0
-    if resume:
-        global_step, num_updates = ckpt["global_step"], ckpt["num_updates"]
-        utd_tokens, wallclock_offset = ckpt["utd_tokens"], ckpt["wallclock_s"]
+                kind(value.replace("_", ""))
+            except ValueError:
+                fail(f"{flag} takes {'an integer' if kind is int else 'a number'}, got '{value}'")
 
-    def write_videos(step: int, videos: dict[str, bytes]):
-        """runs/<run>/videos/<task>/step_N.mp4 (rank 0), and each to TensorBoard (a GIF, when moviepy allows) and
-        wandb (the MP4) when they are on."""
-        for name in [t for t in tasks if t in videos]:
-            path = run_dir / "videos" / name / f"step_{step}.mp4"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(videos[name])
-            if tb_video:
-                import imageio
 
-                frames = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
-                writer.add_video(f"videos/{name}", frames.transpose(0, 3, 1, 2)[None], step, fps=VIDEO_FPS)
-            if args.track:
-                import wandb
-
-                wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4")})
-
-    evaluations = 0
-
-    def run_eval(step: int) -> float:
-        """Every rank evaluates its own tasks; rank 0 writes all rows in task-list order and returns the average
-        score over all tasks (NaN on the other ranks). With --capture-video (every --video-every-th evaluation)
-        each rank records and encodes its own tasks' videos and rank 0 writes the gathered MP4s."""
-        nonlocal evaluations
-        videos = {} if args.capture_video and evaluations % args.video_every == 0 else None
-        evaluations += 1
-        seed = args.seed + EVAL_SEED_OFFSET + step
-        rows = evaluate(
-            agent,
-            eval_vec,
-            args.eval_episodes,
-            env_seeds(seed),
-            step,
-            args.mpc and step > 0,
-            eval_observer,
-            videos,
-        )
-        gathered = gather_object((rows, videos), dist)
-        if not dist.is_main:
-            return float("nan")
-        rows = sorted((r for part, _ in gathered for r in part), key=lambda r: tasks.index(r["task"]))
-        if videos is not None:
-            write_videos(step, {name: mp4 for _, part in gathered for name, mp4 in part.items()})
-        wall = wallclock_offset + time.time() - start_time
-        for r in rows:
-            eval_log.write(
-                [
-                    step,
-                    f"{wall:.1f}",
-                    r["task"],
-                    r["suite"],
-                    fmt(r["episode_return"]),
-                    fmt(r["score"]),
-                    fmt(r["success"]),
-                ]
-            )
-            writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
-            writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
-        for suite in sorted({r["suite"] for r in rows}):
-            writer.add_scalar(
-                f"eval/suite_score/{suite}", np.mean([r["score"] for r in rows if r["suite"] == suite]), step
-            )
-        avg = float(np.mean([r["score"] for r in rows]))
-        writer.add_scalar("eval/avg_score", avg, step)
-        return avg
-
-    if args.eval_only:
-        avg = run_eval(ckpt["global_step"])
-        log(f"final: step={ckpt['global_step']} avg_score={avg:.3f}")
-        return
-
-    buffer = EpisodeReplay(
-        capacity,
-        vec.task_ids,
-        vec.episode_lengths,
-        obs_dim,
-        action_dim,
-        args.horizon,
-        device,
-        args.sampling,
-        total_envs=n_global,
-        feature_dim=rgb_dim,
-    )
-    train_scores = deque(maxlen=max(n, 10))  # this rank's (rank 0's in the progress bar)
-    if resume:
-        if dist.world_size == 1:
-            mine = {k: ckpt[k] for k in PER_RANK_KEYS}
-        else:  # rank 0 read the file: each rank gets its own replay and RNG states
-            mine = scatter_object(
-                [{k: ckpt[k][r] for k in PER_RANK_KEYS} for r in range(dist.world_size)]
-                if dist.is_main
-                else None,
-                dist,
-            )
-        try:
-            buffer.load_state_dict(mine["buffer"])
-        except (ValueError, RuntimeError) as exc:
-            raise ValueError(str(exc).splitlines()[0]) from None
-        if dist.is_main:
-            train_scores.extend(ckpt["train_scores"])
-        set_rng_state(mine["rng"])
-        del mine
-    train_log = None
-    if dist.is_main:
-        train_log = CsvLog(
-            run_dir / "train.csv", ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
-        )
-    # The probe: every task's states, held by rank 0 (the metrics are computed there); `probe_drawn` on every rank.
-    probe = ckpt.get("probe") if resume else None
-    probe_drawn = probe is not None
-    probe = None if probe is None or not dist.is_main else tuple(x.to(device) for x in probe)
-
-    def run_repr(step: int):
-        """Draw the probe once (first evaluation past seeding with data for every task: each rank draws its own
-        tasks' states, rank 0 gathers them in task order), then log its metrics (rank 0)."""
-        nonlocal probe, probe_drawn
-        if not probe_drawn and step >= learning_starts:
-            local = draw_probe(buffer, vec.task_ids, args.probe_size, args.seed + EVAL_SEED_OFFSET)
-            probe_drawn = all_ranks(local is not None, dist)
-            if probe_drawn:
-                parts = gather_object(tuple(x.cpu() for x in local), dist)
-                if dist.is_main:
-                    obs, task = (torch.cat(xs) for xs in zip(*parts, strict=True))
-                    order = torch.argsort(task, stable=True)  # a single process's order: task by task
-                    probe = (obs[order].to(device), task[order].to(device))
-        if not (probe_drawn and dist.is_main):
-            return
-        values, _ = probe_metrics(agent.model, *probe)
-        for k, v in values.items():
-            writer.add_scalar(f"repr/{k}", v, step)
-        wall = wallclock_offset + time.time() - start_time
-        train_log.write(
-            [step, f"{wall:.1f}", "", "", *[""] * len(TRAIN_METRICS), *[fmt(values[k]) for k in REPR_METRICS]]
-        )
-
-    def checkpoint(step: int):
-        """step_N.pt: networks, optimizers, scale and counters; latest.pt adds what a resume needs (the replay).
-        Under torchrun every rank's replay and RNG states are gathered to rank 0, which writes both files."""
-        rank_states = None
-        if dist.world_size > 1:
-            rank_states = gather_object(
-                {"buffer": buffer.state_dict(), "rng": rng_state(all_devices=False)}, dist
-            )
-        if not dist.is_main:
-            return
-        state = {
-            "config": {
-                **asdict(args),
-                "tasks": tasks,
-                "embedding_dim": embedding_dim,
-                "vision_feature_dim": vision_feature_dim,
-            },
-            "layout": NET_LAYOUT,
-            "world_size": dist.world_size,
-            "global_step": step,
-            "num_updates": num_updates,
-            "utd_tokens": utd_tokens,
-            "wallclock_s": wallclock_offset + time.time() - start_time,
-        }
-        resume_state = {
-            "rng": rng_state(),
-            "buffer_capacity": capacity,
-            "train_scores": list(train_scores),
-            "probe": None if probe is None else tuple(x.cpu() for x in probe),
-        }
-        step_state, latest_state = checkpoint_states(agent, buffer, state, resume_state, rank_states)
-        save_checkpoint(run_dir / "checkpoints" / f"step_{step}.pt", step_state)
-        save_checkpoint(run_dir / "checkpoints" / "latest.pt", latest_state)
-
-    last_avg, last_eval_step = (float("nan"), -1) if resume else (run_eval(global_step), global_step)
-    obs, infos = vec.reset(seed=env_seeds(args.seed + global_step))
-    obs_t = observer.reset(obs, infos)
-    buffer.start(obs_t)
-    task = torch.as_tensor(vec.task_ids, device=device)
-    masks = vec.action_masks[vec.task_ids]
-    prev_mean = torch.zeros(n, args.horizon, envs.MAX_ACTION_DIM, device=device)
-    is_first = torch.ones(n, dtype=torch.bool, device=device)
-    pi_weight = torch.zeros((), device=device)
-    metrics, next_log = None, (global_step // args.log_every + 1) * args.log_every
-    next_eval = (global_step // eval_every + 1) * eval_every if eval_every else None
-    next_save = (global_step // save_every + 1) * save_every
-    # Updates start when every rank's replay holds a window (asked of the ranks until it does: readiness never
-    # reverts), so all ranks update at the same vector steps.
-    all_ready = False
-    sps_step, sps_time = global_step, time.time()
-    bar = tqdm(
-        total=args.total_timesteps,
-        initial=global_step,
-        unit="step",
-        dynamic_ncols=True,
-        disable=not dist.is_main,
-    )
-    while global_step < args.total_timesteps:
-        if global_step < learning_starts and not args.finetune:
-            actions = np.random.uniform(-1, 1, (n, envs.MAX_ACTION_DIM)).astype(np.float32)
-        else:
-            pi_weight.fill_(agent.pi_weight(global_step))
-            use_plan = args.mpc and global_step >= learning_starts
-            action, prev_mean = agent.act(obs_t, task, prev_mean, is_first, pi_weight, True, use_plan)
-            actions = action.cpu().numpy()
-        next_obs, rewards, term, trunc, infos = vec.step(actions)
-        done = term | trunc
-        next_t, last_t = observer.step(next_obs, infos, done)  # last: the final observation where done
-        buffer.add(last_t, actions * masks, rewards, done, next_t)
-        for i in np.flatnonzero(done):
-            train_scores.append(float(infos["final_info"]["score"][i]))
-        is_first = torch.as_tensor(done, device=device)
-        obs_t = next_t
-        global_step += n_global
-        bar.update(n_global)
-
-        if global_step >= learning_starts:
-            all_ready = all_ready or all_ranks(buffer.ready, dist)
-            if all_ready:
-                utd_tokens += n_global * args.utd
-                for _ in range(int(utd_tokens)):
-                    metrics = agent.update(*buffer.sample(args.batch_size // dist.world_size))
-                    num_updates += 1
-                utd_tokens -= int(utd_tokens)
-
-        if global_step >= next_log:
-            next_log += args.log_every
-            values = mean_over_ranks(metrics, dist) if metrics is not None else {}
-            if dist.is_main:
-                sps = (global_step - sps_step) / max(time.time() - sps_time, 1e-9)
-                sps_step, sps_time = global_step, time.time()
-                avg_score = float(np.mean(train_scores)) if train_scores else float("nan")
-                writer.add_scalar("charts/sps", sps, global_step)
-                writer.add_scalar("charts/avg_score", avg_score, global_step)
-                writer.add_scalar("charts/num_updates", num_updates, global_step)
-                for k, v in values.items():
-                    writer.add_scalar(
-                        f"charts/{k}" if k in ("q_mean", "pi_scale", "pi_entropy") else f"losses/{k}",
-                        v,
-                        global_step,
-                    )
-                train_log.write(
-                    [
-                        global_step,
-                        f"{wallclock_offset + time.time() - start_time:.1f}",
-                        f"{sps:.1f}",
-                        fmt(avg_score),
-                        *[fmt(values.get(k)) for k in TRAIN_METRICS],
-                        *[""] * len(REPR_METRICS),
-                    ]
-                )
-                bar.set_postfix(sps=f"{sps:.0f}", score=f"{last_avg:.3f}")
-        if next_eval is not None and global_step >= next_eval:
-            next_eval += eval_every
-            last_avg, last_eval_step = run_eval(global_step), global_step
-            run_repr(global_step)
-            bar.set_postfix(score=f"{last_avg:.3f}")
-        if global_step >= next_save and global_step < args.total_timesteps:
-            next_save += save_every
-            checkpoint(global_step)
-    bar.close()
-    if last_eval_step != global_step:
-        last_avg = run_eval(global_step)
-        run_repr(global_step)
-    if args.save_features and probe is not None:  # rank 0
-        z = probe_metrics(agent.model, *probe)[1]
-        np.savez(
-            run_dir / "features.npz",
-            z=z.float().cpu().numpy(),
-            task_ids=probe[1].cpu().numpy().astype(np.int64),
-            task_names=np.array(tasks, dtype=str),
-        )
-    checkpoint(global_step)
-    if dist.world_size > 1:
-        if not weights_identical(agent.tensors(), dist):
-            raise ValueError(
-                f"the {dist.world_size} ranks' network weights diverged (compared with rank 0's)"
-            )
-        log(f"weights identical on all {dist.world_size} ranks")
-    if writer is not None:
-        writer.close()
-    vec.close()
-    eval_vec.close()
-    log(f"final: step={global_step} avg_score={last_avg:.3f}")
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The command line as Args."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    check_flags(argv)
+    try:  # tyro prints --help; its errors are the ones check_flags did not foresee
+        return tyro.cli(Args, args=argv, console_outputs={"-h", "--help"} & set(argv) != set())
+    except SystemExit as e:
+        if e.code:
+            fail(f"cannot parse the command line '{' '.join(argv)}' (see --help)")
+        raise
 
 
 if __name__ == "__main__":
-    cli_args = parse_args()
-    try:
-        main(cli_args)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    main()

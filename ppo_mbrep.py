@@ -1,159 +1,82 @@
 """PPO with and without a model-based representation, at four network sizes (single task, gymnasium MuJoCo).
 
-The first experiment of the paper (its Figure 1): standard PPO against PPO whose actor and critic read a
-latent state z = phi(s) trained with predictive (model-based) objectives, as MR.Q's encoder is
-(Fujimoto et al., 2025, "Towards General-Purpose Model-Free Reinforcement Learning").
-
-Plain PPO (`--no-mb-rep` and the other defaults) computes what CleanRL's `ppo_continuous_action.py` computes
-(Huang et al., 2022, "The 37 Implementation Details of PPO"; CleanRL master, written for gymnasium 0.29.1,
-and its gymnasium-1.x port, vwxyzjn/cleanrl PR #516, which uses SAME_STEP autoreset as this file does).
-Checked on CPU: with the same seed and flags, the weights after training are bitwise equal to those
-PR #516's script saves when run on this project's gymnasium 1.4 (given the observation space its
-TransformObservation call lacks, below), on Hopper-v4 (2 envs x 256 steps x 3 iterations, terminations)
-and HalfCheetah-v4 (1100 steps x 2 iterations: a truncation and a remainder minibatch). What is matched:
-
-- Each sub-env is gymnasium's `gym.make(env_id)` wrapped, innermost first, in FlattenObservation,
-  RecordEpisodeStatistics, ClipAction, NormalizeObservation, TransformObservation (clip to +-10),
-  NormalizeReward(gamma) and TransformReward (clip to +-10): gymnasium's single-env wrappers, so every
-  sub-env keeps its own statistics, inside a SyncVectorEnv with SAME_STEP autoreset (a finished sub-env is
-  reset within the same `step`; the returned observation is the new episode's, infos["final_obs"] the last
-  one). The sampled action is stored unclipped; ClipAction clips what the simulator gets.
-- Observation statistics (running mean/variance, Chan et al.'s parallel update from mean 0, variance 1,
-  count 1e-4) are updated with every observation a sub-env's wrapper sees, before it is normalised:
-  the first reset observation, each step's observation and, at an episode end, both the final observation
-  and the next episode's reset observation (the autoreset passes through the wrappers).
-  o' = clip(float32((o - mean) / sqrt(var + 1e-8)), -10, 10).
-- Reward scaling, per sub-env: G <- gamma (1 - term_t) G + r_t, with term_t the current step's termination;
-  the return statistics are updated with G every step, then r' = clip(r_t / sqrt(var_G + 1e-8), -10, 10).
-  G is never reset on a truncation or a reset, and a terminal step leaves G = r_t, which the next episode
-  carries on from. gymnasium 0.29.1 (CleanRL master's pin) and 1.4 agree on this; gym's wrapper, which
-  CleanRL's first versions used, and early gymnasium releases instead set G = 0 after every termination or
-  truncation, after scaling the reward.
-- done = term | trunc. By default a truncation is treated as a termination: no bootstrap from the final
-  observation, exactly as CleanRL (`--bootstrap-truncation` changes this, below).
-- GAE(lambda) over the rollout, returns R = A + V; each epoch reshuffles the flat batch index with numpy's
-  global RNG (`np.random.shuffle`, the same array shuffled again each epoch) and takes minibatches of
-  batch_size // num_minibatches in order (a remainder forms a last, smaller minibatch); advantages are
-  normalised per minibatch (unbiased std + 1e-8); the clipped surrogate, the clipped value loss and the
-  entropy bonus are summed; the global gradient norm is clipped to 0.5; Adam (eps 1e-5); the learning rate
-  is frac * lr with frac = 1 - (iteration - 1) / num_iterations; with --target-kl the epochs stop once the
-  last minibatch's approximate KL exceeds it. num_iterations = total_timesteps // (num_envs * num_steps).
-- Networks: separate actor and critic Tanh MLPs (64x64 at `small`), orthogonal initialisation (gain sqrt 2,
-  heads 0.01 and 1.0), a state-independent log-std initialised to 0, built in CleanRL's order (critic
-  first) so that a seed gives the same initial weights. Seeding as CleanRL: python, numpy and torch with
-  --seed, cudnn deterministic, sub-env i reset with seed + i.
-
-gymnasium 1.4 also has vector wrappers (`gymnasium.wrappers.vector.NormalizeObservation` /
-`NormalizeReward`) that keep one set of statistics for all sub-envs, update them with the whole batch and,
-under SAME_STEP autoreset, see only the observations `step` returns, so they never update with (nor
-normalise) a final observation. CleanRL does not use them and neither does this file. gymnasium 1.4
-requires TransformObservation's observation-space argument, which CleanRL's call omits; the clip does not
-change the space, so it is passed unchanged (no numerical effect).
-
-What differs from CleanRL's script, exactly:
-
-- `--bootstrap-truncation` (off by default): a truncated step is bootstrapped from V(final_obs), the
-  wrapper-normalised infos["final_obs"]; only a termination is terminal; the GAE recursion still never
-  crosses the reset step.
-- Evaluation: CleanRL's training script does not evaluate (its optional post-training `cleanrl_utils`
-  evaluation rebuilds the wrapped env with fresh, updating statistics and samples stochastic actions).
-  Here evaluations run at step 0, every --eval-every steps and at the end, on separate envs without the
-  normalisers: the deterministic mean action clipped to the action bounds, observations normalised with
-  the training statistics frozen (the sub-envs' statistics merged by Chan's formula, which for --num-envs 1
-  are sub-env 0's own), raw (unscaled) episode returns. Evaluation draws from no global RNG, so it does not
-  change training.
-- Logging: train.csv and TensorBoard `losses/` hold means over all minibatches of an update (CleanRL logs
-  the last minibatch's values and the mean clipfrac); steps/s leaves out the step-0 evaluation.
-- Checkpoints (CleanRL saves only the final weights): networks, optimisers, RNG states and every sub-env's
-  wrapper state (observation and return statistics, the accumulator G). A resume resets the envs, since
-  simulator states are not saved: episodes in progress are cut and the reset observations enter the
-  statistics, as any reset's do.
-- Input checks: a configuration whose minibatches would hold fewer than 2 samples is refused (CleanRL
-  would normalise a single advantage into NaN); `--device` replaces CleanRL's `--cuda`.
+The first experiment of Fujimoto et al. (2025, "Towards General-Purpose Model-Free Reinforcement Learning",
+Figure 1): PPO against PPO whose actor and critic read z = phi(s) trained with MR.Q's predictive objectives.
+Plain PPO (`--no-mb-rep`, the default) computes what CleanRL's `ppo_continuous_action.py` computes (Huang et
+al., 2022, "The 37 Implementation Details of PPO"; vwxyzjn/cleanrl PR #516, its gymnasium-1.x port, SAME_STEP
+autoreset): on CPU a seed and the same flags give weights bitwise equal to PR #516's on gymnasium 1.4 (checked
+on Hopper-v4 with terminations, HalfCheetah-v4 with a truncation and a remainder minibatch). Shared with it:
+each sub-env's own wrappers (observation normalisation, return-based reward scaling, both clipped to +-10;
+`make_env` says what their statistics see), the sampled action stored unclipped, a truncation ending the
+return as a termination does, GAE(lambda), one index array reshuffled each epoch by numpy's global RNG and
+cut into minibatches of batch // num_minibatches (a remainder last), advantages normalised per minibatch
+(unbiased std + 1e-8), the global grad-norm clip, Adam (eps 1e-5), the linear learning-rate anneal,
+--target-kl on the last minibatch, separate Tanh MLPs with orthogonal init built critic first, the seeding.
 
 PPO losses on a minibatch (ratio rho = pi(a|s) / pi_old(a|s), A normalised per minibatch):
 
     L_pi = mean(max(-A rho, -A clip(rho, 1 - eps, 1 + eps)))
-    L_V  = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2))     (--clip-vloss)
+    L_V  = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2))   (--clip-vloss)
     L    = L_pi - c_ent H[pi] + c_V L_V
-    delta_t = r_t + gamma (1 - done_t) V(s_{t+1}) - V(s_t)                                    (default, CleanRL)
-    delta_t = r_t + gamma (1 - term_t) V'_{t+1} - V(s_t),  V'_{t+1} = V(final_obs_t) if trunc_t else V(s_{t+1})
-                                                                                       (--bootstrap-truncation)
-    A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},    R_t = A_t + V(s_t)
+    delta_t = r_t + gamma (1 - done_t) V(s_{t+1}) - V(s_t)                            (default, CleanRL)
+    delta_t = r_t + gamma (1 - term_t) V'_{t+1} - V(s_t)                              (--bootstrap-truncation)
+    A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},   R_t = A_t + V(s_t)
 
-(s_{t+1} is the observation `step` returned, the next episode's first one where step t ended an episode;
-r_t is the scaled reward.)
+(s_{t+1} is the observation `step` returned: the next episode's first where step t ended one; V'_{t+1} is
+V(final_obs_t) where step t was truncated and V(s_{t+1}) elsewhere; r_t is the scaled reward.)
+`--mb-rep` puts MR.Q's state encoder z = phi(s) (Linear-LayerNorm-ELU, twice) under both heads and trains it
+with an action embedding z_a = ELU(W a) and a latent model g(z, z_a) -> (z', r, d), unrolled on its own
+predictions over windows of H rollout steps against an EMA target encoder phi_bar, masked after episode ends:
 
-`--mb-rep` adds an encoder z = phi(s) (Linear-LayerNorm-ELU, twice, as MR.Q's state encoder) read by the
-actor and critic heads, an action embedding z_a = ELU(W a) and a latent model g(z, z_a) -> (z', r, d).
-On windows of H consecutive rollout steps (s_0, a_0..a_{H-1}, r, term, done, s'_1..s'_H) it unrolls the
-model on its own predictions, against an EMA target encoder phi_bar, masking steps after an episode end:
+    z_0 = phi(s_0);  (z_{i+1}, r^_i, d^_i) = g(z_i, a_i);  m_0 = 1,  m_{i+1} = m_i (1 - done_i)
+    L_rep = sum_i mean_B m_i [|z_{i+1} - phi_bar(s'_{i+1})|^2/dim z + 0.1 (r^_i - r_i)^2 + 0.1 (d^_i - t_i)^2]
 
-    z_0 = phi(s_0);  (z_{i+1}, r_i^, d_i^) = g(z_i, a_i);  m_0 = 1, m_{i+1} = m_i (1 - done_i)
-    L_rep = sum_i mean_B m_i [ 1.0 |z_{i+1} - phi_bar(s'_{i+1})|^2 / dim(z) + 0.1 (r_i^ - r_i)^2 + 0.1 (d_i^ - term_i)^2 ]
+(MR.Q's weights; t = termination; s'_i is the wrapper-normalised final observation at an episode end; the
+scaled reward is regressed, not two-hot classified: it is clipped to +-10 and near unit variance.)
+`--rep-optimizer separate` (default, as MR.Q) trains phi and g with their own Adam on L_rep alone and gives
+the heads z.detach(): summed under PPO's global norm clip, the representation gradient would decide how far
+the policy moves. `joint` adds --rep-coef * L_rep to the PPO loss under one optimiser. One representation
+update per PPO minibatch, on as many windows of the rollout; phi_bar <- lerp(phi_bar, phi, --rep-tau) after.
 
-(weights 1 / 0.1 / 0.1 as MR.Q; r is the scaled reward PPO trains on, predicted by regression rather than
-MR.Q's two-hot classification because scaled rewards are clipped to +-10 and near unit variance).
-`--rep-optimizer separate` (default) trains phi and g with their own Adam on L_rep only and gives the heads
-z.detach(), as MR.Q does (value and policy never shape its encoder). It is the default because summing the
-losses under PPO's global norm clip (0.5) lets the representation gradient decide how far the policy moves.
-`--rep-optimizer joint` adds `--rep-coef * L_rep` to the PPO loss under one optimiser and lets the PPO
-gradient reach phi as well. One representation update per PPO minibatch, on as many windows as the
-minibatch has samples, drawn from the current rollout; phi_bar <- lerp(phi_bar, phi, --rep-tau) after each.
-The environment pipeline, the PPO update and the evaluation are the same in both modes; the
-representation's successor targets s'_i are the wrapper-normalised final observations at episode ends.
+Sizes (`--model-size`): actor and critic trunks of `layers` Tanh layers of width `hidden` in both modes; z,
+the encoder and the latent model are `latent` wide (the action embedding latent/2). Parameters, printed at
+start (HalfCheetah-v4: obs 17, action 6; Humanoid-v4: obs 376, action 17; under --mb-rep the heads read z):
 
-Model sizes (`--model-size`; the actor and critic trunks are identical in both modes: `layers` Tanh layers
-of width `hidden` each; `latent` is the width of z, of the encoder and of the latent model, whose action
-embedding has latent/2 units). Parameters (HalfCheetah-v4: obs 17, action 6; Humanoid-v4: obs 376, action 17),
-printed at start:
+| size   | hidden x layers | latent | HalfCheetah | --mb-rep (encoder + model) | Humanoid | --mb-rep |
+|--------|-----------------|--------|-------------|----------------------------|----------|----------|
+| small  | 64 x 2          | 64     | 11.1k       | 37.8k (20.7k)              | 57.8k    | 61.9k    |
+| medium | 128 x 2         | 128    | 38.5k       | 145.2k (78.3k)             | 131.9k   | 193.3k   |
+| large  | 256 x 2         | 256    | 142.6k      | 569.0k (304.0k)            | 329.3k   | 665.1k   |
+| xlarge | 512 x 2         | 512    | 547.3k      | 2.25M (1.20M)              | 920.6k   | 2.44M    |
 
-| size   | hidden | layers | latent | HalfCheetah plain | HalfCheetah --mb-rep (encoder + model) | Humanoid plain | Humanoid --mb-rep |
-|--------|--------|--------|--------|-------------------|----------------------------------------|----------------|-------------------|
-| small  | 64     | 2      | 64     | 11.1k             | 37.8k (20.7k)                          | 57.8k          | 61.9k             |
-| medium | 128    | 2      | 128    | 38.5k             | 145.2k (78.3k)                         | 131.9k         | 193.3k            |
-| large  | 256    | 2      | 256    | 142.6k            | 569.0k (304.0k)                        | 329.3k         | 665.1k            |
-| xlarge | 512    | 2      | 512    | 547.3k            | 2.25M (1.20M)                          | 920.6k         | 2.44M             |
+| flag (default: CleanRL's unless marked) | | flag | | flag | |
+|---|---|---|---|---|---|
+| --num-envs | 1 | --num-steps | 2048 | --total-timesteps | 1,000,000 |
+| --learning-rate | 3e-4 | --anneal-lr | True (linear to 0) | --gamma / --gae-lambda | 0.99 / 0.95 |
+| --num-minibatches | 32 | --update-epochs | 10 | --norm-adv | True |
+| --clip-coef | 0.2 | --clip-vloss | True | --ent-coef / --vf-coef | 0.0 / 0.5 |
+| --max-grad-norm | 0.5 | --target-kl | None | --bootstrap-truncation | False |
+| --rep-horizon | 5 (MR.Q enc_horizon) | --rep-lr | 3e-4 (this project) | --rep-tau | 0.01 (ScaleMRL EMA) |
+| --eval-every | 50,000 (this project) | --eval-episodes | 10 (MR.Q) | | |
 
-Doubling the width roughly quadruples the hidden layers' parameters (3.5-4x per step on HalfCheetah); on
-Humanoid the input layer dominates the small sizes, so plain PPO grows 2.3-2.8x per step there. Under --mb-rep
-the heads read the latent instead of the state, so their first layer has latent instead of obs inputs.
-
-Default hyperparameters (source: CleanRL `ppo_continuous_action.py` unless marked):
-
-| flag | default | | flag | default |
-|---|---|---|---|---|
-| --num-envs | 1 | | --clip-coef | 0.2 |
-| --num-steps | 2048 | | --clip-vloss | True |
-| --learning-rate | 3e-4 (Adam, eps 1e-5) | | --ent-coef | 0.0 |
-| --anneal-lr | True (linear to 0) | | --vf-coef | 0.5 |
-| --gamma | 0.99 | | --max-grad-norm | 0.5 |
-| --gae-lambda | 0.95 | | --target-kl | None |
-| --num-minibatches | 32 | | --total-timesteps | 1,000,000 |
-| --update-epochs | 10 | | --rep-horizon | 5 (MR.Q enc_horizon) |
-| --norm-adv | True | | --rep-lr / --rep-tau | 3e-4 (this project) / 0.01 (ScaleMRL EMA) |
-| --eval-every | 50,000 (this project) | | --eval-episodes | 10 (MR.Q) |
-| --bootstrap-truncation | False (= CleanRL) | | | |
-
-Outputs (run dir): config.json, eval.csv (`step,wallclock_s,task,suite,episode_return,score,success`; task =
-env id; score = MMBench score for the two gym envs whose protocol MMBench keeps exactly, HalfCheetah-v4 ->
-clip(R,0,15000)/15000 and Reacher-v4 -> 1 + clip(R,-50,0)/50, suite "mujoco"; otherwise suite "gym" and score
-empty), train.csv, TensorBoard, checkpoints/{latest,step_N}.pt (networks, optimisers, every sub-env's
-normalisation state, counters, RNG states; a resume needs the same --num-envs and resets the envs). The last
-line printed is `final: step=<N> avg_score=<X.XXX>` where avg_score is the MMBench score when the env has one
-and the mean evaluation return otherwise.
-
-Usage: python ppo_mbrep.py --env-id Humanoid-v4 --model-size large --mb-rep
+Deliberate deviations from CleanRL's script:
+- `--bootstrap-truncation` (off): a truncated step bootstraps from V(final_obs); GAE still stops at the reset.
+- Evaluation (the training script has none): at step 0, every --eval-every steps and at the end, on envs
+  without the normalisers: the mean action clipped to the bounds, observations normalised with the training
+  statistics frozen (the sub-envs' merged by Chan's formula), raw returns; it draws from no global RNG.
+- train.csv and TensorBoard `losses/` hold means over all minibatches of an update (CleanRL: the last one's,
+  the mean clipfrac); steps/s leaves out the step-0 evaluation; checkpoints and resume (CleanRL saves only
+  the final weights); a minibatch under 2 samples is refused (its advantage would normalise to NaN).
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import copy
 import csv
+import dataclasses
+import difflib
 import importlib.metadata
-import io
+import importlib.util
 import json
 import math
 import os
@@ -262,44 +185,7 @@ class Args:
     """Weights & Biases project"""
 
 
-def tyro_cli(argv: list[str] | None = None, **kwargs) -> Args:
-    """tyro.cli with its boxed error message (unknown flag, unparsable value) squeezed into one line."""
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            args = tyro.cli(Args, args=argv, **kwargs)
-        sys.stderr.write(captured.getvalue())  # a successful parse keeps its warnings
-        return args
-    except SystemExit as e:
-        if not e.code:  # --help
-            sys.stderr.write(captured.getvalue())
-            raise
-        # the box's first section is the message; later sections are help text
-        body = [line.strip().strip("│").strip() for line in captured.getvalue().splitlines()[1:]]
-        body = [line for line in body if set(line) != {"-"}]  # tyro's dashed rules separate, they say nothing
-        end = next((i for i, line in enumerate(body) if set(line) <= set("─╰╯ ")), len(body))
-        print(f"error: {' '.join(dict.fromkeys(body[:end]))} (see --help)", file=sys.stderr)
-        sys.exit(2)
-
-
-def parse_args() -> Args:
-    """tyro, with a one-line error for a bad choice (tyro's own message is a multi-line box)."""
-    pre = argparse.ArgumentParser(add_help=False)
-    choices = {
-        f"--{name.replace('_', '-')}": [str(c) for c in typing.get_args(hint)]
-        for name, hint in typing.get_type_hints(Args).items()
-        if typing.get_origin(hint) is Literal
-    }
-    for flag in choices:
-        pre.add_argument(flag)
-    known, _ = pre.parse_known_args()
-    for flag, valid in choices.items():
-        value = getattr(known, flag[2:].replace("-", "_"))
-        if value is not None and value not in valid:
-            print(f"error: invalid {flag} '{value}'; valid: {', '.join(valid)}", file=sys.stderr)
-            sys.exit(2)
-    return tyro_cli()
-
+# --- sizes and tables ---------------------------------------------------------------------------------------
 
 MODEL_SIZES = {
     "small": {"hidden": 64, "layers": 2, "latent": 64},
@@ -317,20 +203,8 @@ MMBENCH_SCORES = {
 
 REP_LOSS_WEIGHTS = {"dynamics": 1.0, "reward": 0.1, "done": 0.1}  # MR.Q's dyn/reward/done weights
 
-EXAMPLE_ENV_IDS = (
-    "HalfCheetah-v4, Humanoid-v4, Hopper-v4, Walker2d-v4, Ant-v4, InvertedPendulum-v4, Reacher-v4"
-)
 
-
-class UsageError(ValueError):
-    """Bad user input: reported as one line on stderr, exit status 2."""
-
-
-def mmbench_score(env_id: str, returns: np.ndarray) -> np.ndarray | None:
-    if env_id not in MMBENCH_SCORES:
-        return None
-    _, low, high = MMBENCH_SCORES[env_id]
-    return (np.clip(returns, low, high) - low) / (high - low)
+# --- networks -----------------------------------------------------------------------------------------------
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -375,9 +249,7 @@ class LatentModel(nn.Module):
             layer_init(nn.Linear(latent, latent + 2)),
         )
 
-    def forward(
-        self, z: torch.Tensor, action: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, z: torch.Tensor, action: torch.Tensor):
         out = self.net(torch.cat([z, self.action_embedding(action)], -1))
         return out[..., :-2], out[..., -2], out[..., -1]
 
@@ -432,53 +304,43 @@ class Agent(nn.Module):
         return counts | {"total": sum(counts.values())}
 
 
-def compute_gae(
-    rewards: torch.Tensor,
-    values: torch.Tensor,
-    last_value: torch.Tensor,
-    terminations: torch.Tensor,
-    truncations: torch.Tensor,
-    gamma: float,
-    gae_lambda: float,
-    final_values: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Advantages and returns for (T, N) rollouts. Step t goes from obs[t] to obs[t+1], which is a reset
-    observation if step t ended the episode; last_value (N,) is V of the observation after the rollout.
-    final_values None (CleanRL): a truncation ends the return as a termination does. final_values (T, N) =
-    V(final_obs), read only where truncated: a truncated step is bootstrapped from it (--bootstrap-truncation).
-    Returns (advantages, returns)."""
+# --- losses and the update ----------------------------------------------------------------------------------
+
+
+def compute_gae(rollout: dict[str, torch.Tensor], last_value: torch.Tensor, args: Args):
+    """(advantages, returns), each (T, N), of a rollout of T steps of N sub-envs. Step t goes from obs[t] to
+    obs[t+1], which is a reset observation if step t ended the episode; last_value (N,) is V of the observation
+    after the rollout. By default (CleanRL) a truncation ends the return as a termination does;
+    --bootstrap-truncation bootstraps a truncated step from rollout["final_values"] = V(final_obs), read only
+    where truncated."""
+    rewards, values = rollout["rewards"], rollout["values"]
+    terminations, truncations = rollout["terminations"], rollout["truncations"]
     dones = torch.maximum(terminations, truncations)
     next_values = torch.cat([values[1:], last_value[None]], 0)
-    if final_values is None:
-        next_values = next_values * (1.0 - dones)
+    if args.bootstrap_truncation:
+        next_values = torch.where(truncations.bool(), rollout["final_values"], next_values)
+        next_values = next_values * (1.0 - terminations)
     else:
-        next_values = torch.where(truncations.bool(), final_values, next_values) * (1.0 - terminations)
-    deltas = rewards + gamma * next_values - values
+        next_values = next_values * (1.0 - dones)
+    deltas = rewards + args.gamma * next_values - values
     not_done = 1.0 - dones
     advantages = torch.zeros_like(rewards)
     running = torch.zeros_like(last_value)
     for t in reversed(range(rewards.shape[0])):
-        running = deltas[t] + gamma * gae_lambda * not_done[t] * running
+        running = deltas[t] + args.gamma * args.gae_lambda * not_done[t] * running
         advantages[t] = running
     return advantages, advantages + values
 
 
-def ppo_losses(
-    new_logprob: torch.Tensor,
-    old_logprob: torch.Tensor,
-    advantages: torch.Tensor,
-    new_value: torch.Tensor,
-    old_value: torch.Tensor,
-    returns: torch.Tensor,
-    clip_coef: float,
-    clip_vloss: bool,
-) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-    """Clipped surrogate and (optionally clipped) value loss; advantages come normalised or not as wanted."""
+def ppo_losses(new_logprob, old_logprob, advantages, new_value, old_value, returns, args: Args):
+    """(L_pi, L_V, stats) of a minibatch (tensors of shape (B,)): the clipped surrogate and the (--clip-vloss:
+    clipped) value loss; the advantages come normalised or not as wanted."""
+    clip_coef = args.clip_coef
     logratio = new_logprob - old_logprob
     ratio = logratio.exp()
     pg_loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
     v_loss = (new_value - returns) ** 2
-    if clip_vloss:
+    if args.clip_vloss:
         v_clipped = old_value + (new_value - old_value).clamp(-clip_coef, clip_coef)
         v_loss = torch.max(v_loss, (v_clipped - returns) ** 2)
     with torch.no_grad():  # http://joschu.net/blog/kl-approx.html
@@ -545,25 +407,21 @@ def update(agent: Agent, optimizers: dict, rollout: dict[str, torch.Tensor], arg
         np.random.shuffle(order)  # numpy's global RNG, reshuffling the same array each epoch, as CleanRL
         order_on_device = torch.as_tensor(order, device=flat["rewards"].device)
         for start in range(0, batch_size, minibatch):  # a remainder forms a last, smaller minibatch
-            idx = order_on_device[start : start + minibatch]
-            _, logprob, entropy, value = agent.get_action_and_value(flat["obs"][idx], flat["actions"][idx])
-            adv = flat["advantages"][idx]
+            mb = {k: v[order_on_device[start : start + minibatch]] for k, v in flat.items()}
+            _, logprob, entropy, value = agent.get_action_and_value(mb["obs"], mb["actions"])
+            adv = mb["advantages"]
             if args.norm_adv:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             pg_loss, v_loss, stats = ppo_losses(
-                logprob, flat["logprobs"][idx], adv, value, flat["values"][idx], flat["returns"][idx],
-                args.clip_coef, args.clip_vloss,
-            )  # fmt: skip
+                logprob, mb["logprobs"], adv, value, mb["values"], mb["returns"], args
+            )
             entropy = entropy.mean()
             loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
-            stats |= {
-                "policy_loss": pg_loss.detach(),
-                "value_loss": v_loss.detach(),
-                "entropy": entropy.detach(),
-            }
+            losses = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy}
+            stats |= {k: v.detach() for k, v in losses.items()}
             if agent.mb_rep:
                 rep_loss, rep_stats = representation_loss(
-                    agent, sample_windows(rollout, idx.shape[0], args.rep_horizon)
+                    agent, sample_windows(rollout, len(mb["rewards"]), args.rep_horizon)
                 )
                 stats |= rep_stats
                 if joint:
@@ -584,20 +442,29 @@ def update(agent: Agent, optimizers: dict, rollout: dict[str, torch.Tensor], arg
     return {k: torch.stack(v).mean() for k, v in metrics.items()}
 
 
+# --- environments: CleanRL's wrapper stack ------------------------------------------------------------------
+
 OBS_CLIP = REWARD_CLIP = 10.0  # CleanRL's clip of normalised observations and scaled rewards
 NORM_EPS = 1e-8  # gymnasium's epsilon under the square root of both normalisers
 
 
 def make_env(env_id: str, gamma: float) -> typing.Callable[[], gym.Env]:
     """One training sub-env with CleanRL's wrapper stack (gymnasium's single-env wrappers, innermost first),
-    so each sub-env keeps its own observation and return statistics."""
+    so each sub-env keeps its own statistics. The observation statistics (Chan et al.'s parallel update from
+    mean 0, variance 1, count 1e-4) see every observation before it is normalised: the first reset, each
+    step's and, at an episode end, both the final and the next reset observation (SAME_STEP autoreset passes
+    through the wrappers). The return statistics see G <- gamma (1 - term) G + r every step, and r' = r /
+    sqrt(var_G + 1e-8); G is never reset, a terminal step leaves G = r (gymnasium 0.29.1 and 1.4 agree; gym's
+    wrapper, used by CleanRL's first versions, and early gymnasium releases zeroed G at every episode end).
+    gymnasium 1.4's vector wrappers would share one set of statistics and never see a final observation, so
+    neither CleanRL nor this file uses them."""
 
     def thunk() -> gym.Env:
         env = gym.wrappers.FlattenObservation(gym.make(env_id))
         env = gym.wrappers.RecordEpisodeStatistics(env)  # inside the scaling: logs raw episode returns
         env = gym.wrappers.ClipAction(env)
         env = gym.wrappers.NormalizeObservation(env, epsilon=NORM_EPS)
-        # gymnasium 1.x wants the output space; clipping leaves NormalizeObservation's space as it is
+        # gymnasium 1.x wants the output space (CleanRL's call omits it); the clip leaves the space as it is
         env = gym.wrappers.TransformObservation(
             env, lambda obs: np.clip(obs, -OBS_CLIP, OBS_CLIP), env.observation_space
         )
@@ -608,17 +475,389 @@ def make_env(env_id: str, gamma: float) -> typing.Callable[[], gym.Env]:
 
 
 def make_train_envs(env_id: str, num_envs: int, gamma: float) -> gym.vector.SyncVectorEnv:
-    return gym.vector.SyncVectorEnv(
-        [make_env(env_id, gamma) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-    )
+    thunks = [make_env(env_id, gamma) for _ in range(num_envs)]
+    return gym.vector.SyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
-def make_eval_envs(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
-    """Envs without the normalisers: evaluation normalises with frozen training statistics, sums raw rewards."""
-    return gym.vector.SyncVectorEnv(
-        [lambda: gym.wrappers.FlattenObservation(gym.make(env_id)) for _ in range(num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+# --- evaluation ---------------------------------------------------------------------------------------------
+
+
+def mmbench_score(env_id: str, returns: np.ndarray) -> np.ndarray | None:
+    if env_id not in MMBENCH_SCORES:
+        return None
+    _, low, high = MMBENCH_SCORES[env_id]
+    return (np.clip(returns, low, high) - low) / (high - low)
+
+
+def frozen_obs_statistics(envs: gym.vector.SyncVectorEnv) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, var) of the sub-envs' observation statistics combined with Chan et al.'s formula (for one
+    sub-env: its own), for evaluation."""
+    first, *others = [env.get_wrapper_attr("obs_rms") for env in envs.envs]
+    mean, var, count = first.mean, first.var, first.count
+    for rms in others:
+        mean, var, count = update_mean_var_count_from_moments(mean, var, count, rms.mean, rms.var, rms.count)
+    return np.copy(mean), np.copy(var)
+
+
+def normalize_frozen(obs: np.ndarray, mean: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """NormalizeObservation's and the clip's arithmetic, without updating the statistics."""
+    return np.clip(np.float32((obs - mean) / np.sqrt(var + NORM_EPS)), -OBS_CLIP, OBS_CLIP)
+
+
+@torch.no_grad()
+def evaluate(agent: Agent, obs_stats: tuple, env_id: str, episodes: int, seed: int, device) -> np.ndarray:
+    """Raw returns of `episodes` deterministic (mean-action) episodes, one per parallel env without the
+    normalisers, with the observations normalised by the frozen training statistics obs_stats = (mean, var)."""
+    thunks = [lambda: gym.wrappers.FlattenObservation(gym.make(env_id)) for _ in range(episodes)]
+    vec = gym.vector.SyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    low, high = vec.single_action_space.low, vec.single_action_space.high
+    obs, _ = vec.reset(seed=seed)
+    returns, finished = np.zeros(episodes), np.zeros(episodes, bool)
+    while not finished.all():
+        action = agent.mean_action(torch.as_tensor(normalize_frozen(obs, *obs_stats), device=device))
+        obs, reward, term, trunc, _ = vec.step(np.clip(action.cpu().numpy(), low, high))
+        returns += reward * ~finished
+        finished |= term | trunc
+    vec.close()
+    return returns
+
+
+# --- the training loop --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    """What a run holds: built by `setup`, advanced by `main`'s loop."""
+
+    args: Args
+    device: torch.device
+    envs: gym.vector.SyncVectorEnv
+    agent: Agent
+    optimizers: dict[str, torch.optim.Optimizer]
+    identity: dict  # what a checkpoint must have been made for to be resumed by this run
+    rollout: dict[str, torch.Tensor]  # (num_steps, num_envs, ...) each; the loop adds advantages and returns
+    batch_size: int
+    num_iterations: int
+    global_step: int = 0
+    iteration: int = 0
+    elapsed_before: float = 0.0  # wallclock seconds of the runs this one resumes
+    run_dir: Path = Path()
+    writer: SummaryWriter | None = None
+    eval_log: CsvLog | None = None
+    train_log: CsvLog | None = None  # None under --eval-only
+    start_time: float = 0.0
+    sps_start: tuple[int, float] = (0, 0.0)  # (step, time) steps/s counts from
+    progress: tqdm | None = None
+    avg_score: float = float("nan")  # of the last evaluation
+
+    def wallclock(self) -> float:
+        return self.elapsed_before + time.time() - self.start_time
+
+
+def setup(args: Args) -> Run:
+    """Seeds as CleanRL, builds the envs, the agent, its optimisers and the rollout storage, resumes a
+    checkpoint and opens the outputs. Bad input is refused here, in one line with exit 2."""
+    validate(args)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = True
+    cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
+    device = torch.device("cuda" if cuda else "cpu")
+    envs = make_train_envs(args.env_id, args.num_envs, args.gamma)
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    action_dim = int(np.prod(envs.single_action_space.shape))
+    agent = Agent(obs_dim, action_dim, args.model_size, args.mb_rep, args.rep_optimizer == "separate")
+    agent = agent.to(device)
+    identity = {"env_id": args.env_id, "model_size": args.model_size, "mb_rep": args.mb_rep}
+    identity |= {"rep_optimizer": args.rep_optimizer} if args.mb_rep else {}
+    shape = (args.num_steps, args.num_envs)
+    rollout = {
+        "obs": torch.zeros(shape + (obs_dim,), device=device),
+        "next_obs": torch.zeros(shape + (obs_dim,), device=device),  # true successor: final obs at an end
+        "actions": torch.zeros(shape + (action_dim,), device=device),
+    }
+    for key in ("logprobs", "rewards", "terminations", "truncations", "dones", "values", "final_values"):
+        rollout[key] = torch.zeros(shape, device=device)
+    batch_size = args.num_envs * args.num_steps
+    optimizers = make_optimizers(agent, args)
+    num_iterations = args.total_timesteps // batch_size
+    run = Run(args, device, envs, agent, optimizers, identity, rollout, batch_size, num_iterations)
+    if args.checkpoint is not None:
+        resume(run)
+    open_outputs(run)
+    return run
+
+
+def collect_rollout(run: Run, next_obs: torch.Tensor) -> tuple[torch.Tensor, list[float]]:
+    """num_steps steps of every sub-env into run.rollout; returns the observation after the last one and the
+    raw returns of the episodes that ended."""
+    args, rollout, device = run.args, run.rollout, run.device
+    finished_returns: list[float] = []
+    for step in range(args.num_steps):
+        run.global_step += args.num_envs
+        rollout["obs"][step] = next_obs
+        with torch.no_grad():
+            action, logprob, _, value = run.agent.get_action_and_value(next_obs)
+        rollout["actions"][step] = action  # unclipped, as sampled; ClipAction clips what the env gets
+        rollout["logprobs"][step] = logprob
+        rollout["values"][step] = value
+        obs, reward, term, trunc, infos = run.envs.step(action.cpu().numpy())
+        done = term | trunc
+        next_obs = torch.as_tensor(obs, device=device)  # already normalised by the wrappers
+        successor = next_obs
+        # a finished episode's successor is its final observation (normalised by the wrappers too)
+        if done.any():
+            successor = next_obs.clone()
+            final = np.stack(infos["final_obs"][done])
+            successor[torch.as_tensor(done, device=device)] = torch.as_tensor(final, device=device)
+            if args.bootstrap_truncation and trunc.any():  # other rows keep stale values, never read
+                truncated = torch.as_tensor(trunc, device=device)
+                with torch.no_grad():
+                    rollout["final_values"][step] = torch.where(truncated, run.agent.value(successor), 0.0)
+            episodes = infos["final_info"]
+            if "episode" in episodes:  # RecordEpisodeStatistics: raw return of each finished episode
+                finished_returns += episodes["episode"]["r"][episodes["_episode"]].tolist()
+        rollout["next_obs"][step] = successor
+        for key, x in (("rewards", reward), ("terminations", term), ("truncations", trunc), ("dones", done)):
+            rollout[key][step] = torch.as_tensor(x, dtype=torch.float32, device=device)
+    return next_obs, finished_returns
+
+
+def log_evaluation(run: Run) -> None:
+    """Evaluates, writes eval.csv and TensorBoard's eval/, and sets run.avg_score: the MMBench score where
+    the env has one, the mean evaluation return otherwise."""
+    args, step = run.args, run.global_step
+    obs_stats = frozen_obs_statistics(run.envs)
+    returns = evaluate(run.agent, obs_stats, args.env_id, args.eval_episodes, args.seed + 10_000, run.device)
+    scores = mmbench_score(args.env_id, returns)
+    mean_return = float(returns.mean())
+    score = None if scores is None else float(scores.mean())
+    suite = "mujoco" if args.env_id in MMBENCH_SCORES else "gym"
+    row = {"step": step, "wallclock_s": f"{run.wallclock():.1f}", "task": args.env_id, "suite": suite}
+    row |= {"episode_return": f"{mean_return:.4f}", "score": "" if score is None else f"{score:.4f}"}
+    run.eval_log.write(row | {"success": ""})
+    run.avg_score = mean_return if score is None else score
+    run.writer.add_scalar(f"eval/return/{args.env_id}", mean_return, step)
+    if score is not None:
+        run.writer.add_scalar(f"eval/score/{args.env_id}", score, step)
+    run.writer.add_scalar("eval/avg_score", run.avg_score, step)
+
+
+def log_train(run: Run, metrics: dict, finished_returns: list[float]) -> float:
+    """One train.csv row and TensorBoard's losses/ and charts/ for the update just made; returns steps/s."""
+    args, step, returns = run.args, run.global_step, run.rollout["returns"]
+    metrics = {k: float(v) for k, v in metrics.items()}
+    var_returns = returns.var(correction=0)  # np.var, as CleanRL
+    explained = 1 - (returns - run.rollout["values"]).var(correction=0) / var_returns
+    metrics["explained_variance"] = float(explained) if var_returns > 0 else float("nan")
+    metrics["learning_rate"] = run.optimizers["ppo"].param_groups[0]["lr"]
+    metrics["sps"] = (step - run.sps_start[0]) / (time.time() - run.sps_start[1])
+    train_return = float(np.mean(finished_returns)) if finished_returns else float("nan")
+    train_scores = mmbench_score(args.env_id, np.array(finished_returns))
+    has_score = train_scores is not None and finished_returns
+    train_score = float(train_scores.mean()) if has_score else train_return
+    for k, v in metrics.items():
+        run.writer.add_scalar(("charts/" if k in ("learning_rate", "sps") else "losses/") + k, v, step)
+    if finished_returns:
+        run.writer.add_scalar("charts/episodic_return", train_return, step)
+        run.writer.add_scalar("charts/avg_score", train_score, step)
+    row = {"step": step, "wallclock_s": f"{run.wallclock():.1f}"} | {
+        k: f"{v:.6g}" for k, v in metrics.items()
+    }
+    run.train_log.write(row | {"avg_return": f"{train_return:.6g}", "avg_score": f"{train_score:.6g}"})
+    return metrics["sps"]
+
+
+def crossed(step: int, advanced: int, every: int) -> bool:
+    """Whether the last `advanced` steps up to `step` passed a multiple of `every` (0 = never)."""
+    return every > 0 and step // every > (step - advanced) // every
+
+
+def teardown(run: Run) -> None:
+    if run.progress is not None:
+        run.progress.close()
+    run.envs.close()
+    run.writer.close()
+    print(f"final: step={run.global_step} avg_score={run.avg_score:.3f}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    run = setup(args)
+    if args.eval_only:
+        log_evaluation(run)
+        teardown(run)
+        return
+    reset_obs, _ = run.envs.reset(seed=args.seed + run.iteration)  # sub-env i gets seed + i, as CleanRL's
+    next_obs = torch.as_tensor(reset_obs, device=run.device)  # already normalised by the wrappers
+    # a fresh run evaluates at step 0; a resume of a finished run evaluates once so it still has a final line
+    if run.global_step == 0 or run.iteration >= run.num_iterations:
+        log_evaluation(run)
+    # steps/s leaves out the step-0 evaluation but counts later ones, as CleanRL's SPS does
+    run.sps_start = (run.global_step, time.time())
+    total = run.num_iterations * run.batch_size
+    run.progress = tqdm(total=total, initial=run.global_step, unit="step", mininterval=1.0)
+    while run.iteration < run.num_iterations:
+        run.iteration += 1
+        frac = 1.0 - (run.iteration - 1.0) / run.num_iterations if args.anneal_lr else 1.0
+        for name, optimizer in run.optimizers.items():
+            optimizer.param_groups[0]["lr"] = frac * (args.rep_lr if name == "rep" else args.learning_rate)
+        next_obs, finished_returns = collect_rollout(run, next_obs)
+        rollout = run.rollout
+        with torch.no_grad():
+            rollout["advantages"], rollout["returns"] = compute_gae(rollout, run.agent.value(next_obs), args)
+        metrics = update(run.agent, run.optimizers, rollout, args)
+        sps = log_train(run, metrics, finished_returns)
+        last = run.iteration == run.num_iterations
+        if last or crossed(run.global_step, run.batch_size, args.eval_every):
+            log_evaluation(run)
+        if last or crossed(run.global_step, run.batch_size, args.save_every):
+            save(run)
+        run.progress.update(run.batch_size)
+        run.progress.set_postfix(sps=f"{sps:.0f}", avg_score=f"{run.avg_score:.3f}")
+    teardown(run)
+
+
+# ==============================================================================================================
+# Running it: outputs, checkpoints, validation, the command line (a reader may skip this part)
+# ==============================================================================================================
+
+
+# --- outputs ------------------------------------------------------------------------------------------------
+
+
+def open_outputs(run: Run) -> None:
+    """The run dir (a resume's defaults to its checkpoint's), config.json, TensorBoard, W&B, the CSV logs."""
+    args = run.args
+    resumed = Path(args.checkpoint).resolve().parent.parent if args.checkpoint else None
+    default = f"runs/{args.exp_name}__{args.env_id}__{args.seed}__{int(time.time())}"
+    run.run_dir = Path(args.run_dir or resumed or default)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    counts = run.agent.parameter_counts()
+    params = "params: " + ", ".join(f"{k}={v:,}" for k, v in counts.items())
+    print(f"{args.env_id} model_size={args.model_size} mb_rep={args.mb_rep} device={run.device} {params}")
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project, config=asdict(args), name=run.run_dir.name, sync_tensorboard=True
+        )
+    run.writer = SummaryWriter(str(run.run_dir))
+    if not args.eval_only:
+        versions = {m.__name__: m.__version__ for m in (torch, np, gym)} | {"python": sys.version.split()[0]}
+        versions["mujoco"] = importlib.metadata.version("mujoco")
+        config = asdict(args) | {
+            "batch_size": run.batch_size,
+            "minibatch_size": run.batch_size // args.num_minibatches,
+            "num_iterations": run.num_iterations,
+            "model": MODEL_SIZES[args.model_size],
+            "parameter_counts": counts,
+            "device": str(run.device),
+            "git_commit": git_commit(),
+            "versions": versions,
+        }
+        (run.run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
+        metric_names = ["policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac"]
+        metric_names += (
+            ["rep_loss", "rep_dynamics_loss", "rep_reward_loss", "rep_done_loss"] if args.mb_rep else []
+        )
+        fields = ["step", "wallclock_s", *metric_names, "explained_variance", "learning_rate", "sps"]
+        run.train_log = CsvLog(run.run_dir / "train.csv", fields + ["avg_return", "avg_score"])
+    fields = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
+    run.eval_log = CsvLog(run.run_dir / "eval.csv", fields)
+    run.start_time = time.time()
+
+
+class CsvLog:
+    """Appends rows to a CSV (header written once), flushing after each row so a killed run keeps them."""
+
+    def __init__(self, path: Path, fields: list[str]):
+        new = not path.exists() or path.stat().st_size == 0
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=fields)
+        if new:
+            self.writer.writeheader()
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+        )
+        return out.stdout.strip() or None
+    except OSError:
+        return None
+
+
+# --- checkpoints --------------------------------------------------------------------------------------------
+
+
+def save(run: Run) -> None:
+    """checkpoints/step_N.pt and latest.pt, the same state in both."""
+    meta = {"identity": run.identity, "global_step": run.global_step, "iteration": run.iteration}
+    meta |= {"wallclock_s": run.wallclock(), "args": asdict(run.args)}
+    for name in (f"step_{run.global_step}.pt", "latest.pt"):
+        path = run.run_dir / "checkpoints" / name
+        save_checkpoint(path, run.agent, run.optimizers, normaliser_states(run.envs), meta)
+
+
+def save_checkpoint(path: Path, agent: Agent, optimizers: dict, normalisers: list[dict], meta: dict) -> None:
+    """Networks, optimisers, every sub-env's normalisation state and the RNG states, written atomically."""
+    state = {
+        **meta,
+        "agent": agent.state_dict(),
+        "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+        "normalisers": normalisers,
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        },
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def resume(run: Run) -> None:
+    """Restores --checkpoint into the run: networks, optimisers, normalisers, counters and RNG states. The
+    simulator states are not saved: the loop resets the envs, which cuts the episodes in progress."""
+    state = load_checkpoint(run.args.checkpoint, run.agent, run.optimizers, run.envs, run.identity)
+    run.global_step, run.iteration = state["global_step"], state["iteration"]
+    run.elapsed_before = state["wallclock_s"]
+    random.setstate(state["rng"]["python"])
+    np.random.set_state(state["rng"]["numpy"])
+    torch.set_rng_state(state["rng"]["torch"])
+    if state["rng"]["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+
+
+def load_checkpoint(path: str, agent: Agent, optimizers: dict, envs, identity: dict) -> dict:
+    """Restores networks, optimisers and the sub-envs' normalisation state in place; returns the checkpoint."""
+    if not Path(path).is_file():
+        fail(f"checkpoint '{path}' does not exist")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    theirs = state.get("identity", {})
+    if theirs != identity:
+        fail(
+            f"checkpoint was made for {theirs}, this run is {identity}; pass matching --env-id/--model-size/--mb-rep/--rep-optimizer"
+        )
+    if "normalisers" not in state:
+        fail(
+            f"checkpoint '{path}' has no per-sub-env normalisation state (made by an older ppo_mbrep.py); start a fresh run"
+        )
+    restore_normalisers(envs, state["normalisers"])
+    agent.load_state_dict(state["agent"])
+    for k, o in optimizers.items():
+        o.load_state_dict(state["optimizers"][k])
+    return state
 
 
 def normaliser_states(envs: gym.vector.SyncVectorEnv) -> list[dict]:
@@ -639,7 +878,7 @@ def normaliser_states(envs: gym.vector.SyncVectorEnv) -> list[dict]:
 
 def restore_normalisers(envs: gym.vector.SyncVectorEnv, states: list[dict]) -> None:
     if len(states) != len(envs.envs):
-        raise UsageError(
+        fail(
             f"checkpoint holds normalisation statistics for {len(states)} sub-envs, this run has "
             f"{len(envs.envs)}; pass --num-envs {len(states)}"
         )
@@ -650,405 +889,106 @@ def restore_normalisers(envs: gym.vector.SyncVectorEnv, states: list[dict]) -> N
         env.set_wrapper_attr("discounted_reward", np.copy(state["accumulator"]))
 
 
-def frozen_obs_statistics(envs: gym.vector.SyncVectorEnv) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, var) of the sub-envs' observation statistics combined with Chan et al.'s formula (for one
-    sub-env: its own), for evaluation."""
-    first, *others = [env.get_wrapper_attr("obs_rms") for env in envs.envs]
-    mean, var, count = first.mean, first.var, first.count
-    for rms in others:
-        mean, var, count = update_mean_var_count_from_moments(mean, var, count, rms.mean, rms.var, rms.count)
-    return np.copy(mean), np.copy(var)
+# --- the command line and its checks ------------------------------------------------------------------------
+
+# Every flag or value tyro would refuse is refused here first, in one line with exit 2 (an unknown flag with a
+# "did you mean", a value outside a Literal's choices, a number that does not parse); tyro then parses with its
+# console output off, so no box of help text reaches the terminal, whatever COLUMNS or PYTHON_TYRO_UTF8_BOXES say.
 
 
-def normalize_frozen(obs: np.ndarray, mean: np.ndarray, var: np.ndarray) -> np.ndarray:
-    """NormalizeObservation's and the clip's arithmetic, without updating the statistics."""
-    return np.clip(np.float32((obs - mean) / np.sqrt(var + NORM_EPS)), -OBS_CLIP, OBS_CLIP)
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
-def check_env_id(env_id: str) -> None:
-    try:
-        gym.spec(env_id)
-    except gym.error.Error:
-        raise UsageError(
-            f"unknown env id '{env_id}'; valid continuous MuJoCo ids include: {EXAMPLE_ENV_IDS}"
-        ) from None
-    try:
-        probe = gym.make(env_id)
-    except gym.error.Error as e:  # e.g. a missing optional dependency (box2d, ...)
-        raise UsageError(f"cannot make env '{env_id}': {e}") from None
-    space = probe.action_space
-    probe.close()
-    if not isinstance(space, gym.spaces.Box):
-        raise UsageError(
-            f"env '{env_id}' has a {type(space).__name__} action space; PPO here needs a continuous Box action space (e.g. {EXAMPLE_ENV_IDS})"
-        )
+def check_flags(argv: list[str]) -> None:
+    """Exits 2 with one line at the first flag or value of argv that Args does not take."""
+    hints = typing.get_type_hints(Args)
+    kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
+    switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
+    switches |= {"--no-" + flag[2:] for flag in switches}
+    for i, token in enumerate(argv):
+        if not token.startswith("--") or token == "--help":
+            continue
+        flag, _, value = token.partition("=")
+        flag = flag.replace("_", "-")
+        if flag not in kinds and flag not in switches:
+            close = difflib.get_close_matches(flag, [*kinds, *switches], n=1)
+            fail(f"unknown flag {flag}{f'; did you mean {close[0]}?' if close else ''} (see --help)")
+        if flag in switches:
+            continue
+        kind, value = kinds[flag], value or (argv[i + 1] if i + 1 < len(argv) else "")
+        if type(None) in typing.get_args(kind):  # X | None also takes "None"
+            if value == "None":
+                continue
+            kind = next(t for t in typing.get_args(kind) if t is not type(None))
+        choices = typing.get_args(kind) if typing.get_origin(kind) is Literal else None
+        if kind is bool:  # bool | None takes a value
+            choices = ("True", "False")
+        if choices and value not in choices:
+            fail(f"invalid {flag} '{value}'; valid: {', '.join(map(str, choices))}")
+        if kind in (int, float):
+            try:
+                kind(value.replace("_", ""))
+            except ValueError:
+                fail(f"{flag} takes {'an integer' if kind is int else 'a number'}, got '{value}'")
 
 
-@torch.no_grad()
-def evaluate(
-    agent: Agent, obs_stats: tuple[np.ndarray, np.ndarray], env_id: str, episodes: int, seed: int, device
-) -> np.ndarray:
-    """Raw returns of `episodes` deterministic (mean-action) episodes, one per parallel env, with the
-    observations normalised by the frozen training statistics obs_stats = (mean, var)."""
-    vec = make_eval_envs(env_id, episodes)
-    low, high = vec.single_action_space.low, vec.single_action_space.high
-    obs, _ = vec.reset(seed=seed)
-    returns, finished = np.zeros(episodes), np.zeros(episodes, bool)
-    while not finished.all():
-        action = agent.mean_action(torch.as_tensor(normalize_frozen(obs, *obs_stats), device=device))
-        obs, reward, term, trunc, _ = vec.step(np.clip(action.cpu().numpy(), low, high))
-        returns += reward * ~finished
-        finished |= term | trunc
-    vec.close()
-    return returns
-
-
-class CsvLog:
-    """Appends rows to a CSV (header written once), flushing after each row so a killed run keeps them."""
-
-    def __init__(self, path: Path, fields: list[str]):
-        new = not path.exists() or path.stat().st_size == 0
-        self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        if new:
-            self.writer.writeheader()
-
-    def write(self, row: dict) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
-
-
-def save_checkpoint(path: Path, agent: Agent, optimizers: dict, normalisers: list[dict], meta: dict) -> None:
-    state = {
-        **meta,
-        "agent": agent.state_dict(),
-        "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-        "normalisers": normalisers,
-        "rng": {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-        },
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str, agent: Agent, optimizers: dict, envs, identity: dict) -> dict:
-    """Restores networks, optimisers and the sub-envs' normalisation state in place; returns the checkpoint."""
-    if not Path(path).is_file():
-        raise UsageError(f"checkpoint '{path}' does not exist")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    theirs = state.get("identity", {})
-    if theirs != identity:
-        raise UsageError(
-            f"checkpoint was made for {theirs}, this run is {identity}; pass matching --env-id/--model-size/--mb-rep/--rep-optimizer"
-        )
-    if "normalisers" not in state:
-        raise UsageError(
-            f"checkpoint '{path}' has no per-sub-env normalisation state (made by an older ppo_mbrep.py); "
-            "start a fresh run"
-        )
-    restore_normalisers(envs, state["normalisers"])
-    agent.load_state_dict(state["agent"])
-    for k, o in optimizers.items():
-        o.load_state_dict(state["optimizers"][k])
-    return state
-
-
-def restore_rng(rng: dict) -> None:
-    random.setstate(rng["python"])
-    np.random.set_state(rng["numpy"])
-    torch.set_rng_state(rng["torch"])
-    if rng["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(rng["cuda"])
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The command line (sys.argv without argv) as Args."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    check_flags(argv)
+    try:  # tyro prints --help; its errors are the ones check_flags did not foresee
+        return tyro.cli(Args, args=argv, console_outputs={"-h", "--help"} & set(argv) != set())
+    except SystemExit as e:
+        if e.code:
+            fail(f"cannot parse the command line '{' '.join(argv)}' (see --help)")
+        raise
 
 
 def validate(args: Args) -> None:
-    positive = (
-        "total_timesteps",
-        "num_envs",
-        "num_steps",
-        "num_minibatches",
-        "update_epochs",
-        "eval_episodes",
-        "rep_horizon",
-    )
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("eval_every", "save_every"):
-        if getattr(args, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    """Every value check, before anything is built: one line and exit 2 at the first that fails."""
+    positive = "total_timesteps num_envs num_steps num_minibatches update_epochs eval_episodes rep_horizon"
+    for name, low in [(name, 1) for name in positive.split()] + [("eval_every", 0), ("save_every", 0)]:
+        if getattr(args, name) < low:
+            fail(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
     if args.total_timesteps < batch_size:
-        raise UsageError(
-            f"--total-timesteps {args.total_timesteps} is less than one rollout (num_envs * num_steps = {batch_size})"
-        )
+        fail(f"--total-timesteps {args.total_timesteps} < one rollout: num_envs * num_steps = {batch_size}")
     minibatch = batch_size // args.num_minibatches
     if minibatch < 2 or batch_size % minibatch == 1:  # one sample would normalise its advantage into NaN
-        raise UsageError(
+        fail(
             f"--num-minibatches {args.num_minibatches} leaves a minibatch of fewer than 2 samples in a "
             f"{batch_size}-step rollout (minibatches of {batch_size} // {args.num_minibatches}, the remainder last)"
         )
     if args.mb_rep and args.rep_horizon > args.num_steps:
-        raise UsageError(f"--rep-horizon {args.rep_horizon} exceeds --num-steps {args.num_steps}")
+        fail(f"--rep-horizon {args.rep_horizon} exceeds --num-steps {args.num_steps}")
     if args.eval_only and args.checkpoint is None:
-        raise UsageError("--eval-only needs --checkpoint")
+        fail("--eval-only needs --checkpoint")
     if args.device == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda: CUDA is not available; valid choices here: auto, cpu")
+        fail("--device cuda: CUDA is not available; valid choices here: auto, cpu")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        fail("--track needs Weights & Biases: pip install wandb")
     check_env_id(args.env_id)
 
 
-def crossed(step: int, advanced: int, every: int) -> bool:
-    """Whether the last `advanced` steps up to `step` passed a multiple of `every` (0 = never)."""
-    return every > 0 and step // every > (step - advanced) // every
-
-
-def git_commit() -> str | None:
+def check_env_id(env_id: str) -> None:
+    """A registered gymnasium env that can be made here and has a continuous (Box) action space."""
+    examples = "HalfCheetah-v4, Humanoid-v4, Hopper-v4, Walker2d-v4, Ant-v4, InvertedPendulum-v4, Reacher-v4"
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
-        )
-        return out.stdout.strip() or None
-    except OSError:
-        return None
-
-
-def run(args: Args) -> None:
-    validate(args)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = True
-    device = torch.device(
-        "cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu"
-    )
-
-    batch_size = args.num_envs * args.num_steps
-    num_iterations = args.total_timesteps // batch_size
-    envs = make_train_envs(args.env_id, args.num_envs, args.gamma)
-    obs_dim = int(np.prod(envs.single_observation_space.shape))
-    action_dim = int(np.prod(envs.single_action_space.shape))
-    agent = Agent(obs_dim, action_dim, args.model_size, args.mb_rep, args.rep_optimizer == "separate").to(
-        device
-    )
-    optimizers = make_optimizers(agent, args)
-    identity = {"env_id": args.env_id, "model_size": args.model_size, "mb_rep": args.mb_rep}
-    identity |= {"rep_optimizer": args.rep_optimizer} if args.mb_rep else {}
-    global_step, iteration, elapsed_before = 0, 0, 0.0
-    if args.checkpoint is not None:
-        state = load_checkpoint(args.checkpoint, agent, optimizers, envs, identity)
-        global_step, iteration, elapsed_before = (
-            state["global_step"],
-            state["iteration"],
-            state["wallclock_s"],
-        )
-        restore_rng(state["rng"])
-    run_dir = Path(
-        args.run_dir
-        or (Path(args.checkpoint).resolve().parent.parent if args.checkpoint else None)
-        or f"runs/{args.exp_name}__{args.env_id}__{args.seed}__{int(time.time())}"
-    )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    counts = agent.parameter_counts()
-    print(
-        f"{args.env_id} model_size={args.model_size} mb_rep={args.mb_rep} device={device} params: "
-        + ", ".join(f"{k}={v:,}" for k, v in counts.items())
-    )
-
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise UsageError("--track needs Weights & Biases: pip install wandb") from None
-        wandb.init(project=args.wandb_project, config=asdict(args), name=run_dir.name, sync_tensorboard=True)
-    writer = SummaryWriter(str(run_dir))
-    config = asdict(args) | {
-        "batch_size": batch_size,
-        "minibatch_size": batch_size // args.num_minibatches,
-        "num_iterations": num_iterations,
-        "model": MODEL_SIZES[args.model_size],
-        "parameter_counts": counts,
-        "device": str(device),
-        "git_commit": git_commit(),
-        "versions": {"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__,
-                     "gymnasium": gym.__version__, "mujoco": importlib.metadata.version("mujoco")},
-    }  # fmt: skip
-    if not args.eval_only:
-        (run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
-    eval_log = CsvLog(
-        run_dir / "eval.csv", ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-    )
-    suite = "mujoco" if args.env_id in MMBENCH_SCORES else "gym"
-    start_time = time.time()
-
-    def wallclock() -> float:
-        return elapsed_before + time.time() - start_time
-
-    def run_evaluation() -> float:
-        obs_stats = frozen_obs_statistics(envs)
-        returns = evaluate(agent, obs_stats, args.env_id, args.eval_episodes, args.seed + 10_000, device)
-        scores = mmbench_score(args.env_id, returns)
-        mean_return = float(returns.mean())
-        score = None if scores is None else float(scores.mean())
-        row = {"step": global_step, "wallclock_s": f"{wallclock():.1f}", "task": args.env_id, "suite": suite,
-               "episode_return": f"{mean_return:.4f}", "score": "" if score is None else f"{score:.4f}", "success": ""}  # fmt: skip
-        eval_log.write(row)
-        avg_score = mean_return if score is None else score
-        writer.add_scalar(f"eval/return/{args.env_id}", mean_return, global_step)
-        if score is not None:
-            writer.add_scalar(f"eval/score/{args.env_id}", score, global_step)
-        writer.add_scalar("eval/avg_score", avg_score, global_step)
-        return avg_score
-
-    if args.eval_only:
-        print(f"final: step={global_step} avg_score={run_evaluation():.3f}")
-        return
-
-    metric_names = ["policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac"]
-    metric_names += (
-        ["rep_loss", "rep_dynamics_loss", "rep_reward_loss", "rep_done_loss"] if args.mb_rep else []
-    )
-    train_log = CsvLog(
-        run_dir / "train.csv",
-        [
-            "step",
-            "wallclock_s",
-            *metric_names,
-            "explained_variance",
-            "learning_rate",
-            "sps",
-            "avg_return",
-            "avg_score",
-        ],
-    )
-
-    shape = (args.num_steps, args.num_envs)
-    rollout = {
-        "obs": torch.zeros(shape + (obs_dim,), device=device),
-        "next_obs": torch.zeros(shape + (obs_dim,), device=device),  # true successor (final obs at an episode end)
-        "actions": torch.zeros(shape + (action_dim,), device=device),
-        **{k: torch.zeros(shape, device=device) for k in ("logprobs", "rewards", "terminations", "truncations", "dones", "values", "final_values")},
-    }  # fmt: skip
-    reset_obs, _ = envs.reset(seed=args.seed + iteration)  # sub-env i gets seed + i, as CleanRL's reset
-    next_obs = torch.as_tensor(reset_obs, device=device)  # already normalised by the wrappers
-    # a fresh run evaluates at step 0; a resume of a finished run evaluates once so it still has a final line
-    avg_score = run_evaluation() if global_step == 0 or iteration >= num_iterations else float("nan")
-    # steps/s leaves out the step-0 evaluation but counts later ones, as CleanRL's SPS does
-    start_step, sps_start = global_step, time.time()
-    progress = tqdm(total=num_iterations * batch_size, initial=global_step, unit="step", mininterval=1.0)
-
-    while iteration < num_iterations:
-        iteration += 1
-        frac = 1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0
-        for name, optimizer in optimizers.items():
-            optimizer.param_groups[0]["lr"] = frac * (args.rep_lr if name == "rep" else args.learning_rate)
-        finished_returns: list[float] = []
-        for step in range(args.num_steps):
-            global_step += args.num_envs
-            rollout["obs"][step] = next_obs
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
-            rollout["actions"][step] = action  # unclipped, as sampled; ClipAction clips what the env gets
-            rollout["logprobs"][step] = logprob
-            rollout["values"][step] = value
-            obs, reward, term, trunc, infos = envs.step(action.cpu().numpy())
-            done = term | trunc
-            next_obs = torch.as_tensor(obs, device=device)
-            successor = next_obs
-            # a finished episode's successor is its final observation (normalised by the wrappers too)
-            if done.any():
-                successor = next_obs.clone()
-                final = np.stack(infos["final_obs"][done])
-                successor[torch.as_tensor(done, device=device)] = torch.as_tensor(final, device=device)
-                if args.bootstrap_truncation and trunc.any():  # other rows keep stale values, never read
-                    with torch.no_grad():
-                        rollout["final_values"][step] = torch.where(
-                            torch.as_tensor(trunc, device=device), agent.value(successor), 0.0
-                        )
-                episodes = infos["final_info"]
-                if "episode" in episodes:  # RecordEpisodeStatistics: raw return of each finished episode
-                    finished_returns += episodes["episode"]["r"][episodes["_episode"]].tolist()
-            rollout["next_obs"][step] = successor
-            for key, x in (
-                ("rewards", reward),
-                ("terminations", term),
-                ("truncations", trunc),
-                ("dones", done),
-            ):
-                rollout[key][step] = torch.as_tensor(x, dtype=torch.float32, device=device)
-        with torch.no_grad():
-            advantages, returns = compute_gae(
-                rollout["rewards"], rollout["values"], agent.value(next_obs), rollout["terminations"],
-                rollout["truncations"], args.gamma, args.gae_lambda,
-                rollout["final_values"] if args.bootstrap_truncation else None,
-            )  # fmt: skip
-        metrics = update(agent, optimizers, rollout | {"advantages": advantages, "returns": returns}, args)
-
-        metrics = {k: float(v) for k, v in metrics.items()}
-        var_returns = returns.var(correction=0)  # np.var, as CleanRL
-        metrics["explained_variance"] = (
-            float(1 - (returns - rollout["values"]).var(correction=0) / var_returns)
-            if var_returns > 0
-            else float("nan")
-        )
-        metrics["learning_rate"] = optimizers["ppo"].param_groups[0]["lr"]
-        metrics["sps"] = (global_step - start_step) / (time.time() - sps_start)
-        train_return = float(np.mean(finished_returns)) if finished_returns else float("nan")
-        train_scores = mmbench_score(args.env_id, np.array(finished_returns))
-        train_score = (
-            float(train_scores.mean()) if train_scores is not None and finished_returns else train_return
-        )
-        for k, v in metrics.items():
-            writer.add_scalar(("charts/" if k in ("learning_rate", "sps") else "losses/") + k, v, global_step)
-        if finished_returns:
-            writer.add_scalar("charts/episodic_return", train_return, global_step)
-            writer.add_scalar("charts/avg_score", train_score, global_step)
-        train_log.write(
-            {
-                "step": global_step,
-                "wallclock_s": f"{wallclock():.1f}",
-                **{k: f"{v:.6g}" for k, v in metrics.items()},
-                "avg_return": f"{train_return:.6g}",
-                "avg_score": f"{train_score:.6g}",
-            }
-        )
-
-        last = iteration == num_iterations
-        if last or crossed(global_step, batch_size, args.eval_every):
-            avg_score = run_evaluation()
-        if last or crossed(global_step, batch_size, args.save_every):
-            meta = {
-                "identity": identity,
-                "global_step": global_step,
-                "iteration": iteration,
-                "wallclock_s": wallclock(),
-                "args": asdict(args),
-            }
-            for name in (f"step_{global_step}.pt", "latest.pt"):
-                save_checkpoint(
-                    run_dir / "checkpoints" / name, agent, optimizers, normaliser_states(envs), meta
-                )
-        progress.update(batch_size)
-        progress.set_postfix(sps=f"{metrics['sps']:.0f}", avg_score=f"{avg_score:.3f}")
-
-    progress.close()
-    envs.close()
-    writer.close()
-    print(f"final: step={global_step} avg_score={avg_score:.3f}")
-
-
-def main() -> None:
-    args = parse_args()
+        gym.spec(env_id)
+    except gym.error.Error:
+        fail(f"unknown env id '{env_id}'; valid continuous MuJoCo ids include: {examples}")
     try:
-        run(args)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        probe = gym.make(env_id)
+    except gym.error.Error as e:  # e.g. a missing optional dependency (box2d, ...)
+        fail(f"cannot make env '{env_id}': {e}")
+    space = probe.action_space
+    probe.close()
+    if not isinstance(space, gym.spaces.Box):
+        fail(
+            f"env '{env_id}' has a {type(space).__name__} action space; PPO here needs a continuous Box action space (e.g. {examples})"
+        )
 
 
 if __name__ == "__main__":

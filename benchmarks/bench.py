@@ -21,7 +21,7 @@ acting calls. It reports:
 `--modes` runs each (script, size) as eager, `--compile`, `--cudagraphs` or `--compile --cudagraphs` (PPO: eager
 only). The timers synchronise CUDA around every timed call, so on a GPU `update ms` is exact and the loop loses
 the overlap of env stepping with queued updates that an untimed run has (`env steps/s` is a lower bound). MR.Q's
-update column is its `train_step` (sampling included); Newt's and TD3's is the update on a sampled batch.
+update column is its `update` (sampling included); Newt's and TD3's is the update on a sampled batch.
 Runs go size by size (`--sizes large base`: every large run first) and `--deadline-s` stops starting new ones.
 
 The first 3 timed calls of each kind are warm-up and dropped. The run's evaluations act through the same timed
@@ -56,7 +56,7 @@ PPO_SIZE = {
 }  # PPO names its sizes apart
 # module, agent class, update method (or module function for PPO), act method
 ALGOS = {
-    "mrq": ("mrq_multitask", "MRQAgent", "train_step", "act"),
+    "mrq": ("mrq_multitask", "MRQAgent", "update", "act"),
     "td3": ("td3_multitask", "TD3Agent", "update", "act"),
     "newt": ("newt_multitask", "Agent", "update", "act"),
     "ppo": ("ppo_mbrep", "Agent", "update", "get_action_and_value"),
@@ -184,14 +184,7 @@ def worker(args) -> dict:
         flags = _flags(args.algo, module, args, run_dir)
         sys.argv = [f"{module_name}.py", *flags]
         start = time.perf_counter()
-        if args.algo == "newt":
-            import tyro
-
-            module.main(tyro.cli(module.Args, args=flags))
-        elif args.algo == "mrq":
-            module.main(flags)
-        else:
-            module.main()
+        module.main(flags)
         wall = time.perf_counter() - start
         after = 0 if args.algo == "ppo" else args.learning_starts
         loop_sps = _loop_steps_per_s(run_dir, after)

@@ -88,7 +88,7 @@ def main():
 
         with FlopCounterMode(display=False) as counter:
             for _ in range(period):
-                agent.train_step(buffer)
+                agent.update(buffer)
         gflop = counter.get_total_flops() / period / 1e9
         print(f"arithmetic: {gflop:.2f} GFLOP per step")
     wall, cpu = [], []
@@ -98,7 +98,7 @@ def main():
         rate = matmul_rate(device)
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(period):
-            agent.train_step(buffer)
+            agent.update(buffer)
         float(agent.metrics["value_loss"])  # waits for the device
         dt, dc = ((time.perf_counter() - t0) / period * 1000, (time.process_time() - c0) / period * 1000)
         if i > 0:

@@ -12,8 +12,8 @@ from conftest import ROOT
 SCRIPTS = ["mrq_multitask.py", "td3_multitask.py", "newt_multitask.py", "ppo_mbrep.py"]
 
 
-def _run(*argv):
-    env = os.environ | {"OMP_NUM_THREADS": "1"}
+def _run(*argv, **env_vars):
+    env = os.environ | {"OMP_NUM_THREADS": "1"} | env_vars
     return subprocess.run(
         [sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300
     )
@@ -44,6 +44,25 @@ def test_parse_errors_are_one_line(script, argv, needle):
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and needle in out.stderr and "Traceback" not in out.stderr
     assert "╭" not in out.stderr  # tyro's box squeezed to its message
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_errors_stay_one_line_in_a_narrow_ascii_terminal(script):
+    """No tyro box reaches the screen, whatever its width and box style: the flags are checked before tyro."""
+    narrow = dict(PYTHON_TYRO_UTF8_BOXES="False", COLUMNS="40")
+    out = _run(script, "--total-timestep", "5", **narrow)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert "did you mean --total-timesteps?" in out.stderr
+    for argv, needle in [
+        (["--model-size", "huge"], "small"),
+        (["--seed", "1.5"], "1.5"),
+        (["--no-such"], "--no-such"),
+    ]:
+        out = _run(script, *argv, **narrow)
+        assert out.returncode == 2 and out.stderr.count("\n") == 1 and needle in out.stderr, (
+            argv,
+            out.stderr,
+        )
 
 
 def test_help_still_prints():

@@ -15,10 +15,21 @@ CORE_TASKS = [t for s in ("dmcontrol", "mujoco", "metaworld") for t in envs.SUIT
 
 # MMBench's domains and held-out groups with their task counts (tdmpc2/common/__init__.py TASK_SET, tasks.json)
 MMBENCH_SUITE_SIZES = {
-    "dmcontrol": 21, "dmcontrol-ext": 16, "metaworld": 49, "maniskill": 36, "mujoco": 6, "box2d": 8,
-    "robodesk": 6, "ogbench": 12, "pygame": 19, "atari": 27,
-    "dmcontrol-heldout": 12, "maniskill-heldout": 11, "ogbench-heldout": 2, "pygame-heldout": 9,
-}  # fmt: skip
+    "dmcontrol": 21,
+    "dmcontrol-ext": 16,
+    "metaworld": 49,
+    "maniskill": 36,
+    "mujoco": 6,
+    "box2d": 8,
+    "robodesk": 6,
+    "ogbench": 12,
+    "pygame": 19,
+    "atari": 27,
+    "dmcontrol-heldout": 12,
+    "maniskill-heldout": 11,
+    "ogbench-heldout": 2,
+    "pygame-heldout": 9,
+}
 MMBENCH = np.load(ROOT / "assets" / "mmbench_clip_text_embeddings.npz")
 
 
@@ -43,22 +54,29 @@ def test_every_task_has_mmbench_action_dim_and_episode_length():
 
 # Where MMBench's mixture order (tdmpc2/common/__init__.py TASK_SET) differs from the order of its tasks.json
 TASK_SET_ORDER = {
-    "maniskill": [f"ms-{t}" for t in (
-        "ant-walk", "ant-run", "cartpole-balance", "cartpole-swingup", "hopper-stand", "hopper-hop", "pick-cube",
-        "pick-cube-eepose", "pick-cube-so", "poke-cube", "push-cube", "pull-cube", "pull-cube-tool", "stack-cube",
-        "place-sphere", "lift-peg", "pick-apple", "pick-banana", "pick-can", "pick-hammer", "pick-fork",
-        "pick-knife", "pick-mug", "pick-orange", "pick-screwdriver", "pick-spoon", "pick-tennis-ball",
-        "pick-baseball", "pick-cube-xarm6", "pick-sponge", "anymal-reach", "reach", "reach-eepose", "reach-xarm6",
-        "cartpole-balance-sparse", "cartpole-swingup-sparse")],
-    "mujoco": [f"mujoco-{t}" for t in ("ant", "halfcheetah", "hopper", "inverted-pendulum", "reacher", "walker")],
-    "robodesk": [f"rd-{t}" for t in ("push-red", "push-green", "push-blue", "open-slide", "open-drawer",
-                                      "flat-block-in-bin")],
-    "pygame": [f"pygame-{t}" for t in (
-        "cowboy", "coinrun", "spaceship", "pong", "bird-attack", "highway", "landing", "air-hockey",
-        "rocket-collect", "chase-evade", "coconut-dodge", "cartpole-balance", "cartpole-swingup",
-        "cartpole-balance-sparse", "cartpole-swingup-sparse", "cartpole-tremor", "point-maze-var1",
-        "point-maze-var2", "point-maze-var3")],
-}  # fmt: skip
+    "maniskill": [
+        f"ms-{t}"
+        for t in (
+            "ant-walk ant-run cartpole-balance cartpole-swingup hopper-stand hopper-hop pick-cube pick-cube-eepose "
+            "pick-cube-so poke-cube push-cube pull-cube pull-cube-tool stack-cube place-sphere lift-peg pick-apple "
+            "pick-banana pick-can pick-hammer pick-fork pick-knife pick-mug pick-orange pick-screwdriver pick-spoon "
+            "pick-tennis-ball pick-baseball pick-cube-xarm6 pick-sponge anymal-reach reach reach-eepose reach-xarm6 "
+            "cartpole-balance-sparse cartpole-swingup-sparse"
+        ).split()
+    ],
+    "mujoco": [f"mujoco-{t}" for t in "ant halfcheetah hopper inverted-pendulum reacher walker".split()],
+    "robodesk": [
+        f"rd-{t}" for t in "push-red push-green push-blue open-slide open-drawer flat-block-in-bin".split()
+    ],
+    "pygame": [
+        f"pygame-{t}"
+        for t in (
+            "cowboy coinrun spaceship pong bird-attack highway landing air-hockey rocket-collect chase-evade "
+            "coconut-dodge cartpole-balance cartpole-swingup cartpole-balance-sparse cartpole-swingup-sparse "
+            "cartpole-tremor point-maze-var1 point-maze-var2 point-maze-var3"
+        ).split()
+    ],
+}
 
 
 def test_soup_is_mmbenchs_200_tasks_in_its_order():
@@ -71,8 +89,8 @@ def test_soup_is_mmbenchs_200_tasks_in_its_order():
         assert sorted(TASK_SET_ORDER.get(domain, in_json_order)) == sorted(in_json_order), domain
         expected += TASK_SET_ORDER.get(domain, in_json_order)
     assert soup == expected and len(set(soup)) == 200
-    dims = dict(zip(names, zip(MMBENCH["action_dim"][:200], MMBENCH["max_episode_steps"][:200], strict=True),
-                    strict=True))  # fmt: skip
+    sizes = zip(MMBENCH["action_dim"][:200], MMBENCH["max_episode_steps"][:200], strict=True)
+    dims = dict(zip(names, sizes, strict=True))
     assert all((envs.TASKS[t].action_dim, envs.TASKS[t].episode_length) == tuple(dims[t]) for t in soup)
     assert envs.resolve_tasks("heldout") == MMBENCH["names"].tolist()[200:]
 
@@ -375,3 +393,21 @@ def test_shards_split_tasks_as_newt_and_keep_global_ids():
     finally:
         part.close()
         whole.close()
+
+
+def test_state_obs_are_numpy_and_envs_never_imports_torch():
+    """obs="state" (the default): padded numpy arrays, no feature columns, the dense numpy final_obs; importing
+    envs and stepping a state env never imports torch (only obs="rgb" does, on first use)."""
+    code = """if True:
+        import sys, numpy as np, envs
+        vec = envs.make_multitask_env(["mujoco-reacher"], 0, mode="sync", encoder="onehot", obs="state")
+        obs, _ = vec.reset(seed=0)
+        assert type(obs) is np.ndarray and obs.shape == (1, 128) and (vec.feature_dim, vec.obs_width) == (0, 128)
+        for _ in range(50):
+            obs, _, _, truncated, infos = vec.step(np.zeros((1, 16), np.float32))
+        assert truncated[0] and type(infos["final_obs"]) is np.ndarray and infos["final_obs"].shape == (1, 128)
+        print("torch" in sys.modules)
+    """
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False"]

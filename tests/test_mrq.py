@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -134,7 +135,8 @@ def test_buffer_windows_stay_inside_episodes_and_terminations():
     b = buf.gather(torch.tensor([4]), 3)
     assert b.not_done[0].tolist() == [1.0, 0.0, 1.0] and b.obs[0, 2, 0] == 99
     # past the final observation the window repeats it instead of reading episode 1's first step
-    assert b.idx[0].tolist() == [4, 5, 6, 6] and b.obs[0, 3, 0] == 99 and b.action[0, 2].abs().sum() == 0
+    idx = buf.window(torch.tensor([4]), 3)
+    assert idx[0].tolist() == [4, 5, 6, 6] and b.obs[0, 3, 0] == 99 and b.action[0, 2].abs().sum() == 0
 
 
 def exact_task0_share(sampling: str, steps: int, lengths: tuple[int, int], horizon: int) -> float:
@@ -254,18 +256,18 @@ def test_hard_target_bursts_with_a_terminating_task(flags):
             break  # the last env terminated just now: the writes end right after its final record
     assert term[1] and buf.terminates == 1
     start = torch.nonzero(buf.valid).squeeze(1)
-    b = buf.gather(start, 5)
-    env_of = b.idx // buf.capacity
+    idx = buf.window(start, 5)
+    env_of = idx // buf.capacity
     assert (env_of == (start // buf.capacity).unsqueeze(1)).all()
-    assert (b.idx % buf.capacity < torch.as_tensor(buf.count)[env_of]).all()  # written records only
-    assert (buf.obs[b.idx, 2] == buf.obs[start, 2].unsqueeze(1)).all()  # of the window's own episode
-    cache = agent._target_latents(buf)
+    assert (idx % buf.capacity < torch.as_tensor(buf.count)[env_of]).all()  # written records only
+    assert (buf.obs[idx, 2] == buf.obs[start, 2].unsqueeze(1)).all()  # of the window's own episode
+    b = buf.gather(start, 5, agent.burst_latents(buf))
     direct = agent.encoder_target.zs(b.obs[:, 1:6], b.task.unsqueeze(1).expand(-1, 5), agent.emb)
-    assert torch.allclose(mrq.take(cache, buf.filled_row(b.idx[:, 1:6])), direct, atol=1e-5)
+    assert torch.allclose(b.target_zs, direct, atol=1e-5)
     for _ in range(
         9
     ):  # a period start (copy + burst of 8 encoder updates from the cache), then a whole period
-        agent.train_step(buf)
+        agent.update(buf)
     assert agent.updates == 9 and all(torch.isfinite(v).all() for v in agent.metrics.values())
 
 
@@ -285,14 +287,16 @@ def test_buffer_bytes_match_the_sizing_function():
 def test_replay_capacity_from_buffer_size_and_budget():
     args = make_args("--total-timesteps", "10000000", "--buffer-size", "10000000")
     per_env = 10_000_000 // 21  # dmcontrol: 21 envs, 500-step episodes; + each episode's last observation
-    assert mrq.replay_capacity(args, 21, 500, 500, 5) == per_env + per_env // 500 + 2
+    assert mrq.replay_capacity(args, 21, [500], 5) == per_env + per_env // 500 + 2
     args.total_timesteps = 21 * 3000  # capped at what the run fills
-    assert mrq.replay_capacity(args, 21, 500, 500, 5) == 3000 + 6 + 2
+    assert mrq.replay_capacity(args, 21, [500], 5) == 3000 + 6 + 2
+    # the shortest episodes end most often: a record for each of their last observations
+    assert mrq.replay_capacity(args, 21, [100, 500], 5) == 3000 + 30 + 2
     args.total_timesteps = 21 * 100  # but at least one whole episode (an episode never overwrites itself)
-    assert mrq.replay_capacity(args, 21, 500, 500, 5) == 502
+    assert mrq.replay_capacity(args, 21, [500], 5) == 502
     args.buffer_size = 21 * 499
     with pytest.raises(ValueError, match="--buffer-size"):
-        mrq.replay_capacity(args, 21, 500, 500, 5)
+        mrq.replay_capacity(args, 21, [500], 5)
 
 
 def test_buffer_that_does_not_fit_fails_before_any_env_is_built(monkeypatch, capsys):
@@ -317,12 +321,18 @@ def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
         buf.add(
             np.ones((21, 78)), np.zeros((21, 12)), np.ones(21), np.zeros(21, bool), np.zeros(21, bool), None
         )
-    agent.train_step(buf)  # optimiser states exist, as in any checkpoint after the seeding phase
+    agent.update(buf)  # optimiser states exist, as in any checkpoint after the seeding phase
     buf.count[:] = buf.capacity  # a full ring (the contents do not change the sizes)
-    step_state, latest_state = mrq.checkpoint_states(agent, buf.state_dict(), global_step=8)
-    torch.save(step_state, tmp_path / "step_8.pt")
-    torch.save(latest_state, tmp_path / "latest.pt")
-    step_bytes, latest_bytes = (os.path.getsize(tmp_path / f) for f in ("step_8.pt", "latest.pt"))
+    args.run_dir = str(tmp_path)
+    run = mrq.Run(
+        args, mrq.Dist(), CPU, [f"task{i}" for i in range(21)], None, None, agent, buf, None, global_step=8
+    )
+    os.makedirs(tmp_path / "checkpoints")
+    mrq.save(run)  # what the training loop writes
+    step_state = torch.load(tmp_path / "checkpoints" / "step_8.pt", weights_only=False)
+    step_bytes, latest_bytes = (
+        os.path.getsize(tmp_path / "checkpoints" / f) for f in ("step_8.pt", "latest.pt")
+    )
     assert "buffer" not in step_state and latest_bytes - step_bytes >= buf.nbytes
     assert step_bytes < 0.2 * latest_bytes, (step_bytes, latest_bytes)
 
@@ -344,13 +354,14 @@ def test_masks_zero_padded_dims_in_acting_targets_and_losses():
     orig = agent.encoder_target.zsa
     agent.encoder_target.zsa = lambda zs, action: seen.append(action) or orig(zs, action)
     b = buf.gather(buf.sample_starts(32)[0], 5)
-    agent._value_loss(b, None, agent.reward_scale, agent.target_reward_scale)
+    agent.value_loss(b)
     agent.encoder_target.zsa = orig
     mask = agent.masks[b.task]
     assert (seen[0] * (1 - mask) == 0).all() and (seen[0] * mask != 0).any()
     # policy loss: padded output units get no gradient (neither from Q nor from the pre-activation penalty)
     zs = agent.encoder.zs(b.obs[:, 0], b.task, agent.emb).detach()
-    loss, _, _ = agent._policy_loss(zs, b.task, agent.policy_scale)
+    q, pre_penalty = agent.policy_loss(zs, b.task)
+    loss = -q.mean() + pre_penalty
     last = agent.policy.net.linears[-1]
     gw, gb = torch.autograd.grad(loss, [last.weight, last.bias])
     assert (gw[4:] == 0).all() and (gb[4:] == 0).all() and (gw[:4] != 0).any()
@@ -362,7 +373,7 @@ def test_ema_target_update():
     agent, buf = two_task_agent("--target-update", "ema", "--tau", "0.1")
     agent.updates = 1  # not a period start
     before_t = [p.clone() for p in agent.target_params]
-    agent.train_step(buf)
+    agent.update(buf)
     for t, old, p in zip(agent.target_params, before_t, agent.online_params, strict=True):
         assert torch.allclose(t, old + 0.1 * (p.detach() - old), atol=1e-6)
 
@@ -373,15 +384,15 @@ def test_hard_target_update_with_encoder_burst():
         p.data.add_(0.01)
     online0 = [p.detach().clone() for p in agent.online_params]
     enc0 = [p.detach().clone() for p in agent.encoder.parameters()]
-    agent.train_step(buf)  # period start: copy, then 3 encoder updates, then one RL update
+    agent.update(buf)  # period start: copy, then 3 encoder updates, then one RL update
     for t, p in zip(agent.target_params, online0, strict=True):
         assert torch.equal(t, p)
     assert any(not torch.equal(a, b) for a, b in zip(agent.encoder.parameters(), enc0, strict=True))
     targets1 = [p.clone() for p in agent.target_params]
-    agent.train_step(buf)
-    agent.train_step(buf)  # within the period: targets untouched
+    agent.update(buf)
+    agent.update(buf)  # within the period: targets untouched
     assert all(torch.equal(a, b) for a, b in zip(agent.target_params, targets1, strict=True))
-    agent.train_step(buf)  # next period start: targets = online again
+    agent.update(buf)  # next period start: targets = online again
     enc_online = list(agent.encoder.parameters())
     assert not all(
         torch.equal(a, b) for a, b in zip(agent.encoder_target.parameters(), enc_online, strict=True)
@@ -397,17 +408,17 @@ def test_one_update_reduces_each_loss_on_a_fixed_batch(preset):
 
     def losses():
         torch.manual_seed(2)  # the same target-policy noise every time
-        enc, _, _ = agent._encoder_loss(b, buf.terminates)
-        val, zs, _, _ = agent._value_loss(b, None, agent.reward_scale, agent.target_reward_scale)
-        pol, _, _ = agent._policy_loss(zs, b.task, agent.policy_scale)
-        return enc.item(), val.item(), pol.item()
+        enc, _, _ = agent.encoder_loss(b, buf.terminates)
+        val, zs, _ = agent.value_loss(b)
+        q, pre_penalty = agent.policy_loss(zs, b.task)
+        return enc.item(), val.item(), (-(q / agent.policy_scale).mean() + 1e-5 * pre_penalty).item()
 
     enc0, val0, pol0 = losses()
-    agent.update_encoder(b, buf.terminates)
+    agent.encoder_step(b, buf.terminates)  # a step of the hard-target burst
     assert losses()[0] < enc0
     _, val1, pol1 = losses()
     torch.manual_seed(2)
-    agent.update_rl(b)
+    agent.update_batch(b, buf.terminates)  # the value and policy steps (mmbench: after an encoder step)
     _, val2, pol2 = losses()
     assert val2 < val1 and pol2 < pol1
 
@@ -416,7 +427,7 @@ def test_one_update_reduces_each_loss_on_a_fixed_batch(preset):
 def test_checkpoint_resume_reproduces_actions_and_losses(flags):
     agent, buf = two_task_agent("--preset", "original", "--target-update-freq", "2", *flags)
     for _ in range(3):
-        agent.train_step(buf)
+        agent.update(buf)
     obs, task = torch.randn(4, 128), torch.tensor([0, 1, 0, 1])
     state = snapshot(dict(agent=agent.state_dict(), buffer=buf.state_dict(), rng=torch.get_rng_state()))
 
@@ -428,7 +439,7 @@ def test_checkpoint_resume_reproduces_actions_and_losses(flags):
                 trunc = np.array([t == 39, t % 20 == 19])
                 b.add(rng.standard_normal((2, 20)), rng.uniform(-1, 1, (2, 4)), rng.random(2), np.zeros(2, bool),
                       trunc, rng.standard_normal((2, 20)))  # fmt: skip
-            a.train_step(b)
+            a.update(b)
             out += [a.metrics[k].clone() for k in ("encoder_loss", "value_loss", "policy_loss")]
         return out
 
@@ -497,7 +508,7 @@ def test_single_task_original_preset_has_mrq_own_networks():
 
 
 def test_embedding_choices_are_the_envs_encoders():
-    assert mrq.CHOICES["--embedding"] == envs.EMBEDDING_ENCODERS
+    assert typing.get_args(typing.get_type_hints(mrq.Args)["embedding"]) == envs.EMBEDDING_ENCODERS
     assert mrq.Args().embedding == "mmbench"
 
 
@@ -726,7 +737,11 @@ def test_original_preset_values_in_config(tmp_path):
         (["--obs", "pixels"], "state, rgb"),
         (["--tasks", "cartpole-balance", "--obs", "rgb", "--native-shapes", "True"], "--native-shapes False"),
         (["--tasks", "cartpole-balance", "--frame-stack", "0"], "--frame-stack"),
-        (["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"], "on CPU use --compile"),
+        (
+            ["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"],
+            "on CPU or under torchrun use --compile",
+        ),
+        (["--tasks", "cartpole-balance", "--seed", "abc"], "--seed takes an integer, got 'abc'"),
     ],
 )
 def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
@@ -735,6 +750,35 @@ def test_bad_inputs_exit_2_with_one_line(flags, needle, capsys):
     assert e.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], lines
+
+
+# where tyro's error box held the whole help text
+NARROW_PLAIN_TERMINAL = dict(PYTHON_TYRO_UTF8_BOXES="False", COLUMNS="40")
+
+
+@pytest.mark.parametrize(
+    "flags,line",
+    [
+        (["--utdd", "2"], "error: unknown flag --utdd; did you mean --utd? (see --help)"),
+        (["--sampling=slices"], "error: invalid --sampling 'slices'; valid: episodes, windows"),
+        (["--lr", "fast"], "error: --lr takes a number, got 'fast'"),
+        (["--native-shapes", "yes"], "error: invalid --native-shapes 'yes'; valid: True, False"),
+    ],
+)
+def test_command_line_errors_are_one_line_on_a_narrow_plain_terminal(flags, line, monkeypatch, capsys):
+    for k, v in NARROW_PLAIN_TERMINAL.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(SystemExit) as e:
+        mrq.main(["--tasks", "cartpole-balance", *flags])
+    assert e.value.code == 2 and capsys.readouterr().err.strip().splitlines() == [line]
+
+
+def test_unknown_flag_in_a_real_process_is_one_line_on_a_narrow_plain_terminal():
+    p = run_script("--tasks", "cartpole-balance", "--eval-evry", "5", env=NARROW_PLAIN_TERMINAL)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and lines == [
+        "error: unknown flag --eval-evry; did you mean --eval-every? (see --help)"
+    ]
 
 
 def test_device_cuda_without_cuda_is_one_line(monkeypatch, capsys):
@@ -781,6 +825,10 @@ def test_mismatched_checkpoint_exits_2(tmp_path, capsys):
         (dict(ok, network_io=dict(padded_512, task=384)), "'task': 384"),  # an encoder of another width
         ({k: v for k, v in ok.items() if k != "format"}, "older mrq_multitask.py"),
         ({k: v for k, v in ok.items() if k != "buffer"}, "latest.pt"),  # a step_N.pt cannot resume
+        (
+            dict(ok, buffer=[ok["buffer"]]),
+            "every rank's replay",
+        ),  # torchrun's latest.pt before the rank files
     ]
     for saved, needle in cases:
         torch.save(dict({"network_io": padded_512}, **saved), ckpt)
@@ -804,11 +852,11 @@ def test_learning_cartpole_balance_original(tmp_path):
 
 def test_burst_target_latent_cache_matches_direct_encoding():
     agent, buf = two_task_agent("--preset", "original")
-    cache = agent._target_latents(buf)
+    cache = agent.burst_latents(buf)
     assert cache is not None
-    b = buf.gather(buf.sample_starts(16)[0], 5)
+    b = buf.gather(buf.sample_starts(16)[0], 5, cache)
     direct = agent.encoder_target.zs(b.obs[:, 1:6], b.task.unsqueeze(1).expand(-1, 5), agent.emb)
-    assert torch.allclose(cache[buf.filled_row(b.idx[:, 1:6])], direct, atol=1e-5)
+    assert torch.allclose(b.target_zs, direct, atol=1e-5)
 
 
 def test_q_ensemble_members_subset():
@@ -832,7 +880,23 @@ def run_torchrun(*flags: str, nproc: int = 2, timeout: int = 600) -> subprocess.
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
-def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, capsys):
+def assert_same_state(a, b):
+    """Two agent state dicts equal bit for bit (tensors, nested dicts and lists, numbers)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_same_state(a[k], b[k])
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same_state(x, y)
+    else:
+        assert a == b
+
+
+def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, capsys, monkeypatch):
     run = tmp_path / "run"
     flags = [*TINY, "--log-every", "200", "--learning-starts", "200", "--utd", "0.1", "--run-dir", str(run),
              "--seed", "3", "--probe-size", "32"]  # fmt: skip
@@ -840,7 +904,7 @@ def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, ca
                      "--save-features")  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     out = p.stdout.strip().splitlines()
-    assert out[-2:] == ["weights identical on all 2 ranks", out[-1]] and out[-1].startswith("final: step=400")
+    assert out[-1].startswith("final: step=400")
     assert sum(line.startswith("final:") for line in out) == 1  # rank 0 alone prints
     assert any(line.startswith("replay per rank: 1 envs x") for line in out)
     rows = read_csv(run / "eval.csv")
@@ -857,11 +921,18 @@ def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, ca
     )  # 0.1 x (400 - 200), all ranks
     feats = np.load(run / "features.npz")
     assert np.bincount(feats["task_ids"]).tolist() == [32, 32] and feats["task_names"].tolist() == DDP_TASKS
-    latest = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
-    step = torch.load(run / "checkpoints" / "step_400.pt", weights_only=False)
-    assert latest["world_size"] == step["world_size"] == 2 and "buffer" not in step
-    assert isinstance(latest["buffer"], list) and len(latest["buffer"]) == len(latest["rng"]) == 2
-    assert [b["obs"].shape[0] for b in latest["buffer"]] == [1, 1]  # one env per rank
+    latest, rank1, step = (
+        torch.load(run / "checkpoints" / f, weights_only=False)
+        for f in ("latest.pt", "latest.rank1.pt", "step_400.pt")
+    )
+    assert latest["world_size"] == rank1["world_size"] == step["world_size"] == 2 and "buffer" not in step
+    assert latest["buffer"]["obs"].shape[0] == rank1["buffer"]["obs"].shape[0] == 1  # one env per rank
+    assert not torch.equal(latest["buffer"]["obs"], rank1["buffer"]["obs"])  # each rank's own replay
+    # every rank took the same updates: the networks, optimisers and scales are the same bit for bit (the metrics
+    # are each rank's own losses on its share of the batch; train.csv has their mean)
+    assert latest["agent"]["metrics"]["value_loss"] != rank1["agent"]["metrics"]["value_loss"]
+    assert_same_state({**latest["agent"], "metrics": None}, {**rank1["agent"], "metrics": None})
+    assert_same_state(latest["agent"], step["agent"])
     # resume under 2 processes: continues the counters and appends to the same files
     p = run_torchrun("--checkpoint", str(run / "checkpoints" / "latest.pt"), *flags, "--total-timesteps", "600",
                      "--eval-every", "0")  # fmt: skip
@@ -876,6 +947,22 @@ def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, ca
         mrq.main(["--checkpoint", str(run / "checkpoints" / "latest.pt"), *TINY])
     lines = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(lines) == 1 and "torchrun --nproc-per-node 2" in lines[0], lines
+    # rank 1 of a resume reads its own file, of latest.pt's step: refused in one line, before the process group
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    rank1_file, moved = run / "checkpoints" / "latest.rank1.pt", tmp_path / "latest.rank1.pt"
+    os.rename(rank1_file, moved)
+    for needle in ("latest.rank1.pt' does not exist", "latest.rank1.pt' is of step 400"):
+        with pytest.raises(SystemExit) as e:
+            mrq.main(["--checkpoint", str(run / "checkpoints" / "latest.pt"), *TINY])
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(lines) == 1 and needle in lines[0], lines
+        # then a rank file of another step than latest.pt's 600
+        torch.save(dict(torch.load(moved, weights_only=False), global_step=400), rank1_file)
+    monkeypatch.delenv("RANK")
+    monkeypatch.delenv("LOCAL_RANK")
+    monkeypatch.delenv("WORLD_SIZE")
     # but it evaluates the distributed step_N.pt
     p = run_script("--checkpoint", str(run / "checkpoints" / "step_400.pt"), "--eval-only", *TINY,
                    "--run-dir", str(tmp_path / "ev"))  # fmt: skip
@@ -892,7 +979,8 @@ def test_batch_size_must_divide_among_the_processes():
 def equivalence_setup(flags: tuple[str, ...], rank: int | None):
     """The same agent on every process, and the replay of two envs (task 0 small rewards and no termination,
     task 1 five times larger rewards and terminations): rank r holds env r, the single process (rank None) both.
-    The fixed global batch is 16 windows of env 0 then 16 of env 1; rank r's share is env r's 16."""
+    The fixed global batch is 16 windows of env 0 then 16 of env 1; rank r's share is env r's 16 (the starts are
+    returned)."""
     torch.manual_seed(0)
     args = make_args("--target-policy-noise", "0", *flags)  # no per-sample noise: the same targets everywhere
     masks = np.zeros((2, 16), np.float32)
@@ -929,27 +1017,26 @@ def equivalence_setup(flags: tuple[str, ...], rank: int | None):
         valid = torch.nonzero(buf.valid.view(len(envs_here), 400)[local]).squeeze(1)
         pick = valid[torch.randperm(len(valid), generator=torch.Generator().manual_seed(2 + env))[:16]]
         starts.append(pick + local * 400)
-    return agent, buf, buf.gather(torch.cat(starts), horizon)
+    return agent, buf, torch.cat(starts)
 
 
 def equivalence_update(flags: tuple[str, ...], rank: int | None) -> dict:
-    """ONE update through the script's own code on the fixed batch: the period start's reward-scale refresh
-    (every buffer's mean |r|), one burst encoder step and the RL update (both read the termination flag of every
-    buffer), LAP's priorities and running max. Returns the parameters, scales and max priority."""
-    agent, buf, b = equivalence_setup(flags, rank)
-    terminates = mrq.all_reduce(buf.terminates, agent.dist, "max")
-    if agent.args.value_norm == "mrq":
-        agent.refresh_reward_scale(buf.reward_scale(agent.dist))
-    agent.update_encoder(b, terminates)
-    td = agent.update(b, terminates)
-    if agent.args.prioritized:
-        buf.update_priority(b.start, mrq.lap_priority(td, 0.0, 1.0), agent.dist)
+    """ONE agent.update on the fixed batch (the buffer's sampling returns it): under original the period start's
+    reward-scale refresh (every buffer's mean |r|), the hard copy and a burst of one encoder step, then the RL update
+    (all read the termination flag of every buffer), LAP's priorities and running max; under mmbench the EMA
+    update (the running scale from the Q of every rank). Returns the parameters, scales and max priority."""
+    agent, buf, starts = equivalence_setup(flags, rank)
+    buf.sample_starts = lambda batch_size, n=1: starts.expand(n, -1)
+    agent.update(buf)
     return dict(tensors=[t.detach().clone() for t in agent.state_tensors()], max_priority=buf.max_priority)
 
 
 EQUIVALENCE_CASES = {
     "mmbench": (),  # running scale from the global batch's Q percentiles, EMA targets, 3 members
-    "original": ("--preset", "original", "--batch-size", "32"),  # reward scale, LAP, twin Q with Huber loss
+    # reward scale, LAP (priority = TD error), twin Q with Huber loss
+    "original": tuple(
+        "--preset original --batch-size 32 --target-update-freq 1 --min-priority 0 --alpha 1".split()
+    ),
 }
 
 
@@ -1012,12 +1099,9 @@ def test_feature_columns_equal_a_linear_on_the_padded_concatenation():
         torch.tensor([0, 2, 1, 1, 0]),
     )
     padded = torch.cat([state, torch.zeros(5, 121), feats, emb[task]], -1)
-    ref = mlp.linears[0](padded)
-    got = (
-        mlp._features_linear(torch.cat([state, feats], -1))
-        + torch.nn.functional.linear(emb, mlp.linears[0].weight[:, 160:], mlp.linears[0].bias)[task]
-    )
-    assert torch.allclose(ref, got, atol=1e-6)
+    plain = mrq.MLP(128 + 32 + 6, [16], 8, "mish", True, "trunc_normal")
+    plain.load_state_dict(mlp.state_dict())
+    assert torch.allclose(plain(padded), mlp(torch.cat([state, feats], -1), task, emb), atol=1e-6)
     # the whole network (no task input) equals the plain MLP on the zero-padded concatenation
     full = mrq.MLP(128 + 32, [16], 8, "mish", True, "trunc_normal", feature_dim=32)
     plain = mrq.MLP(128 + 32, [16], 8, "mish", True, "trunc_normal")
@@ -1029,39 +1113,50 @@ def test_feature_columns_equal_a_linear_on_the_padded_concatenation():
 class FakeEncoder:
     """Features = the mean of each colour channel of a frame (3-d), to follow frames through the stacks."""
 
-    feature_dim = 3
+    feature_dim, device_ = 3, CPU
 
     def encode(self, frames):
         return torch.as_tensor(np.asarray(frames), dtype=torch.float32).mean((1, 2))
 
 
-def test_pixel_observations_stack_and_final_features():
-    px = mrq.PixelObservations(FakeEncoder(), num_envs=2, frame_stack=2, obs_dim=3, device=CPU)
+def test_replay_stores_the_rgb_observations_and_the_final_ones(monkeypatch):
+    """--obs rgb: the env returns [state at the mixture's widest native width, the features of the last 2 frames]
+    and the replay stores them as they come; an episode's final record is [its final state, the stack that ends in
+    its final frame], a new episode's stack starts from its first frame repeated (what PixelObservations did)."""
+    import dataclasses
 
-    def frames(*values):
-        return np.stack([np.full((4, 4, 3), v, np.uint8) for v in values])
-
-    state = np.arange(2 * 128, dtype=np.float32).reshape(2, 128)
-    obs = px.reset(state, {"rgb": frames(1, 2)})
-    assert obs.shape == (2, 3 + 6) and torch.equal(obs[:, :3], torch.as_tensor(state[:, :3]))
-    assert obs[0, 3:].tolist() == [1.0] * 6 and obs[1, 3:].tolist() == [2.0] * 6
-    obs, final = px.step(state, {"rgb": frames(3, 4)}, np.array([False, False]))
-    assert final is None and obs[0, 3:].tolist() == [1.0] * 3 + [3.0] * 3
-    # env 1 finished: its next observation starts a new stack, its final one ends the old history
-    finals = {"rgb": frames(5, 9), "final_rgb": frames(0, 6), "final_obs": state + 1000}
-    obs, final = px.step(state, finals, np.array([False, True]))
-    assert obs[0, 3:].tolist() == [3.0] * 3 + [5.0] * 3 and obs[1, 3:].tolist() == [9.0] * 6
+    spec = envs.TASKS["pygame-reacher-easy"]  # obs 6; episodes shortened to 3 steps
+    monkeypatch.setitem(envs.TASKS, spec.name, dataclasses.replace(spec, episode_length=3))
+    encoder, rng = FakeEncoder(), np.random.default_rng(0)
+    pixels = dict(obs="rgb", vision=encoder, frame_stack=2, state_dim=6)
+    vec = envs.make_multitask_env([spec.name], 3, encoder="onehot", mode="sync", **pixels)
+    buf = mrq.ReplayBuffer(1, 20, 1, vec.task_ids, vec.obs_width, 2, False, "windows", CPU)
+    obs, infos = vec.reset(seed=[3])
+    features = [encoder.encode(infos["rgb"])[0]]
+    assert obs.shape == (1, 6 + 6) and torch.equal(obs[0, 6:], torch.cat([features[0]] * 2))
+    for t in range(3):
+        action = rng.uniform(-1, 1, (1, 16)).astype(np.float32)
+        next_obs, reward, term, trunc, infos = vec.step(action)
+        buf.add(obs, action[:, :2], reward, term, trunc, infos.get("final_obs"))
+        assert torch.equal(buf.obs[t], obs[0])
+        obs = next_obs
+        features.append(encoder.encode(infos["final_rgb"] if t == 2 else infos["rgb"])[0])
+    final = buf.obs[3]
     assert (
-        final[1, :3].tolist() == (state[1, :3] + 1000).tolist()
-        and final[1, 3:].tolist() == [4.0] * 3 + [6.0] * 3
+        trunc[0] and not buf.is_step[3] and torch.equal(final[:6], torch.as_tensor(infos["final_obs"][0, :6]))
     )
+    assert torch.equal(final[6:], torch.cat(features[2:4])) and not torch.equal(features[2], features[3])
+    assert torch.equal(
+        obs[0, 6:], torch.cat([encoder.encode(infos["rgb"])[0]] * 2)
+    )  # the next episode's start
 
 
 def test_rgb_run_video_replay_width_and_frozen_encoder(tiny_dinov2, tmp_path, monkeypatch, capsys):
     """The real path in this process: a 2-task --obs rgb run with --capture-video through --vision-model."""
-    loaded = []
-    real_load = mrq.load_vision
-    monkeypatch.setattr(mrq, "load_vision", lambda *a: loaded.append(real_load(*a)) or loaded[-1])
+    loaded, real_encoder = [], envs.VisionEncoder
+    monkeypatch.setattr(
+        mrq.envs, "VisionEncoder", lambda *a, **k: loaded.append(real_encoder(*a, **k)) or loaded[-1]
+    )
     run, threads = tmp_path / "run", torch.get_num_threads()
     try:
         mrq.main(["--tasks", *RGB_TASKS, "--obs", "rgb", "--vision-model", str(tiny_dinov2), *TINY, "--device", "cpu",
@@ -1102,7 +1197,7 @@ def test_rgb_run_video_replay_width_and_frozen_encoder(tiny_dinov2, tmp_path, mo
     # the frozen encoder: no gradients, eval mode, weights equal to the saved model's after the updates
     assert len(loaded) == 1 and not encoder.model.training
     assert all(not q.requires_grad for q in encoder.parameters())
-    fresh = envs.VisionEncoder(str(tiny_dinov2))
+    fresh = real_encoder(str(tiny_dinov2))
     for a, b in zip(encoder.model.parameters(), fresh.model.parameters(), strict=True):
         assert torch.equal(a, b)
     # one MP4 per task, of its first evaluation episode: 200 frames (reset frame first, no frame after the last
@@ -1165,13 +1260,17 @@ def test_torchrun_rgb_run_with_videos(tiny_dinov2, tmp_path):
                      "--total-timesteps", "420", "--learning-starts", "200", "--utd", "0.1", "--eval-every", "0",
                      "--capture-video", "--run-dir", str(run))  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
-    out = p.stdout.strip().splitlines()
-    assert out[-2] == "weights identical on all 2 ranks" and out[-1].startswith("final: step=420")
+    assert p.stdout.strip().splitlines()[-1].startswith("final: step=420")
     assert [r["task"] for r in read_csv(run / "eval.csv")] == RGB_TASKS
     for task in RGB_TASKS:
         assert os.listdir(run / "videos" / task) == ["step_420.mp4"]
-    latest = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
-    assert [b["obs"].shape[-1] for b in latest["buffer"]] == [7 + 32] * 2  # every rank stores the run's width
+    latest, rank1 = (
+        torch.load(run / "checkpoints" / f, weights_only=False) for f in ("latest.pt", "latest.rank1.pt")
+    )
+    assert [c["buffer"]["obs"].shape[-1] for c in (latest, rank1)] == [
+        7 + 32
+    ] * 2  # every rank: the run's width
+    assert_same_state({**latest["agent"], "metrics": None}, {**rank1["agent"], "metrics": None})
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1184,7 +1283,7 @@ def update_trace(agent, buf, steps: int, seed: int = 3) -> list[dict]:
     torch.manual_seed(seed)
     trace = []
     for _ in range(steps):
-        agent.train_step(buf)
+        agent.update(buf)
         trace.append({k: v.item() for k, v in agent.metrics.items()})
     return trace
 
@@ -1209,10 +1308,10 @@ def test_update_changes_its_state_in_place(preset):
     """What a CUDA graph needs: every tensor the update writes keeps its storage (a rebound attribute, such as
     `self.policy_scale = new`, would stay frozen in the captured graph)."""
     agent, buf = two_task_agent("--preset", preset, "--target-update-freq", "2")
-    agent.train_step(buf)  # the optimisers create their state
+    agent.update(buf)  # the optimisers create their state
     before, values = state_pointers(agent), [t.clone() for t in agent.state_tensors()]
     for _ in range(3):  # under original: a period start with its hard copy and encoder burst
-        agent.train_step(buf)
+        agent.update(buf)
     assert state_pointers(agent) == before
     changed = [not torch.equal(a, b) for a, b in zip(values, agent.state_tensors(), strict=True)]
     assert sum(changed) > len(changed) // 2  # the updates did change them
@@ -1224,7 +1323,7 @@ def test_loaded_optimisers_take_this_runs_capturable_flag():
     """load_state_dict adopts the saved param groups' flags: a checkpoint of an eager run resumed under
     --cudagraphs must come out capturable (a captured step of a non-capturable optimiser fails), and back."""
     eager, buf = two_task_agent()
-    eager.train_step(buf)
+    eager.update(buf)
     graphed, _ = two_task_agent("--cudagraphs")  # built on the CPU: nothing is captured here
     graphed.load_state_dict(snapshot(eager.state_dict()))
     opts = ("encoder_opt", "value_opt", "policy_opt")
@@ -1312,13 +1411,13 @@ def test_cuda_captured_training_step_has_no_host_sync(preset):
     agent, buf = two_task_agent("--preset", preset, "--target-update-freq", "4", "--cudagraphs", device=CUDA)
     obs, task = torch.randn(2, 128, device=CUDA), torch.tensor([0, 1], device=CUDA)
     for _ in range(9):  # warm-up and capture of the update, the burst's encoder step and acting
-        agent.train_step(buf)
+        agent.update(buf)
         agent.act(obs, task, True)
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
         for _ in range(8):  # sampling, replays, and under original a period start with its burst
-            agent.train_step(buf)
+            agent.update(buf)
             agent.act(obs, task, True)
     finally:
         torch.cuda.set_sync_debug_mode(0)

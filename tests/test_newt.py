@@ -7,6 +7,7 @@ import io
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -75,18 +76,8 @@ class QuadraticModel:
 
 
 def plan_cfg(**kw):
-    base = dict(
-        horizon=3,
-        iterations=6,
-        num_samples=512,
-        num_elites=64,
-        num_pi_trajs=24,
-        min_std=0.05,
-        max_std=2.0,
-        temperature=0.5,
-        constrained=False,
-    )
-    return nm.PlanConfig(**{**base, **kw})
+    """The MPPI settings plan() reads from Args: Newt's defaults, constrained planning off."""
+    return nm.Args(**{"constrained_planning": False, **kw})
 
 
 def test_simnorm_groups_sum_to_one():
@@ -195,7 +186,7 @@ def test_constrained_planning_schedule():
 
 def test_constrained_initial_std_is_unbiased():
     """Newt's pi_actions.std(2): the unbiased (n - 1) std of the policy trajectories, clamped, blended by pi_weight."""
-    cfg = plan_cfg(constrained=True, min_std=0.01, max_std=2.0)
+    cfg = plan_cfg(constrained_planning=True, min_std=0.01, max_std=2.0)
     n, p, h = 2, 2, 3
     pi_actions = torch.zeros(n, p, h, A)
     pi_actions[:, 0, :, 0], pi_actions[:, 1, :, 0] = 0.2, 0.6  # two trajectories: |a - b| = 0.4 on dim 0
@@ -206,7 +197,9 @@ def test_constrained_initial_std_is_unbiased():
     assert torch.allclose(mean[..., 0], torch.full((n, h), 0.4))
     mean, std = nm.initial_distribution(prev, first, pi_actions, torch.tensor(0.25), cfg)
     assert torch.allclose(std[..., 0], torch.full((n, h), 0.75 * 2.0 + 0.25 * 0.4 / 2**0.5))
-    _, std = nm.initial_distribution(prev, first, pi_actions, torch.tensor(1.0), plan_cfg(constrained=False))
+    _, std = nm.initial_distribution(
+        prev, first, pi_actions, torch.tensor(1.0), plan_cfg(constrained_planning=False)
+    )
     assert (std == 2.0).all()
 
 
@@ -504,6 +497,9 @@ def test_replay_stores_native_dims_pads_at_sampling_and_round_trips():
         other.load_state_dict(state)
 
 
+FILES = ("step_8.pt", "latest.pt")
+
+
 def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
     """At a fill of 21 DMC-sized envs and 500k transitions (1/20 of the default 10M) the periodic checkpoint,
     without the replay, is a small fraction of latest.pt; a tiny run's replay is smaller than the networks."""
@@ -515,11 +511,16 @@ def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
     fill_replay(buf, lengths, 4, num_envs=21)
     agent.update(*buf.sample(32))  # optimizer states exist, as in any checkpoint after the seeding phase
     buf.episodes[:] = buf.slots  # full rings (the contents do not change the sizes)
-    state = {"global_step": 8, "num_updates": 1}
-    step_state, latest_state = nm.checkpoint_states(agent, buf, state, {"train_scores": []})
-    torch.save(step_state, tmp_path / "step_8.pt")
-    torch.save(latest_state, tmp_path / "latest.pt")
-    step_bytes, latest_bytes = (os.path.getsize(tmp_path / f) for f in ("step_8.pt", "latest.pt"))
+    counters = dict(
+        global_step=8, num_updates=1, utd_tokens=0.0, wallclock=lambda: 0.0, train_scores=[], probe=None
+    )
+    run = SimpleNamespace(
+        dist=nm.SINGLE_PROCESS, agent=agent, buffer=buf, run_dir=tmp_path, config={}, **counters
+    )
+    run.capacity = 500_000
+    nm.save(run)  # what the training loop writes, here without the loop
+    step_state, latest_state = (torch.load(tmp_path / "checkpoints" / f, weights_only=False) for f in FILES)
+    step_bytes, latest_bytes = (os.path.getsize(tmp_path / "checkpoints" / f) for f in FILES)
     assert "buffer" not in step_state and "train_scores" not in step_state
     assert latest_bytes - step_bytes >= buf.nbytes
     assert step_bytes < 0.2 * latest_bytes, (step_bytes, latest_bytes)
@@ -610,7 +611,6 @@ def equivalence_agent(dist):
     with torch.no_grad():
         torch.nn.init.normal_(agent.model.qs.weights[-1], std=0.1)
         agent.model.target_qs.load_state_dict(agent.model.qs.state_dict())
-    nm.broadcast_state(agent.tensors(), dist)
     torch.manual_seed(1 + dist.rank)  # each rank's own global RNG stream, as the script's seed + rank
     return agent
 
@@ -676,10 +676,8 @@ def test_distributed_update_equals_single_process_update(tmp_path):
 # Command-line runs
 # ---------------------------------------------------------------------------------------------------------------
 
-TINY = [
-    "--model-size", "small", "--num-samples", "16", "--num-elites", "2", "--num-pi-trajs", "2", "--iterations", "1",
-    "--batch-size", "32", "--eval-episodes", "1", "--log-every", "500",
-]  # fmt: skip
+TINY = "--model-size small --num-samples 16 --num-elites 2 --num-pi-trajs 2 --iterations 1 --batch-size 32".split()
+TINY += "--eval-episodes 1 --log-every 500".split()
 
 
 def run_script(*argv, timeout=600, threads=1, **env_vars):
@@ -703,10 +701,10 @@ def read_csv(path):
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("newt") / "run"
     tasks = ["cartpole-balance", "pendulum-swingup"]
-    res = run_script(
-        "--tasks", *tasks, "--total-timesteps", "2000", "--learning-starts", "1000", "--utd", "0.05",
-        "--eval-every", "1000", "--run-dir", str(run_dir), "--save-features", "--probe-size", "64", *TINY,
-    )  # fmt: skip
+    flags = (
+        "--total-timesteps 2000 --learning-starts 1000 --utd 0.05 --eval-every 1000 --save-features".split()
+    )
+    res = run_script("--tasks", *tasks, *flags, "--probe-size", "64", "--run-dir", str(run_dir), *TINY)
     assert res.returncode == 0, res.stderr[-3000:]
     return run_dir, tasks, res
 
@@ -784,17 +782,23 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=2500")
     eval_dir = tmp_path / "eval"  # from a step_N.pt (no replay) as well
     res = run_script(
-        "--tasks", *tasks, "--checkpoint", step_ckpt, "--eval-only", "--no-mpc", "--run-dir", str(eval_dir), *TINY
-    )  # fmt: skip
+        "--tasks",
+        *tasks,
+        "--checkpoint",
+        step_ckpt,
+        "--eval-only",
+        "--no-mpc",
+        "--run-dir",
+        str(eval_dir),
+        *TINY,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=2000")
     assert [r["task"] for r in read_csv(eval_dir / "eval.csv")] == tasks
 
     ft_dir = tmp_path / "ft"
-    res = run_script(
-        "--tasks", "cartpole-swingup", "--checkpoint", step_ckpt, "--finetune", "--total-timesteps", "500",
-        "--learning-starts", "500", "--no-mpc", "--run-dir", str(ft_dir), *TINY,
-    )  # fmt: skip
+    flags = "--tasks cartpole-swingup --finetune --total-timesteps 500 --learning-starts 500 --no-mpc".split()
+    res = run_script(*flags, "--checkpoint", step_ckpt, "--run-dir", str(ft_dir), *TINY)
     assert res.returncode == 0, res.stderr[-3000:]
     assert [int(r["step"]) for r in read_csv(ft_dir / "eval.csv")] == [0, 500]
 
@@ -827,11 +831,15 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
 def run_torchrun(*argv, timeout=600):
     """Two CPU processes under torchrun (gloo), one thread each."""
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     return subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-         "newt_multitask.py", "--device", "cpu", *argv],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
+        [*torchrun, "newt_multitask.py", "--device", "cpu", *argv],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 # planning off (MPPI dominates a CPU run); two evaluations (0 and 1000) and a save at 500
@@ -842,22 +850,36 @@ TORCHRUN = ["--utd", "0.05", "--eval-every", "1000", "--save-every", "500", "--n
 def torchrun_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("newt_ddp") / "run"
     tasks = ["cartpole-balance", "pendulum-swingup"]
-    res = run_torchrun(
-        "--tasks", *tasks, "--total-timesteps", "1000", "--learning-starts", "200", "--run-dir", str(run_dir),
-        "--save-features", "--probe-size", "32", *TORCHRUN,
-    )  # fmt: skip
+    flags = "--total-timesteps 1000 --learning-starts 200 --save-features --probe-size 32".split()
+    res = run_torchrun("--tasks", *tasks, *flags, "--run-dir", str(run_dir), *TORCHRUN)
     assert res.returncode == 0, res.stderr[-3000:]
     return run_dir, tasks, res
 
 
+def assert_bit_equal(a, b, where="agent"):
+    """Nested state dicts (tensors, numbers, lists) equal bit for bit."""
+    if isinstance(a, torch.Tensor):
+        bits = [x.detach().cpu().contiguous().reshape(-1).view(torch.uint8) for x in (a, b)]
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(*bits), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_bit_equal(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_bit_equal(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
 def test_torchrun_two_processes(torchrun_run):
-    """Each rank steps one task with its own replay; rank 0 alone writes one set of files with every task's eval rows,
-    the gathered probe and the per-rank replay and RNG states; the ranks end with bit-identical weights."""
+    """Each rank steps one task with its own replay; rank 0 alone writes the run's files (every task's eval rows,
+    the gathered probe), each rank its own latest file (its replay and RNG states); the ranks end with
+    bit-identical agents (networks, optimizers, scale, update generator)."""
     run_dir, tasks, res = torchrun_run
     lines = res.stdout.strip().splitlines()
-    assert lines[-2] == "weights identical on all 2 ranks" and lines[-1].startswith(
-        "final: step=1000 avg_score="
-    )
+    assert lines[-1].startswith("final: step=1000 avg_score=")
     assert sum(line.startswith("newt: ") for line in lines) == 1  # the other rank prints nothing
     assert "replay per rank: 500 of 1,000 transitions on rank 0 (1 of 2 envs)" in res.stdout
     rows = read_csv(run_dir / "eval.csv")
@@ -866,48 +888,74 @@ def test_torchrun_two_processes(torchrun_run):
     assert config["world_size"] == 2 and config["learning_starts"] == 200
     train = read_csv(run_dir / "train.csv")
     assert any(r["value_loss"] for r in train) and [int(r["step"]) for r in train if r["srank_z"]] == [1000]
-    files = sorted(f.name for f in run_dir.iterdir())
-    assert [f for f in files if not f.startswith("events.out")] == [
-        "checkpoints", "config.json", "eval.csv", "features.npz", "train.csv"
-    ] and len(files) == 6  # fmt: skip
-    assert sorted(f.name for f in (run_dir / "checkpoints").iterdir()) == [
-        "latest.pt",
-        "step_1000.pt",
-        "step_500.pt",
-    ]
+    files = sorted(f.name for f in run_dir.iterdir() if not f.name.startswith("events.out"))
+    assert files == ["checkpoints", "config.json", "eval.csv", "features.npz", "train.csv"]
+    assert len(list(run_dir.glob("events.out*"))) == 1
+    checkpoints = sorted(f.name for f in (run_dir / "checkpoints").iterdir())
+    assert checkpoints == ["latest.pt", "latest.rank1.pt", "step_1000.pt", "step_500.pt"]
     features = np.load(run_dir / "features.npz")
     assert features["task_ids"].tolist() == [0] * 32 + [1] * 32  # both ranks' tasks, in task order
-    latest = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
-    step = torch.load(run_dir / "checkpoints" / "step_1000.pt", weights_only=False)
-    assert latest["world_size"] == step["world_size"] == 2 and "buffer" not in step
-    assert len(latest["buffer"]) == len(latest["rng"]) == 2
-    assert [b["layout"]["T"] for b in latest["buffer"]] == [[500], [500]]  # one env per rank
-    assert latest["probe"][0].shape[0] == 64 and "update_rng" in latest["agent"]
+    latest, latest1, step = (
+        torch.load(run_dir / "checkpoints" / f, weights_only=False)
+        for f in ("latest.pt", "latest.rank1.pt", "step_1000.pt")
+    )
+    assert latest["world_size"] == latest1["world_size"] == step["world_size"] == 2 and "buffer" not in step
+    assert latest["global_step"] == latest1["global_step"] == 1000
+    assert [f["buffer"]["layout"]["T"] for f in (latest, latest1)] == [[500], [500]]  # one env per rank
+    assert latest["probe"][0].shape[0] == 64 and latest1["probe"][0].shape[0] == 32  # gathered / its own
+    assert "update_rng" in latest["agent"]
+    assert_bit_equal(latest["agent"], latest1["agent"])
+    assert_bit_equal(latest["agent"], step["agent"])
+    assert not torch.equal(latest["rng"]["torch"], latest1["rng"]["torch"])  # each rank draws its own numbers
 
 
-def test_torchrun_resume_and_single_process_use(torchrun_run, tmp_path, capsys):
-    """Resume under two processes appends to the same files; a single-process resume of the distributed latest.pt
-    is refused naming its world size (the entry point prints it as one line, exit 2); --eval-only from its
-    step_N.pt works in a single process (both in this process: no interpreter start-up)."""
+def main_error(argv, capsys) -> str:
+    """The one line nm.main(argv) prints on stderr before it exits 2."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        nm.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def test_torchrun_resume_and_single_process_use(torchrun_run, tmp_path, capsys, monkeypatch):
+    """Resume under two processes appends to the same files. Refused in one line, in this process, before any env
+    is built or any process group joined: a single-process resume of the distributed latest.pt (naming its world
+    size), and rank 1 of 2 whose latest.rank1.pt is missing or of another save. --eval-only from the step_N.pt
+    works in a single process."""
     run_dir, tasks, _ = torchrun_run
-    ckpt = str(run_dir / "checkpoints" / "latest.pt")
-    res = run_torchrun("--tasks", *tasks, "--checkpoint", ckpt, "--total-timesteps", "1100", *TORCHRUN)
+    ckpt = run_dir / "checkpoints" / "latest.pt"
+    res = run_torchrun("--tasks", *tasks, "--checkpoint", str(ckpt), "--total-timesteps", "1100", *TORCHRUN)
     assert res.returncode == 0, res.stderr[-3000:]
-    lines = res.stdout.strip().splitlines()
-    assert lines[-2] == "weights identical on all 2 ranks" and lines[-1].startswith("final: step=1100")
+    assert res.stdout.strip().splitlines()[-1].startswith("final: step=1100")
     assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [0, 0, 1000, 1000, 1100, 1100]
     assert torch.load(ckpt, weights_only=False)["global_step"] == 1100
 
-    argv = ["--tasks", *tasks, "--checkpoint", ckpt, "--total-timesteps", "2000", *TORCHRUN]
-    with pytest.raises(ValueError, match="world size 2 .* --nproc-per-node 2") as refused:
-        nm.main(nm.tyro_cli(argv))
-    assert "\n" not in str(refused.value)
+    def resume_from(path):
+        flags = ["--checkpoint", str(path), "--total-timesteps", "2000", "--device", "cpu"]
+        return ["--tasks", *tasks, *flags, *TORCHRUN]
+
+    assert re.search("world size 2 .* --nproc-per-node 2", main_error(resume_from(ckpt), capsys))
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(ckpt, lone / "latest.pt")
+    with monkeypatch.context() as mp:
+        for name, value in (("WORLD_SIZE", "2"), ("RANK", "1"), ("LOCAL_RANK", "1")):
+            mp.setenv(name, value)
+        mp.setattr(nm.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
+        assert "latest.rank1.pt' does not exist" in main_error(resume_from(lone / "latest.pt"), capsys)
+        other = torch.load(ckpt.with_name("latest.rank1.pt"), weights_only=False)
+        other["global_step"] = 500  # as if left from an earlier save
+        torch.save(other, lone / "latest.rank1.pt")
+        assert "is of step 500" in main_error(resume_from(lone / "latest.pt"), capsys)
 
     eval_dir = tmp_path / "eval"
     step_ckpt = str(run_dir / "checkpoints" / "step_1000.pt")
     capsys.readouterr()
-    nm.main(nm.tyro_cli(["--tasks", *tasks, "--checkpoint", step_ckpt, "--eval-only", "--run-dir", str(eval_dir),
-                         *TORCHRUN]))  # fmt: skip
+    nm.main(
+        ["--tasks", *tasks, "--checkpoint", step_ckpt, "--eval-only", "--run-dir", str(eval_dir), *TORCHRUN]
+    )
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("final: step=1000")
     assert [r["task"] for r in read_csv(eval_dir / "eval.csv")] == tasks
 
@@ -915,51 +963,72 @@ def test_torchrun_resume_and_single_process_use(torchrun_run, tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv, needle",
     [
-        (["--tasks", "walker-wlak"], "walker-walk"),
-        (["--suite", "nosuchsuite"], "dmcontrol"),
-        (["--total-timesteps", "-5"], "total-timesteps"),
-        (["--model-size", "huge"], "small"),
-        (["--checkpoint", "/nonexistent.pt"], "nonexistent"),
+        (["--totl-timesteps", "5"], "did you mean --total-timesteps?"),  # refused before tyro parses
+        (["--checkpoint", "/nonexistent.pt"], "nonexistent"),  # refused by setup
     ],
 )
 def test_bad_inputs_exit_2(argv, needle):
-    res = run_script(*argv, timeout=120)
+    """One line on stderr, exit 2, also in an ASCII terminal 40 columns wide (tyro's help box never shows)."""
+    res = run_script(*argv, timeout=120, PYTHON_TYRO_UTF8_BOXES="False", COLUMNS="40")
     assert res.returncode == 2
-    if argv[0] != "--model-size":  # tyro prints its own multi-line usage box for invalid choices
-        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
     assert needle in res.stderr
 
 
 @pytest.mark.parametrize(
     "argv, needle",
     [
-        (["--embedding", "clap"], "mmbench, minilm, clip, onehot"),
-        (["--sampling", "uniform"], "episodes, windows"),
+        (["--model-size", "huge"], "invalid --model-size 'huge'; valid: small, base, large, xlarge"),
+        (["--embedding", "clap"], "invalid --embedding 'clap'; valid: mmbench, minilm, clip, onehot"),
+        (["--sampling=uniform"], "invalid --sampling 'uniform'; valid: episodes, windows"),
+        (
+            ["--tasks", "cartpole-balance", "--num-sample", "8"],
+            "unknown flag --num-sample; did you mean --num-samples?",
+        ),
+        (["--no-mcp"], "unknown flag --no-mcp; did you mean --no-mpc?"),
+        (["--batch-size", "many"], "--batch-size takes an integer, got 'many'"),
+        (["--tau", "1e-2x"], "--tau takes a number, got '1e-2x'"),
+        (["--learning-starts", "soon"], "--learning-starts takes an integer, got 'soon'"),
     ],
 )
-def test_bad_choices_one_line_in_process(argv, needle, monkeypatch, capsys):
+def test_command_line_errors_are_one_line(argv, needle, monkeypatch, capsys):
+    """An unknown flag (with tyro's "did you mean"), a bad choice or a number that does not parse: one line, exit 2,
+    whatever the terminal (ASCII boxes, 40 columns)."""
+    monkeypatch.setenv("PYTHON_TYRO_UTF8_BOXES", "False")
+    monkeypatch.setenv("COLUMNS", "40")
     monkeypatch.setattr(sys, "argv", ["newt_multitask.py", *argv])
     with pytest.raises(SystemExit) as exit_info:
-        nm.parse_args()
+        nm.parse_args()  # the command line as `python newt_multitask.py ...` passes it
     err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and len(err) == 1 and needle in err[0]
+    assert exit_info.value.code == 2 and len(err) == 1 and needle in err[0], err
 
 
 @pytest.mark.parametrize(
     "argv, needle",
     [
+        (["--tasks", "walker-wlak"], "walker-walk"),
+        (["--suite", "nosuchsuite"], "dmcontrol"),
+        (["--total-timesteps", "-5"], "--total-timesteps must be >= 0, got -5"),
         (["--constrained-final", "-1"], "--constrained-final must be >= 0"),
         (["--tau", "1.5"], "--tau must be in [0, 1]"),
         # 10^12 transitions (~364 TB) cannot fit: refused before any env is built
-        (["--tasks", "cartpole-balance", "--total-timesteps", "1" + "0" * 12, "--buffer-size", "1" + "0" * 12],
-         "lower --buffer-size"),
+        (
+            [
+                "--tasks",
+                "cartpole-balance",
+                "--total-timesteps",
+                "1" + "0" * 12,
+                "--buffer-size",
+                "1" + "0" * 12,
+            ],
+            "lower --buffer-size",
+        ),
     ],
-)  # fmt: skip
-def test_bad_values_raise_before_any_env(argv, needle, monkeypatch):
-    """main() raises ValueError (the script's entry point prints it as one line and exits 2) before building envs."""
+)
+def test_bad_values_exit_2_before_any_env(argv, needle, monkeypatch, capsys):
+    """main() prints one line and exits 2 before building envs."""
     monkeypatch.setattr(nm.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
-    with pytest.raises(ValueError, match=re.escape(needle)):
-        nm.main(nm.tyro_cli(argv))
+    assert needle in main_error(argv, capsys)
 
 
 def one_line_error(res, needle):
@@ -970,10 +1039,8 @@ def one_line_error(res, needle):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
-def test_device_cuda_without_cuda_is_one_line():
-    one_line_error(
-        run_script("--tasks", "cartpole-balance", "--device", "cuda", timeout=120), "valid: auto, cpu"
-    )
+def test_device_cuda_without_cuda_is_one_line(capsys):
+    assert "valid: auto, cpu" in main_error(["--tasks", "cartpole-balance", "--device", "cuda"], capsys)
 
 
 def test_clip_without_weights_is_one_line():
@@ -995,12 +1062,9 @@ def test_learns_cartpole_balance(tmp_path):
     (Newt starts it at the policy prior; with it on, a lighter-planner run scored 0.49 after 10k steps, the
     policy's log-std having fallen to ~-5).
     """
-    res = run_script(
-        "--tasks", "cartpole-balance", "--model-size", "small", "--total-timesteps", "20000", "--utd", "0.5",
-        "--batch-size", "128", "--no-constrained-planning", "--eval-every", "5000",
-        "--run-dir", str(tmp_path / "run"),
-        timeout=3 * 3600, threads=2,
-    )  # fmt: skip
+    flags = "--tasks cartpole-balance --model-size small --total-timesteps 20000 --utd 0.5 --batch-size 128".split()
+    flags += ["--no-constrained-planning", "--eval-every", "5000", "--run-dir", str(tmp_path / "run")]
+    res = run_script(*flags, timeout=3 * 3600, threads=2)
     assert res.returncode == 0, res.stderr[-3000:]
     score = float(res.stdout.strip().splitlines()[-1].split("avg_score=")[1])
     print(f"cartpole-balance score after 20k steps: {score:.3f}")
@@ -1017,45 +1081,36 @@ def tiny_dinov2(tmp_path_factory):
     return nm.envs.make_tiny_dinov2(tmp_path_factory.mktemp("tiny_dinov2"))  # 224 x 224 frames, 32-d CLS
 
 
-def test_observer_state_and_rgb_inputs(tiny_dinov2):
-    """State: the padded state (final obs where done). RGB: [state, stacked CLS features]; a finished env's last
-    input holds its final state and the features of its final frame, its next input the new episode's."""
+def test_observations_reach_the_device_with_the_true_last_ones():
+    """What the loop stores: the next observations on the device and, where an episode ended, the finished
+    episode's last observation instead (state: numpy rows uploaded as a copy; --obs rgb: the env's tensors, passed
+    through, [state, stacked features] in both)."""
     rng = np.random.default_rng(0)
-    obs, final_obs = rng.normal(size=(2, 2, 128)).astype(np.float32)
-    frames = rng.integers(0, 256, (3, 2, 56, 56, 3), dtype=np.uint8)  # reset, step, final frames
+    obs, final_obs = rng.normal(size=(2, 2, 128 + 64)).astype(np.float32)
     done = np.array([False, True])
-    infos = {"rgb": frames[1], "final_rgb": frames[2], "final_obs": final_obs}
-    state = nm.Observer(torch.device("cpu"))
-    assert state.feature_dim == 0
-    nxt, last = state.step(obs, infos, done)
-    torch.testing.assert_close(nxt, torch.as_tensor(obs))
-    torch.testing.assert_close(last, torch.as_tensor(np.where(done[:, None], final_obs, obs)))
-
-    encoder = nm.envs.VisionEncoder(str(tiny_dinov2), device="cpu")
-    rgb = nm.Observer(torch.device("cpu"), encoder, num_envs=2, frame_stack=2)
-    assert rgb.feature_dim == 64
-    first = rgb.reset(obs, {"rgb": frames[0]})
-    assert first.shape == (2, 128 + 64)
-    nxt, last = rgb.step(obs, infos, done)
-    f_reset, f_step, f_final = (encoder.encode(f) for f in frames)
-    torch.testing.assert_close(nxt[:, :128], torch.as_tensor(obs))
-    torch.testing.assert_close(nxt[0, 128:], torch.cat([f_reset[0], f_step[0]]))  # oldest first
-    torch.testing.assert_close(nxt[1, 128:], torch.cat([f_step[1], f_step[1]]))  # new episode: repeated
-    torch.testing.assert_close(last[0], nxt[0])
-    torch.testing.assert_close(last[1, :128], torch.as_tensor(final_obs[1]))
-    torch.testing.assert_close(last[1, 128:], torch.cat([f_reset[1], f_final[1]]))
-    assert rgb.step(obs, infos, done, with_last=False)[1] is None
+    upload = nm.HostToDevice("cpu")
+    state = obs[:, :128].copy()
+    nxt, last = nm.observe(upload, state, {"final_obs": final_obs[:, :128]}, done)
+    state[:] = 0  # the env may reuse its array: the uploaded rows are a copy
+    torch.testing.assert_close(nxt, torch.as_tensor(obs[:, :128]))
+    torch.testing.assert_close(last, torch.as_tensor(np.where(done[:, None], final_obs, obs)[:, :128]))
+    rgb, rgb_final = torch.as_tensor(obs), torch.as_tensor(final_obs)
+    nxt, last = nm.observe(upload, rgb, {"final_obs": rgb_final}, done)
+    assert nxt is rgb and torch.equal(last[0], rgb[0]) and torch.equal(last[1], rgb_final[1])
+    nxt, last = nm.observe(upload, rgb, {}, np.zeros(2, bool))  # no episode ended: no final_obs in infos
+    assert nxt is rgb and last is rgb
 
 
 def test_replay_stores_features_after_the_native_state():
     lengths, obs_dim, action_dim, feature_dim = np.array([5, 8]), 3, 2, 6
-    buf = nm.EpisodeReplay(100, np.array([0, 1]), lengths, obs_dim, action_dim, 2, torch.device("cpu"),
-                           feature_dim=feature_dim)  # fmt: skip
+    buf = nm.EpisodeReplay(
+        100, np.array([0, 1]), lengths, obs_dim, action_dim, 2, torch.device("cpu"), feature_dim=feature_dim
+    )
     assert buf.obs.shape[1] == obs_dim + feature_dim
     assert buf.nbytes == nm.replay_bytes(100, lengths, obs_dim + feature_dim, action_dim)
     assert buf._layout()["dims"] == [obs_dim, action_dim, feature_dim]
 
-    def full(value):  # [padded state, features] as the Observer gives them
+    def full(value):  # [padded state, features] as an --obs rgb env gives them
         x = torch.zeros(2, 128 + feature_dim)
         x[:, :obs_dim], x[:, 128:] = value, -value
         return x
@@ -1077,19 +1132,30 @@ def rgb_run(tiny_dinov2, tmp_path_factory):
     rendering), tiny planning, evaluations at 0, 100, 200 and videos at every second one (0 and 200)."""
     run_dir = tmp_path_factory.mktemp("newt_rgb") / "run"
     encoders = []
-    load = nm.load_vision_encoder
+    load = nm.envs.VisionEncoder
     out = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
-        mp.setattr(nm, "load_vision_encoder", lambda *a: encoders.append(load(*a)) or encoders[-1])
-        nm.main(nm.tyro_cli([
-            "--obs", "rgb", "--vision-model", str(tiny_dinov2), "--tasks", "mujoco-reacher",
-            "--total-timesteps", "200", "--learning-starts", "100", "--utd", "0.1", "--eval-every", "100",
-            "--capture-video", "--video-every", "2", "--run-dir", str(run_dir), *TINY, "--log-every", "100",
-        ]))  # fmt: skip
+        mp.setattr(nm.envs, "VisionEncoder", lambda *a, **k: encoders.append(load(*a, **k)) or encoders[-1])
+        flags = (
+            "--obs rgb --tasks mujoco-reacher --total-timesteps 200 --learning-starts 100 --utd 0.1".split()
+        )
+        flags += "--eval-every 100 --capture-video --video-every 2".split()
+        nm.main(
+            [
+                *flags,
+                "--vision-model",
+                str(tiny_dinov2),
+                "--run-dir",
+                str(run_dir),
+                *TINY,
+                "--log-every",
+                "100",
+            ]
+        )
     return run_dir, out.getvalue(), encoders[0]
 
 
-def test_rgb_smoke_run(rgb_run, tiny_dinov2):
+def test_rgb_smoke_run(rgb_run, tiny_dinov2, capsys):
     run_dir, stdout, encoder = rgb_run
     assert stdout.strip().splitlines()[-1].startswith("final: step=200 avg_score=")
     assert "observations: rgb: state (11 of 128 dims) + 1 x 32-d CLS features" in stdout
@@ -1122,9 +1188,8 @@ def test_rgb_smoke_run(rgb_run, tiny_dinov2):
     )
     assert frames.shape == (50, 224, 224, 3) and frames.std() > 0
     # a checkpoint of an rgb run refuses a state run (one line, before any env)
-    with pytest.raises(ValueError, match="checkpoint has obs='rgb', this run 'state'; pass --obs rgb"):
-        nm.main(nm.tyro_cli(["--tasks", "mujoco-reacher", "--checkpoint", str(run_dir / "checkpoints" / "latest.pt"),
-                             *TINY]))  # fmt: skip
+    argv = ["--tasks", "mujoco-reacher", "--checkpoint", str(run_dir / "checkpoints" / "latest.pt"), *TINY]
+    assert "checkpoint has obs='rgb', this run 'state'; pass --obs rgb" in main_error(argv, capsys)
 
 
 def test_capture_video_of_a_state_run(tmp_path, capsys):
@@ -1132,8 +1197,10 @@ def test_capture_video_of_a_state_run(tmp_path, capsys):
     import imageio
 
     run_dir = tmp_path / "run"
-    nm.main(nm.tyro_cli(["--tasks", "mujoco-reacher", "pygame-landing", "--total-timesteps", "0", "--no-mpc",
-                         "--capture-video", "--run-dir", str(run_dir), *TINY]))  # fmt: skip
+    tasks = ["--tasks", "mujoco-reacher", "pygame-landing"]
+    nm.main(
+        [*tasks, "--total-timesteps", "0", "--no-mpc", "--capture-video", "--run-dir", str(run_dir), *TINY]
+    )
     out = capsys.readouterr().out
     assert out.strip().splitlines()[-1].startswith("final: step=0")
     assert ("TensorBoard's add_video needs moviepy" in out) != nm.tensorboard_video_available()
@@ -1153,8 +1220,8 @@ def test_capture_video_of_a_state_run(tmp_path, capsys):
 
 def test_missing_vision_weights_exit_2_before_training(tmp_path):
     run_dir = tmp_path / "run"
-    res = run_script("--tasks", "mujoco-reacher", "--obs", "rgb", "--vision-model", str(tmp_path / "no-dinov2"),
-                     "--run-dir", str(run_dir), timeout=300, HF_HUB_OFFLINE="1")  # fmt: skip
+    flags = ["--tasks", "mujoco-reacher", "--obs", "rgb", "--vision-model", str(tmp_path / "no-dinov2")]
+    res = run_script(*flags, "--run-dir", str(run_dir), timeout=300, HF_HUB_OFFLINE="1")
     one_line_error(res, "hf download")
     assert not run_dir.exists()
 
@@ -1260,16 +1327,15 @@ def test_loaded_optimizer_takes_this_runs_capturable():
     restored.update(*fixed_batch())
 
 
-def test_cudagraphs_without_cuda_or_under_torchrun_is_one_line(monkeypatch):
-    res = run_script("--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu", timeout=120)
-    one_line_error(res, "--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile")
-    # under torchrun: refused before any env is built, whatever the device
+def test_cudagraphs_without_cuda_or_under_torchrun_is_one_line(monkeypatch, capsys):
+    message = "--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile"
+    assert message in main_error(["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"], capsys)
+    # under torchrun (its environment, rank 0 of 2): refused before any env is built or any group joined
     monkeypatch.setattr(nm.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
-    args = nm.tyro_cli(["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"])
-    with pytest.raises(
-        ValueError, match=re.escape("--cudagraphs runs in one process; under torchrun use --compile")
-    ):
-        nm.train(args, nm.Dist(0, 2, 0, None))
+    for name, value in (("WORLD_SIZE", "2"), ("RANK", "0"), ("LOCAL_RANK", "0")):
+        monkeypatch.setenv(name, value)
+    argv = ["--tasks", "cartpole-balance", "--cudagraphs", "--device", "cpu"]
+    assert "--cudagraphs runs in one process; under torchrun use --compile" in main_error(argv, capsys)
 
 
 def test_bf16_update_and_planning_keep_float32_state():
@@ -1299,11 +1365,9 @@ def test_bf16_smoke_run(tmp_path):
     """--bf16 (with a lower --matmul-precision) end to end on the CPU, acting from the policy prior (bf16 autocast is
     several times slower than float32 on a CPU without bf16 units; planning under it is tested above)."""
     run_dir = tmp_path / "run"
-    res = run_script(
-        *TINY, "--tasks", "cartpole-balance", "--total-timesteps", "400", "--learning-starts", "200", "--utd",
-        "0.05", "--eval-every", "0", "--no-mpc", "--bf16", "--matmul-precision", "medium", "--log-every", "300",
-        "--run-dir", str(run_dir),
-    )  # fmt: skip
+    flags = "--tasks cartpole-balance --total-timesteps 400 --learning-starts 200 --utd 0.05 --eval-every 0".split()
+    flags += "--no-mpc --bf16 --matmul-precision medium".split()
+    res = run_script(*TINY, *flags, "--log-every", "300", "--run-dir", str(run_dir))
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=400 avg_score=")
     rows = [r for r in read_csv(run_dir / "train.csv") if r["value_loss"]]
@@ -1339,7 +1403,8 @@ def test_cuda_fast_path_matches_eager(monkeypatch):
 @pytest.mark.parametrize("compile_flag", [False, True])
 def test_cuda_graphs_replay_without_host_syncs(compile_flag, monkeypatch):
     """After warm-up and capture, sampling, updates and both kinds of acting (planning, the policy prior) make no host
-    sync; the planner mean fed back each step stays the caller's own tensor."""
+    sync, the planner mean (a graph output) is fed back each step, and the update's metrics (graph outputs too) stay
+    those of the last update while acting replays its graphs: each graph has a memory pool of its own."""
     monkeypatch.setitem(nm.MODEL_SIZES, "small", TINY_SIZE)
     device = torch.device("cuda")
     agent = fast_path_agent("cuda", compile=compile_flag, cudagraphs=True)
@@ -1352,9 +1417,10 @@ def test_cuda_graphs_replay_without_host_syncs(compile_flag, monkeypatch):
 
     def step(prev_mean):
         metrics = agent.update(*buf.sample(32))
+        kept = {k: v.clone() for k, v in metrics.items()}
         action, prev_mean = agent.act(obs, task, prev_mean, is_first, pi_weight, True, True)
         policy_action, _ = agent.act(obs, task, prev_mean, is_first, pi_weight, False, False)
-        return metrics, action, policy_action, prev_mean
+        return metrics, kept, action, policy_action, prev_mean
 
     try:
         for _ in range(4):  # 3 warm-up calls and the capture of every graph
@@ -1362,14 +1428,15 @@ def test_cuda_graphs_replay_without_host_syncs(compile_flag, monkeypatch):
         torch.cuda.synchronize()
         torch.cuda.set_sync_debug_mode("error")
         for _ in range(3):
-            metrics, action, policy_action, prev_mean = step(prev_mean)
+            metrics, kept, action, policy_action, prev_mean = step(prev_mean)
     finally:
         torch.cuda.set_sync_debug_mode(0)
         torch._dynamo.reset()
     assert len(agent._update.graphs) == 1 and len(agent._act.graphs) == 2
     assert all(torch.isfinite(v) for v in metrics.values())
     assert action.shape == policy_action.shape == (2, A) and action.abs().max() <= 1
-    assert prev_mean.data_ptr() not in {t.data_ptr() for _, _, out in agent._act.graphs.values() for t in out}
+    assert all(torch.equal(metrics[k], kept[k]) for k in metrics)  # acting overwrote none of them
+    assert prev_mean.data_ptr() in {t.data_ptr() for _, _, out in agent._act.graphs.values() for t in out}
 
 
 @pytest.mark.gpu
@@ -1389,10 +1456,18 @@ def test_cuda_host_to_device_reuses_one_pinned_buffer():
     "flags", [["--compile", "--cudagraphs"], ["--cudagraphs", "--bf16", "--matmul-precision", "high"]]
 )
 def test_cuda_graphs_end_to_end(tmp_path, flags):
+    budget = "--total-timesteps 1500 --learning-starts 500 --utd 0.05 --eval-every 0".split()
     res = run_script(
-        "--tasks", "cartpole-balance", "--device", "cuda", *flags, "--total-timesteps", "1500",
-        "--learning-starts", "500", "--utd", "0.05", "--eval-every", "0", "--run-dir", str(tmp_path / "run"), *TINY,
-    )  # fmt: skip
+        "--tasks",
+        "cartpole-balance",
+        "--device",
+        "cuda",
+        *flags,
+        *budget,
+        *TINY,
+        "--run-dir",
+        str(tmp_path / "run"),
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=1500 avg_score=")
     rows = [r for r in read_csv(tmp_path / "run" / "train.csv") if r["value_loss"]]

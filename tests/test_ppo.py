@@ -150,17 +150,17 @@ def test_frozen_statistics_of_one_sub_env_are_its_own():
     envs.close()
 
 
-def run_counter(tmp_path, monkeypatch, **overrides) -> list[dict]:
-    """Runs ppo_mbrep.run in-process on CounterEnv and records, for each update, the rollout, the agent's
+def run_counter(tmp_path, monkeypatch, *flags: str) -> list[dict]:
+    """Runs ppo_mbrep.main in-process on CounterEnv and records, for each update, the rollout, the agent's
     values of its successor observations (taken before the update changes the agent) and what compute_gae got."""
     records: list[dict] = []
     real_gae, real_update = ppo_mbrep.compute_gae, ppo_mbrep.update
 
-    def gae(*args, **kwargs):
-        final_values = args[7] if len(args) > 7 else kwargs.get("final_values")
+    def gae(rollout, last_value, args):
         # the rollout buffers are reused by the next iteration: keep copies
-        records.append({"final_values": None if final_values is None else final_values.clone()})
-        advantages, returns = real_gae(*args, **kwargs)
+        final_values = rollout["final_values"].clone() if args.bootstrap_truncation else None
+        records.append({"final_values": final_values})
+        advantages, returns = real_gae(rollout, last_value, args)
         records[-1] |= {"advantages": advantages, "returns": returns}
         return advantages, returns
 
@@ -172,15 +172,16 @@ def run_counter(tmp_path, monkeypatch, **overrides) -> list[dict]:
 
     monkeypatch.setattr(ppo_mbrep, "compute_gae", gae)
     monkeypatch.setattr(ppo_mbrep, "update", update)
-    args = ppo_mbrep.Args(env_id=COUNTER, num_envs=2, num_steps=16, num_minibatches=4, update_epochs=1,
-                          total_timesteps=64, eval_episodes=1, device="cpu", run_dir=str(tmp_path), **overrides)  # fmt: skip
-    ppo_mbrep.run(args)
+    sizes = ("--num-envs", "2", "--num-steps", "16", "--num-minibatches", "4", "--update-epochs", "1")
+    budget = ("--total-timesteps", "64", "--eval-episodes", "1", "--device", "cpu")
+    ppo_mbrep.main(["--env-id", COUNTER, *sizes, *budget, "--run-dir", str(tmp_path), *flags])
     return records
 
 
 @pytest.mark.parametrize("bootstrap", [False, True])
 def test_truncated_return_is_bootstrapped_only_with_the_flag(tmp_path, monkeypatch, bootstrap):
-    records = run_counter(tmp_path, monkeypatch, bootstrap_truncation=bootstrap)
+    flag = "--bootstrap-truncation" if bootstrap else "--no-bootstrap-truncation"
+    records = run_counter(tmp_path, monkeypatch, flag)
     assert len(records) == 2
     for record in records:
         rollout, returns = record["rollout"], record["returns"]
@@ -212,14 +213,18 @@ def test_gae_hand_computed_with_truncation_and_termination():
     trunc = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
     final_values = torch.tensor([[7.0, 7.0], [7.0, 7.0], [0.9, 7.0], [7.0, 7.0]])  # 7s must never be read
     expected1 = [0.9 * 0.72**3, 0.9 * 0.72**2, 0.9 * 0.72, 0.9]
+    rollout = {"rewards": rewards, "values": values, "terminations": term, "truncations": trunc}
+    rollout["final_values"] = final_values
     # --bootstrap-truncation: env 0 deltas 1+.9*.4-.5, 1-.4 (terminal), 1+.9*.9-.3 (truncated: bootstrap
     # V(final)), 1+.9*.1-.2; the recursion is cut after steps 1 and 2, so only A_0 carries A_1
-    adv, ret = ppo_mbrep.compute_gae(rewards, values, last_value, term, trunc, gamma, lam, final_values)
+    args = ppo_mbrep.Args(gamma=gamma, gae_lambda=lam, bootstrap_truncation=True)
+    adv, ret = ppo_mbrep.compute_gae(rollout, last_value, args)
     expected0 = [0.86 + gamma * lam * 0.6, 0.6, 1.51, 0.89]
     torch.testing.assert_close(adv, torch.tensor([expected0, expected1]).T)
     torch.testing.assert_close(ret, adv + values)
     # default (CleanRL): the truncated step is terminal, delta 1 - .3, and its return is its reward
-    adv, ret = ppo_mbrep.compute_gae(rewards, values, last_value, term, trunc, gamma, lam)
+    args = ppo_mbrep.Args(gamma=gamma, gae_lambda=lam)
+    adv, ret = ppo_mbrep.compute_gae(rollout, last_value, args)
     expected0 = [0.86 + gamma * lam * 0.6, 0.6, 0.7, 0.89]
     torch.testing.assert_close(adv, torch.tensor([expected0, expected1]).T)
     assert ret[2, 0].item() == pytest.approx(1.0)
@@ -234,17 +239,15 @@ def test_clipped_surrogate_and_value_clipping_values():
     adv = torch.tensor([1.0, 1.0, -1.0])
     new_value, old_value = torch.tensor([1.0, -0.1, 0.5]), torch.zeros(3)
     returns = torch.tensor([2.0, 0.0, 0.0])
-    pg, v, stats = ppo_mbrep.ppo_losses(
-        new_logprob, old_logprob, adv, new_value, old_value, returns, 0.2, True
-    )
+    clipped = ppo_mbrep.Args(clip_coef=0.2, clip_vloss=True)
+    pg, v, stats = ppo_mbrep.ppo_losses(new_logprob, old_logprob, adv, new_value, old_value, returns, clipped)
     # per sample max(-A r, -A clip(r)): max(-1.5,-1.2), max(-0.5,-0.8), max(1.1,1.1)
     assert pg.item() == pytest.approx((-1.2 - 0.5 + 1.1) / 3)
     # clipped values 0.2, -0.1, 0.2 -> squared errors max((1, 3.24), (.01, .01), (.25, .04))
     assert v.item() == pytest.approx(0.5 * (3.24 + 0.01 + 0.25) / 3)
     assert stats["clipfrac"].item() == pytest.approx(2 / 3)
-    _, v_plain, _ = ppo_mbrep.ppo_losses(
-        new_logprob, old_logprob, adv, new_value, old_value, returns, 0.2, False
-    )
+    plain = ppo_mbrep.Args(clip_coef=0.2, clip_vloss=False)
+    _, v_plain, _ = ppo_mbrep.ppo_losses(new_logprob, old_logprob, adv, new_value, old_value, returns, plain)
     assert v_plain.item() == pytest.approx(0.5 * (1.0 + 0.01 + 0.25) / 3)
 
 
@@ -380,7 +383,7 @@ def make_agent_state(mb_rep: bool, seed: int, num_envs: int = 2):
 
 
 @pytest.mark.parametrize("mb_rep", [False, True])
-def test_checkpoint_reload_gives_identical_deterministic_actions(tmp_path, mb_rep):
+def test_checkpoint_reload_gives_identical_deterministic_actions(tmp_path, capsys, mb_rep):
     agent, optimizers, envs = make_agent_state(mb_rep, seed=0)
     envs.reset(seed=0)
     for _ in range(7):  # moves both sub-envs' statistics and reward accumulators off their initial values
@@ -408,16 +411,20 @@ def test_checkpoint_reload_gives_identical_deterministic_actions(tmp_path, mb_re
         before = agent.mean_action(torch.as_tensor(ppo_mbrep.normalize_frozen(raw, *stats)))
         after = agent2.mean_action(torch.as_tensor(ppo_mbrep.normalize_frozen(raw, *stats2)))
     assert torch.equal(before, after)
-    with pytest.raises(ppo_mbrep.UsageError, match="model_size"):
-        ppo_mbrep.load_checkpoint(str(path), agent2, optimizers2, envs2, identity | {"model_size": "large"})
     _, _, envs3 = make_agent_state(mb_rep, seed=1, num_envs=3)
-    with pytest.raises(ppo_mbrep.UsageError, match="--num-envs 2"):
-        ppo_mbrep.load_checkpoint(str(path), agent2, optimizers2, envs3, identity)
     old_format = torch.load(path, weights_only=False)
     del old_format["normalisers"]
     torch.save(old_format, tmp_path / "old.pt")
-    with pytest.raises(ppo_mbrep.UsageError, match="older ppo_mbrep.py"):
-        ppo_mbrep.load_checkpoint(str(tmp_path / "old.pt"), agent2, optimizers2, envs2, identity)
+    refused = [
+        (path, envs2, identity | {"model_size": "large"}, "model_size"),
+        (path, envs3, identity, "--num-envs 2"),
+        (tmp_path / "old.pt", envs2, identity, "older ppo_mbrep.py"),
+    ]
+    for checkpoint, vec, expected_identity, needle in refused:  # one line on stderr, exit 2
+        with pytest.raises(SystemExit) as exc:
+            ppo_mbrep.load_checkpoint(str(checkpoint), agent2, optimizers2, vec, expected_identity)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and needle in err[0]
 
 
 # --- bad input ------------------------------------------------------------------------------------------------
@@ -432,13 +439,15 @@ def test_checkpoint_reload_gives_identical_deterministic_actions(tmp_path, mb_re
         (["--num-steps", "4", "--num-minibatches", "1", "--rep-horizon", "5", "--mb-rep"], "--rep-horizon"),
         (["--eval-only"], "--checkpoint"),
         (["--num-steps", "7", "--num-minibatches", "2", "--total-timesteps", "7"], "fewer than 2 samples"),
-        (["--bootstrap-truncation", "maybe"], "error: Unrecognized options: maybe"),
+        (["--bootstrap-truncation", "maybe"], "cannot parse the command line '--bootstrap-truncation maybe'"),
+        (["--num-step", "64"], "unknown flag --num-step; did you mean --num-steps?"),
+        (["--target-kl", "small"], "--target-kl takes a number, got 'small'"),
+        (["--device", "tpu"], "invalid --device 'tpu'; valid: auto, cpu, cuda"),
     ],
 )
-def test_bad_input_exits_2_with_one_line(monkeypatch, capsys, flags, needle):
-    monkeypatch.setattr(sys, "argv", ["ppo_mbrep.py", *flags])
+def test_bad_input_exits_2_with_one_line(capsys, flags, needle):
     with pytest.raises(SystemExit) as exc:
-        ppo_mbrep.main()
+        ppo_mbrep.main(flags)
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0]
@@ -455,10 +464,34 @@ def test_device_cuda_without_cuda_exits_2_with_one_line(monkeypatch, capsys):
 
 
 def test_bad_model_size_exits_2(monkeypatch):
-    monkeypatch.setattr(sys, "argv", ["ppo_mbrep.py", "--model-size", "huge"])
+    monkeypatch.setattr(sys, "argv", ["ppo_mbrep.py", "--model-size", "huge"])  # main() reads sys.argv
     with pytest.raises(SystemExit) as exc:
         ppo_mbrep.main()
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["--rep-horizn", "3"], "error: unknown flag --rep-horizn; did you mean --rep-horizon? (see --help)"),
+        (["--mb-rep", "yes"], "error: cannot parse the command line '--mb-rep yes' (see --help)"),
+    ],
+    ids=["misspelled-flag", "refused-by-tyro"],
+)
+def test_cli_errors_are_one_line_in_a_narrow_ascii_terminal(flags, needle):
+    """The whole stderr is one line, however narrow the terminal or plain tyro's boxes: check_flags answers
+    before tyro, and tyro's own refusals (here a value after a switch) come with its console output off."""
+    env = {"PYTHON_TYRO_UTF8_BOXES": "False", "COLUMNS": "40"}
+    out = subprocess.run(
+        [sys.executable, "ppo_mbrep.py", *flags],
+        cwd=REPO,
+        env=os.environ | {"OMP_NUM_THREADS": "1"} | env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.strip() == needle
 
 
 # --- smoke runs -----------------------------------------------------------------------------------------------
@@ -469,8 +502,8 @@ def test_bad_model_size_exits_2(monkeypatch):
     [("HalfCheetah-v4", "--no-mb-rep"), ("Humanoid-v4", "--no-mb-rep"), ("Humanoid-v4", "--mb-rep")],
 )
 def test_smoke_runs(tmp_path, env_id, mb_rep):
-    out = run_script("--env-id", env_id, mb_rep, *TINY, "--total-timesteps", "2048", "--eval-episodes", "1",
-                     "--run-dir", str(tmp_path))  # fmt: skip
+    flags = ("--total-timesteps", "2048", "--eval-episodes", "1", "--run-dir", str(tmp_path))
+    out = run_script("--env-id", env_id, mb_rep, *TINY, *flags)
     assert out.returncode == 0, out.stderr[-2000:]
     assert final_line(out.stdout).startswith("final: step=2048 avg_score=")
     rows = read_csv(tmp_path / "eval.csv")
@@ -516,8 +549,9 @@ def test_mb_rep_halfcheetah_eval_only_and_resume(tmp_path):
 
 @pytest.mark.slow
 def test_ppo_learns_inverted_pendulum(tmp_path):
-    out = run_script("--env-id", "InvertedPendulum-v4", "--total-timesteps", "50000", "--eval-every", "10000",
-                     "--eval-episodes", "5", "--save-every", "0", "--run-dir", str(tmp_path), timeout=1800)  # fmt: skip
+    run = ("--env-id", "InvertedPendulum-v4", "--total-timesteps", "50000", "--save-every", "0")
+    evaluations = ("--eval-every", "10000", "--eval-episodes", "5", "--run-dir", str(tmp_path))
+    out = run_script(*run, *evaluations, timeout=1800)
     assert out.returncode == 0, out.stderr[-2000:]
     returns = [float(r["episode_return"]) for r in read_csv(tmp_path / "eval.csv") if int(r["step"]) <= 50000]
     assert max(returns) >= 500, returns

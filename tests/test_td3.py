@@ -8,6 +8,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,8 @@ def make_agent(hidden: int = 32, num_q: int = 3, device: str = "cpu", **override
     emb = torch.randn(
         len(ACTION_DIMS), 8, generator=torch.Generator().manual_seed(42)
     )  # fixed, as envs give it
-    return td3.TD3Agent(emb, masks, torch.tensor([0.99, 0.95]), args, hidden, 2, num_q, device=device)
+    size = dict(hidden_dim=hidden, num_layers=2, num_q=num_q)
+    return td3.TD3Agent((emb, masks, torch.tensor([0.99, 0.95])), args, size, device=device)
 
 
 def make_batch(
@@ -229,9 +231,15 @@ def test_two_hot_round_trip():
 
 
 def test_parameter_counts_match_mrq_within_two_percent():
-    # the totals of mrq_multitask.py's architecture at small / base with the 512-d MMBench embedding
+    # the totals of mrq_multitask.py's architecture (counted layer by layer at c157852) with the 512-d MMBench
+    # embedding, the 384-d MiniLM one and 64 image features: the table's linear rule gives each of them
     assert td3.mrq_param_count("small", 512) == 1_528_229
     assert td3.mrq_param_count("base", 512) == 5_231_215
+    assert (
+        td3.mrq_param_count("large", 512) == 15_453_551 and td3.mrq_param_count("xlarge", 512) == 67_066_489
+    )
+    assert td3.mrq_param_count("small", 384, feature_dim=64) == 1_487_269
+    assert td3.mrq_param_count("base", 384, feature_dim=64) == 5_149_295
     for size, cfg in td3.MODEL_SIZES.items():
         with torch.device("meta"):
             actor = td3.Actor(512, cfg["hidden_dim"], cfg["num_layers"])
@@ -352,10 +360,15 @@ def test_cudagraphs_is_refused_under_torchrun():
         td3.validate(args, world_size=2)
 
 
-def test_host_to_device_on_cpu_is_the_observation():
-    obs = np.arange(6, dtype=np.float32).reshape(2, 3)
-    x = td3.HostToDevice(torch.device("cpu"))(obs)
-    assert x.dtype == torch.float32 and torch.equal(x, torch.as_tensor(obs))
+def test_host_to_device_on_cpu_copies_and_lets_tensors_through():
+    obs = np.arange(6, dtype=np.float64).reshape(2, 3)
+    upload = td3.HostToDevice(torch.device("cpu"))
+    x = upload(obs)
+    assert x.dtype == torch.float32 and torch.equal(x, torch.as_tensor(obs, dtype=torch.float32))
+    obs[0, 0] = 100.0  # the env's next step rewrites its array: the uploaded tensor is a copy
+    assert x[0, 0] == 0.0
+    rgb = torch.randn(2, 5)  # --obs rgb: the env already returns device tensors
+    assert upload(rgb) is rgb
 
 
 def cuda_batches(n: int = 3) -> list[dict[str, torch.Tensor]]:
@@ -524,9 +537,7 @@ def test_resumed_optimizers_take_this_runs_capturable_flag(tmp_path):
     counters = dict(global_step=8, update_tokens=0.0, next_eval=10, next_save=10, next_log=9, elapsed=1.0)
     state = td3.checkpoint_state({}, agent, counters) | {"buffer": buf.state_dict()}
     graphed = make_agent(hidden=8, batch_size=32, cudagraphs=True)  # on the CPU: nothing is captured here
-    td3.restore_checkpoint(
-        state, graphed, td3.ReplayBuffer(2, 200, 3, np.arange(2), 128, 2, "episodes", "cpu")
-    )
+    td3.resume(state, graphed, td3.ReplayBuffer(2, 200, 3, np.arange(2), 128, 2, "episodes", "cpu"))
     assert all(g["capturable"] for o in (graphed.actor_opt, graphed.critic_opt) for g in o.param_groups)
 
 
@@ -536,39 +547,42 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     buf = make_buffer([10, 50], horizon=3, capacity=4500, obs_dim=128, steps=5000)  # wraps: 5,000 > 4,500
     for _ in range(3):
         agent.update(buf.sample(32))
-    config = {"tasks": ["a", "b"], "model_size": "base", "distributional": True, "embedding": "mmbench",
-              "task_dim": 8, "q_horizon": 3, "envs_per_task": 1, "buffer_size": 9000}  # fmt: skip
+    config = {"tasks": ["a", "b"], "model_size": "base", "distributional": True, "embedding": "mmbench"}
+    config |= {"task_dim": 8, "q_horizon": 3, "envs_per_task": 1, "buffer_size": 9000}
     counters = dict(global_step=80, update_tokens=0.5, next_eval=100, next_save=100, next_log=90, elapsed=1.0)
-    path = td3.save_checkpoint(tmp_path, td3.checkpoint_state(config, agent, counters), buf.state_dict())
-    latest = tmp_path / "latest.pt"
-    assert path.name == "step_80.pt" and latest.is_file() and not list(tmp_path.glob(".*tmp"))
+    cpu = torch.device("cpu")
+    run = td3.Run(agent.args, td3.Dist(), ["a", "b"], cpu, 2, {}, config=config, agent=agent, buffer=buf)
+    run.counters, run.run_dir, run.start_time = counters, tmp_path, time.time()
+    td3.save(run)  # what the run writes at step 80
+    path, latest = tmp_path / "checkpoints" / "step_80.pt", tmp_path / "checkpoints" / "latest.pt"
+    assert sorted(p.name for p in path.parent.iterdir()) == ["latest.pt", "step_80.pt"]  # no temporary left
     assert path.stat().st_size < 0.05 * latest.stat().st_size  # the networks are tiny, the buffer is not
     step_state, state = td3.load_checkpoint(str(path)), td3.load_checkpoint(str(latest))
     assert "buffer" not in step_state and "buffer" in state
     agent.update(buf.sample(32))  # the original run goes on from the saved RNG state
     expected = params(agent.actor) + params(agent.critic) + params(agent.critic_target)
 
-    td3.check_checkpoint(state, "latest.pt", config, resume=True)
+    td3.check_checkpoint(state, "latest.pt", config, resuming=True)
     torch.manual_seed(123)  # scrambled RNG, fresh weights and buffer: everything must come from the file
     fresh = make_agent(hidden=8, batch_size=32)
     fresh_buf = td3.ReplayBuffer(2, 4500, 3, np.arange(2), 128, 2, "episodes", "cpu")
-    assert td3.restore_checkpoint(state, fresh, fresh_buf) == counters
+    assert td3.resume(state, fresh, fresh_buf) == counters
     assert fresh.num_updates == 3 and np.array_equal(fresh_buf.pos, buf.pos)
     for k in td3.ReplayBuffer.FIELDS:
         assert torch.equal(getattr(fresh_buf, k), getattr(buf, k)), k
     fresh.update(fresh_buf.sample(32))
     assert same(expected, params(fresh.actor) + params(fresh.critic) + params(fresh.critic_target))
 
-    td3.check_checkpoint(step_state, "step_80.pt", config, resume=False)  # finetune / eval-only: fine
+    td3.check_checkpoint(step_state, "step_80.pt", config, resuming=False)  # finetune / eval-only: fine
     with pytest.raises(ValueError, match="no replay buffer.*latest.pt"):
-        td3.check_checkpoint(step_state, "step_80.pt", config, resume=True)
-    for key, value in (("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384), ("obs", "rgb"),
-                       ("frame_stack", 2), ("vision_dim", 768)):  # fmt: skip
+        td3.check_checkpoint(step_state, "step_80.pt", config, resuming=True)
+    mismatches = [("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384), ("obs", "rgb")]
+    for key, value in mismatches + [("frame_stack", 2), ("vision_dim", 768)]:
         with pytest.raises(ValueError, match=key):
-            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resume=False)
+            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resuming=False)
     for key, value in (("tasks", ["a"]), ("envs_per_task", 2), ("buffer_size", 1000)):
         with pytest.raises(ValueError, match=key):
-            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resume=True)
+            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resuming=True)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
         td3.load_checkpoint(str(tmp_path / "junk.pt"))
@@ -646,8 +660,10 @@ def test_dormant_fraction_counts_planted_dead_units(network):
 # ------------------------------------------------------------------------------------------------------------
 
 SMOKE_TASKS = ["cartpole-balance", "reacher-easy", "mujoco-reacher"]
-TINY = ["--model-size", "small", "--batch-size", "64", "--eval-episodes", "1", "--buffer-size", "30000",
-        "--learning-starts", "900", "--eval-every", "1500", "--log-every", "300"]  # fmt: skip
+TINY = (
+    "--model-size small --batch-size 64 --eval-episodes 1 --buffer-size 30000 --learning-starts 900".split()
+)
+TINY += "--eval-every 1500 --log-every 300".split()
 
 
 def run_script(*argv: str, timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -671,6 +687,17 @@ def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
     return lines[0]
 
 
+def in_process_error(argv: list[str], capsys, *needles: str) -> str:
+    """The one line (exit 2) main(argv) stops with, run in this process (rank and world size from the env)."""
+    with pytest.raises(SystemExit) as exit_info:
+        td3.main(argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert exit_info.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert all(n in lines[0] for n in needles), lines[0]
+    return lines[0]
+
+
 def read_csv(path: Path) -> list[dict]:
     with open(path) as f:
         return list(csv.DictReader(f))
@@ -679,8 +706,8 @@ def read_csv(path: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("td3") / "run"
-    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--total-timesteps", "3000", "--save-every", "1500",
-                      "--run-dir", str(run_dir), "--save-features", "--probe-size", "50")  # fmt: skip
+    flags = "--total-timesteps 3000 --save-every 1500 --save-features --probe-size 50".split()
+    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, *flags, "--run-dir", str(run_dir))
     return run_dir, proc
 
 
@@ -758,8 +785,8 @@ def test_smoke_resume_continues_the_run(smoke_run, tmp_path):
     run_dir, _ = smoke_run
     resumed = tmp_path / "resumed"  # copy so the other smoke tests keep the original
     subprocess.run(["cp", "-r", str(run_dir), str(resumed)], check=True)
-    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--total-timesteps", "4500", "--checkpoint",
-                      str(resumed / "checkpoints" / "latest.pt"))  # fmt: skip
+    latest = str(resumed / "checkpoints" / "latest.pt")
+    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--total-timesteps", "4500", "--checkpoint", latest)
     assert final_line(proc)[0] == 4500
     steps = [int(r["step"]) for r in read_csv(resumed / "eval.csv")]
     assert sorted(set(steps)) == [0, 1500, 3000, 4500] and steps.count(3000) == 3
@@ -781,13 +808,13 @@ def test_smoke_eval_only_and_finetune_from_either_checkpoint(smoke_run, tmp_path
     # eval-only from a periodic checkpoint (no buffer), finetune from latest.pt (with the buffer, which it ignores)
     run_dir, _ = smoke_run
     ckpt = run_dir / "checkpoints"
-    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--checkpoint", str(ckpt / "step_1500.pt"), "--eval-only",
-                      "--run-dir", str(tmp_path / "ev"))  # fmt: skip
+    flags = ["--checkpoint", str(ckpt / "step_1500.pt"), "--eval-only", "--run-dir", str(tmp_path / "ev")]
+    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, *flags)
     assert final_line(proc)[0] == 1500
     assert [r["task"] for r in read_csv(tmp_path / "ev" / "eval.csv")] == SMOKE_TASKS
-    proc = run_script("--tasks", "pendulum-swingup", *TINY, "--checkpoint", str(ckpt / "latest.pt"), "--finetune",
-                      "--total-timesteps", "600", "--learning-starts", "500", "--eval-every", "0",
-                      "--run-dir", str(tmp_path / "ft"))  # fmt: skip
+    flags = "--finetune --total-timesteps 600 --learning-starts 500 --eval-every 0".split()
+    flags += ["--checkpoint", str(ckpt / "latest.pt"), "--run-dir", str(tmp_path / "ft")]
+    proc = run_script("--tasks", "pendulum-swingup", *TINY, *flags)
     assert final_line(proc)[0] == 600
     rows = read_csv(tmp_path / "ft" / "eval.csv")
     # --eval-every 0: only the evaluation at the end, as in mrq_multitask.py
@@ -799,11 +826,10 @@ def test_smoke_eval_only_and_finetune_from_either_checkpoint(smoke_run, tmp_path
 
 def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_script("--tasks", "mujoco-reacher", "mw-reach", "--model-size", "small", "--batch-size", "32",
-                      "--envs-per-task", "2", "--sampling", "windows", "--matmul-precision", "high",
-                      "--embedding", "onehot", "--eval-episodes", "1", "--learning-starts", "200",
-                      "--total-timesteps", "400", "--eval-every", "0", "--log-every", "200",
-                      "--run-dir", str(run_dir))  # fmt: skip
+    flags = "--tasks mujoco-reacher mw-reach --model-size small --batch-size 32 --envs-per-task 2".split()
+    flags += "--sampling windows --matmul-precision high --embedding onehot --eval-episodes 1".split()
+    flags += "--learning-starts 200 --total-timesteps 400 --eval-every 0 --log-every 200".split()
+    proc = run_script(*flags, "--run-dir", str(run_dir))
     assert final_line(proc)[0] == 400
     config = json.loads((run_dir / "config.json").read_text())
     assert config["args"]["sampling"] == "windows" and config["args"]["matmul_precision"] == "high"
@@ -820,9 +846,9 @@ def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
 @pytest.mark.slow  # end to end; the in-process bf16 test covers the update and acting
 def test_smoke_bf16(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_script("--tasks", "mujoco-reacher", "--model-size", "small", "--batch-size", "32", "--bf16",
-                      "--device", "cpu", "--eval-episodes", "1", "--learning-starts", "100", "--total-timesteps",
-                      "200", "--eval-every", "0", "--log-every", "100", "--run-dir", str(run_dir))  # fmt: skip
+    flags = "--tasks mujoco-reacher --model-size small --batch-size 32 --bf16 --device cpu --eval-episodes 1".split()
+    flags += "--learning-starts 100 --total-timesteps 200 --eval-every 0 --log-every 100".split()
+    proc = run_script(*flags, "--run-dir", str(run_dir))
     assert final_line(proc)[0] == 200
     assert json.loads((run_dir / "config.json").read_text())["args"]["bf16"] is True
     train = [r for r in read_csv(run_dir / "train.csv") if r["sps"]]
@@ -842,43 +868,65 @@ def test_smoke_bf16(tmp_path):
         (
             ["--tasks", "cartpole-balance", "--device", "cpu", "--cudagraphs"],
             "--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile",
-        ),  # fmt: skip
+        ),
     ],
 )
-def test_bad_inputs_exit_2_with_one_line(argv, message):
-    one_line_error(run_script(*argv, timeout=120), message)
+def test_bad_inputs_exit_2_with_one_line(argv, message, capsys):
+    in_process_error(argv, capsys, message)  # main(argv) as the script runs it; the checks need no subprocess
+
+
+@pytest.mark.parametrize(
+    "argv, needles",
+    [
+        (["--total-timestep", "10"], ["unknown flag --total-timestep;", "did you mean --total-timesteps?"]),
+        (["--sampling", "random"], ["invalid --sampling 'random'; valid: episodes, windows"]),
+        (["--batch-size", "1k"], ["--batch-size takes an integer, got '1k'"]),
+        (["--utd=fast"], ["--utd takes a number, got 'fast'"]),
+        (["walker-walk"], ["cannot parse the command line 'walker-walk'"]),  # tyro's: a stray positional
+    ],
+    ids=["unknown-flag", "bad-choice", "bad-integer", "bad-number", "tyro-error"],
+)
+def test_cli_errors_are_one_line_in_narrow_ascii_terminals(argv, needles, monkeypatch, capsys):
+    monkeypatch.setenv("PYTHON_TYRO_UTF8_BOXES", "False")  # tyro's ASCII boxes, 40 columns wide
+    monkeypatch.setenv("COLUMNS", "40")
+    with pytest.raises(SystemExit) as exit_info:
+        td3.parse_args(argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert exit_info.value.code == 2 and len(lines) == 1 and "+-" not in err and "╭" not in err, err
+    assert all(n in lines[0] for n in needles), lines[0]
 
 
 def test_cuda_without_cuda_and_clip_without_weights_exit_2(tmp_path):
     proc = run_script("--tasks", "cartpole-balance", "--device", "cuda", env={"CUDA_VISIBLE_DEVICES": ""})
     one_line_error(proc, "--device cuda", "cpu")
-    proc = run_script("--tasks", "cartpole-balance", "--embedding", "clip", "--total-timesteps", "1000",
-                      "--run-dir", str(tmp_path / "run"), env={"HF_HOME": str(tmp_path / "hf"), "HF_HUB_OFFLINE": "1"})  # fmt: skip
+    flags = "--tasks cartpole-balance --embedding clip --total-timesteps 1000".split()
+    offline = {"HF_HOME": str(tmp_path / "hf"), "HF_HUB_OFFLINE": "1"}
+    proc = run_script(*flags, "--run-dir", str(tmp_path / "run"), env=offline)
     one_line_error(proc, "CLIP", "minilm")
     assert not (tmp_path / "run").exists()
 
 
-def test_buffer_that_does_not_fit_fails_before_any_env_is_stepped(tmp_path):
+def test_buffer_that_does_not_fit_fails_before_any_env_is_stepped(tmp_path, capsys):
     # 2e9 steps of quadruped (78 obs, 12 action dims) are about 0.7 TB
-    proc = run_script(
-        "--tasks", "quadruped-walk", "--buffer-size", "2000000000", "--run-dir", str(tmp_path / "run")
-    )
-    one_line_error(proc, "--buffer-size", "free")
-    assert re.search(
-        r"replay buffer: 2,000,000,000 steps .* = [\d,]+ bytes \([\d.]+ GiB\) on cpu", proc.stdout
+    argv = ["--tasks", "quadruped-walk", "--buffer-size", "2000000000", "--run-dir", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as exit_info:
+        td3.main(argv)
+    out, err = capsys.readouterr()
+    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "--buffer-size" in err
+    assert "free" in err and re.search(
+        r"replay buffer: 2,000,000,000 steps .* = [\d,]+ bytes \([\d.]+ GiB\) on cpu", out
     )
     assert not (tmp_path / "run").exists()
 
 
-def test_foreign_checkpoints_exit_2(smoke_run):
+def test_foreign_checkpoints_exit_2(smoke_run, capsys):
     # the other mismatches (tasks, sizes, envs, buffer) are checked by test_checkpoint_round_trip_...
     ckpt = smoke_run[0] / "checkpoints"
-    proc = run_script(
-        "--tasks", *SMOKE_TASKS, *TINY, "--embedding", "minilm", "--checkpoint", str(ckpt / "latest.pt")
-    )
-    one_line_error(proc, "embedding=mmbench", "--embedding")
-    proc = run_script("--tasks", *SMOKE_TASKS, *TINY, "--checkpoint", str(ckpt / "step_1500.pt"))
-    one_line_error(proc, "no replay buffer", "latest.pt")
+    flags = ["--embedding", "minilm", "--checkpoint", str(ckpt / "latest.pt")]
+    in_process_error(["--tasks", *SMOKE_TASKS, *TINY, *flags], capsys, "embedding=mmbench", "--embedding")
+    flags = ["--checkpoint", str(ckpt / "step_1500.pt")]
+    in_process_error(["--tasks", *SMOKE_TASKS, *TINY, *flags], capsys, "no replay buffer", "latest.pt")
 
 
 @pytest.mark.gpu
@@ -888,8 +936,10 @@ def test_foreign_checkpoints_exit_2(smoke_run):
     [[], ["--compile"], ["--cudagraphs"], ["--compile", "--cudagraphs"], ["--cudagraphs", "--bf16"]],
 )
 def test_smoke_cuda(tmp_path, compile_flag):
-    proc = run_script("--tasks", "cartpole-balance", "mujoco-reacher", *TINY, "--device", "cuda", *compile_flag,
-                      "--total-timesteps", "2000", "--learning-starts", "500", "--run-dir", str(tmp_path / "run"))  # fmt: skip
+    flags = "--tasks cartpole-balance mujoco-reacher --device cuda --total-timesteps 2000".split()
+    proc = run_script(
+        *flags, *TINY, *compile_flag, "--learning-starts", "500", "--run-dir", str(tmp_path / "run")
+    )
     assert final_line(proc)[0] == 2000
     assert re.search(r"replay buffer: .* on cuda", proc.stdout)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
@@ -958,16 +1008,16 @@ def test_distributed_update_equals_single_process_update(tmp_path):
 
 DDP_TASKS = ["cartpole-balance", "pendulum-swingup"]
 DDP_STEPS, DDP_RESUMED, DDP_STARTS, DDP_EVERY, DDP_LOG = 1000, 1500, 500, 500, 250  # evaluations = saves
-DDP_ARGS = ["--device", "cpu", "--tasks", *DDP_TASKS, "--model-size", "small", "--batch-size", "64",
-            "--eval-episodes", "1", "--buffer-size", "2000", "--learning-starts", str(DDP_STARTS),
-            "--eval-every", str(DDP_EVERY), "--save-every", str(DDP_EVERY), "--log-every", str(DDP_LOG),
-            "--probe-size", "20"]  # fmt: skip
+DDP_ARGS = ["--device", "cpu", "--tasks", *DDP_TASKS, "--model-size", "small", "--batch-size", "64"]
+DDP_ARGS += ["--eval-episodes", "1", "--buffer-size", "2000", "--learning-starts", str(DDP_STARTS)]
+DDP_ARGS += ["--eval-every", str(DDP_EVERY), "--save-every", str(DDP_EVERY), "--log-every", str(DDP_LOG)]
+DDP_ARGS += ["--probe-size", "20"]
 
 
 def run_torchrun(*argv: str, nproc: int = 2, timeout: int = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
-           str(ROOT / "td3_multitask.py"), *argv]  # fmt: skip
+    launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"]
+    cmd = [*launch, str(ROOT / "td3_multitask.py"), *argv]
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -984,7 +1034,6 @@ def test_torchrun_two_processes_train_evaluate_and_save_one_set_of_files(ddp_run
     run_dir, proc = ddp_run
     assert final_line(proc)[0] == DDP_STEPS
     lines = proc.stdout.strip().splitlines()
-    assert lines[-2] == "weights identical on all 2 ranks"
     assert sum(line.startswith("params (") for line in lines) == 1  # rank 0 alone prints
     assert re.search(r"replay per rank: 1,000 steps \(1 envs x ", proc.stdout)
     evals = range(0, DDP_STEPS + 1, DDP_EVERY)
@@ -1003,11 +1052,35 @@ def test_torchrun_two_processes_train_evaluate_and_save_one_set_of_files(ddp_run
     assert probe_steps == [s for s in evals if s >= DDP_STARTS]  # the metrics over both ranks' probe states
     feats = np.load(run_dir / "features.npz")
     assert np.bincount(feats["task_ids"]).tolist() == [20, 20] and list(feats["task_names"]) == DDP_TASKS
-    latest = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
-    assert latest["world_size"] == 2 and len(latest["buffer"]) == len(latest["rng"]) == 2
-    assert [b["obs"].shape[0] for b in latest["buffer"]] == [1, 1]  # one env (task) per rank
     saved = {p.name for p in (run_dir / "checkpoints").iterdir()}
-    assert saved == {"latest.pt", *(f"step_{s}.pt" for s in evals if s)}
+    assert saved == {"latest.pt", "latest.rank1.pt", *(f"step_{s}.pt" for s in evals if s)}
+
+
+def agent_tensors(state: dict) -> dict[str, torch.Tensor]:
+    """Every tensor of a checkpoint's agent state: networks, optimizer states, running scale, member generator."""
+    out = {f"{net}.{k}": v for net, sd in state["networks"].items() for k, v in sd.items()}
+    for name, opt in state["optimizers"].items():
+        out |= {f"{name}_opt.{i}.{k}": v for i, st in opt["state"].items() for k, v in st.items()}
+    return out | {"q_scale": state["q_scale"], "member_rng": state["member_rng"]}
+
+
+def test_torchrun_ranks_write_their_own_replay_and_the_same_agent(ddp_run):
+    """latest.pt (rank 0) and latest.rank1.pt: each rank's own replay (one env each) and RNG states, and the
+    agent states bit for bit equal: the ranks started from the same seed and took the same averaged steps."""
+    folder = ddp_run[0] / "checkpoints"
+    ranks = [torch.load(folder / name, map_location="cpu", weights_only=False) for name in LATEST_FILES]
+    assert [r["world_size"] for r in ranks] == [2, 2] and [r["buffer"]["obs"].shape[0] for r in ranks] == [
+        1,
+        1,
+    ]
+    assert ranks[0]["num_updates"] == ranks[1]["num_updates"] > 0
+    assert ranks[0]["counters"]["global_step"] == ranks[1]["counters"]["global_step"] == DDP_STEPS
+    mine, theirs = agent_tensors(ranks[0]), agent_tensors(ranks[1])
+    assert mine.keys() == theirs.keys() and len(mine) > 20
+    for k, v in mine.items():
+        assert torch.equal(v, theirs[k]), k
+    assert not torch.equal(ranks[0]["rng"]["torch"], ranks[1]["rng"]["torch"])  # each rank its own stream
+    assert not torch.equal(ranks[0]["buffer"]["obs"], ranks[1]["buffer"]["obs"])  # and its own task's replay
 
 
 def test_torchrun_resume_and_single_process_uses_of_its_checkpoints(ddp_run, tmp_path):
@@ -1016,18 +1089,16 @@ def test_torchrun_resume_and_single_process_uses_of_its_checkpoints(ddp_run, tmp
     subprocess.run(["cp", "-r", str(run_dir), str(resumed)], check=True)
     latest = str(resumed / "checkpoints" / "latest.pt")
     proc = run_torchrun(*DDP_ARGS, "--total-timesteps", str(DDP_RESUMED), "--checkpoint", latest)
-    assert final_line(proc)[0] == DDP_RESUMED and "weights identical on all 2 ranks" in proc.stdout
+    assert final_line(proc)[0] == DDP_RESUMED
     rows = read_csv(resumed / "eval.csv")  # appended to
     evals = range(0, DDP_RESUMED + 1, DDP_EVERY)
     assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in evals for t in DDP_TASKS]
     train = [r for r in read_csv(resumed / "train.csv") if r["sps"]]
     assert [int(r["step"]) for r in train] == list(range(DDP_LOG, DDP_RESUMED + 1, DDP_LOG))
     assert int(train[-1]["updates"]) == int((DDP_RESUMED - DDP_STARTS) * 0.075)
-    # one process cannot resume a 2-process run; it can evaluate (and finetune) from its checkpoints
-    proc = run_script(*DDP_ARGS, "--total-timesteps", str(2 * DDP_RESUMED), "--checkpoint", latest)
-    one_line_error(proc, "written by 2 process", "--nproc-per-node 2")
-    proc = run_script(*DDP_ARGS, "--checkpoint", str(run_dir / "checkpoints" / f"step_{DDP_EVERY}.pt"),
-                      "--eval-only", "--run-dir", str(tmp_path / "ev"))  # fmt: skip
+    # one process can evaluate (and finetune) from its checkpoints
+    step_file = str(run_dir / "checkpoints" / f"step_{DDP_EVERY}.pt")
+    proc = run_script(*DDP_ARGS, "--checkpoint", step_file, "--eval-only", "--run-dir", str(tmp_path / "ev"))
     assert final_line(proc)[0] == DDP_EVERY
     assert [r["task"] for r in read_csv(tmp_path / "ev" / "eval.csv")] == DDP_TASKS
 
@@ -1036,9 +1107,33 @@ def test_torchrun_resume_and_single_process_uses_of_its_checkpoints(ddp_run, tmp
 # Pixels (--obs rgb, a tiny random DINOv2 through the real loading path) and --capture-video
 # ------------------------------------------------------------------------------------------------------------
 
+LATEST_FILES = ("latest.pt", "latest.rank1.pt")
+
+
+def test_resume_refuses_another_world_size_and_a_missing_or_mismatched_rank_file(
+    ddp_run, tmp_path, monkeypatch, capsys
+):
+    """Each rank reads its own file before the process group exists, so each check is one line on that rank."""
+    folder = tmp_path / "checkpoints"
+    subprocess.run(["cp", "-r", str(ddp_run[0] / "checkpoints"), str(folder)], check=True)
+    argv = [*DDP_ARGS, "--total-timesteps", str(DDP_RESUMED), "--checkpoint", str(folder / "latest.pt")]
+    in_process_error(argv, capsys, "written by 2 process", "--nproc-per-node 2")  # a single process
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    rank1 = torch.load(folder / "latest.rank1.pt", map_location="cpu", weights_only=False)
+    (folder / "latest.rank1.pt").unlink()
+    in_process_error(argv, capsys, "rank 1", "latest.rank1.pt", "does not exist")
+    rank1["counters"]["global_step"] = DDP_EVERY  # a rank file of another step (an interrupted save)
+    torch.save(rank1, folder / "latest.rank1.pt")
+    in_process_error(argv, capsys, "latest.rank1.pt", f"step {DDP_EVERY}", f"step {DDP_STEPS}")
+
+
 RGB_TASKS = ["mujoco-reacher", "pygame-landing"]  # 50- and 200-step episodes; both render fast here
-RGB_ARGS = ["--model-size", "small", "--batch-size", "32", "--eval-episodes", "1", "--learning-starts", "100",
-            "--total-timesteps", "200", "--log-every", "100"]  # fmt: skip
+RGB_ARGS = (
+    "--model-size small --batch-size 32 --eval-episodes 1 --learning-starts 100 --total-timesteps 200".split()
+)
+RGB_ARGS += ["--log-every", "100"]
 
 
 @pytest.fixture(scope="module")
@@ -1052,34 +1147,18 @@ def read_video(path: Path) -> np.ndarray:
     return np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
 
 
-def test_pixel_observations_feed_the_networks_and_the_encoder_stays_frozen(tiny_dinov2):
-    """[s, f] with f the stacked features of this step's frames; a finished episode's last observation from
-    infos["final_rgb"]; the buffer stores native state + features; updates never touch the encoder."""
+def test_rgb_observations_feed_the_replay_and_the_networks_and_the_encoder_stays_frozen(tiny_dinov2):
+    """--obs rgb: the env's observations are [s, f] tensors (s the padded state, f two stacked 32-d features) and
+    its final observations the same layout in the done rows; the buffer stores the native state and the features
+    (the final record included), gives them back at the networks' width; updates never touch the encoder."""
     encoder = envs.VisionEncoder(str(tiny_dinov2))
     frozen = params(encoder.model)
-    pixels = td3.PixelObservations(encoder, 2, 2, torch.device("cpu"))
     rng = np.random.default_rng(0)
-
-    def frames():
-        return rng.integers(0, 256, (2, 224, 224, 3), dtype=np.uint8)
-
-    state = np.zeros((2, 128), np.float32)
-    state[:, :4] = rng.standard_normal((2, 4))
-    first = frames()
-    x = pixels.reset(state, {"rgb": first})
-    f0 = encoder.encode(first)
-    assert x.shape == (2, 128 + 64)
-    torch.testing.assert_close(x[:, 128:], torch.cat([f0, f0], 1))
-    torch.testing.assert_close(x[:, :128], torch.as_tensor(state))
-    # env 1 finishes: its next observation starts a new stack, its last one closes the old stack
-    infos = {"rgb": frames(), "final_rgb": frames(), "final_obs": state + 1}
-    next_x, final_x = pixels.step(state, infos, np.array([False, True]))
-    new, last = encoder.encode(infos["rgb"]), encoder.encode(infos["final_rgb"])
-    torch.testing.assert_close(next_x[0, 128:], torch.cat([f0[0], new[0]]))
-    torch.testing.assert_close(next_x[1, 128:], torch.cat([new[1], new[1]]))
-    torch.testing.assert_close(final_x[1], torch.cat([torch.as_tensor(state[1] + 1), f0[1], last[1]]))
-    assert pixels.step(state, {"rgb": frames()}, np.array([False, False]))[1] is None
-
+    features = encoder.encode(rng.integers(0, 256, (4, 224, 224, 3), dtype=np.uint8))  # (4, 32)
+    state = torch.zeros(2, 128)
+    state[:, :4] = torch.as_tensor(rng.standard_normal((2, 4)), dtype=torch.float32)
+    x = torch.cat([state, features[:2], features[2:]], 1)  # what envs.make_multitask_env(obs="rgb") returns
+    final_x = torch.cat([state + 1, features[2:], features[:2]], 1)
     buf = td3.ReplayBuffer(2, 30, 3, np.arange(2), 4, 2, "episodes", "cpu", feature_dim=64)
     assert buf.obs.shape == (60, 4 + 64)
     assert td3.ReplayBuffer.nbytes(2, 30, 4, 2, 64) == sum(getattr(buf, k).nbytes for k in buf.FIELDS)
@@ -1091,8 +1170,8 @@ def test_pixel_observations_feed_the_networks_and_the_encoder_stays_frozen(tiny_
     batch = buf.sample(16)
     assert batch["obs"].shape == batch["next_obs"].shape == (16, 128 + 64)
     torch.testing.assert_close(batch["obs"][:, :128][:, 4:], torch.zeros(16, 124))  # the padding, rebuilt
-    agent = td3.TD3Agent(torch.randn(2, 8), torch.ones(2, 16), torch.tensor([0.99, 0.99]), td3.Args(), 32, 2, 3,
-                         obs_dim=128 + 64)  # fmt: skip
+    tables = torch.randn(2, 8), torch.ones(2, 16), torch.tensor([0.99, 0.99])
+    agent = td3.TD3Agent(tables, td3.Args(), dict(hidden_dim=32, num_layers=2, num_q=3), obs_dim=128 + 64)
     before = params(agent.actor) + params(agent.critic)
     for _ in range(2):
         agent.update(buf.sample(16))
@@ -1104,10 +1183,9 @@ def test_pixel_observations_feed_the_networks_and_the_encoder_stays_frozen(tiny_
 def rgb_run(tmp_path_factory, tiny_dinov2):
     # two envs of one 50-step task: batched encoding, episodes that end (infos["final_rgb"]) in training
     run_dir = tmp_path_factory.mktemp("td3_rgb") / "run"
-    proc = run_script("--tasks", "mujoco-reacher", "--envs-per-task", "2", *RGB_ARGS, "--total-timesteps", "100",
-                      "--learning-starts", "60", "--obs", "rgb",
-                      "--vision-model", str(tiny_dinov2), "--frame-stack", "2", "--eval-every", "0",
-                      "--capture-video", "--run-dir", str(run_dir))  # fmt: skip
+    flags = "--tasks mujoco-reacher --envs-per-task 2 --total-timesteps 100 --learning-starts 60 --obs rgb".split()
+    flags += "--frame-stack 2 --eval-every 0 --capture-video".split()
+    proc = run_script(*RGB_ARGS, *flags, "--vision-model", str(tiny_dinov2), "--run-dir", str(run_dir))
     return run_dir, proc
 
 
@@ -1169,9 +1247,9 @@ def test_rgb_missing_weights_exit_2_with_one_line(tmp_path, capsys):
 def test_capture_video_of_a_state_run_under_torchrun(tmp_path):
     """Each rank records its own task; rank 0 writes both files; every second evaluation (0 and 200)."""
     run_dir = tmp_path / "run"
-    proc = run_torchrun("--device", "cpu", "--tasks", *RGB_TASKS, *RGB_ARGS, "--eval-every", "100",
-                        "--capture-video", "--video-every", "2", "--run-dir", str(run_dir))  # fmt: skip
-    assert final_line(proc)[0] == 200 and "weights identical on all 2 ranks" in proc.stdout
+    flags = "--device cpu --eval-every 100 --capture-video --video-every 2".split()
+    proc = run_torchrun("--tasks", *RGB_TASKS, *RGB_ARGS, *flags, "--run-dir", str(run_dir))
+    assert final_line(proc)[0] == 200
     for task, length in zip(RGB_TASKS, (50, 200), strict=True):
         assert sorted(p.name for p in (run_dir / "videos" / task).iterdir()) == ["step_0.mp4", "step_200.mp4"]
         assert read_video(run_dir / "videos" / task / "step_0.mp4").shape == (length, 224, 224, 3)
@@ -1195,9 +1273,9 @@ def test_capture_video_of_a_state_run_under_torchrun(tmp_path):
 def test_cartpole_balance_learns(tmp_path):
     # One env gets only 0.075 updates per step under the preset (1,312 updates in 20k steps: score 0.38 there);
     # UTD 0.5 at batch 128 keeps the samples drawn per env step near the preset's (64 vs 77).
-    proc = run_script("--tasks", "cartpole-balance", "--model-size", "small", "--utd", "0.5", "--batch-size", "128",
-                      "--total-timesteps", "20000", "--eval-every", "5000", "--torch-threads", "2",
-                      "--run-dir", str(tmp_path / "run"), timeout=4 * 3600)  # fmt: skip
+    flags = "--tasks cartpole-balance --model-size small --utd 0.5 --batch-size 128 --total-timesteps 20000".split()
+    flags += "--eval-every 5000 --torch-threads 2".split()
+    proc = run_script(*flags, "--run-dir", str(tmp_path / "run"), timeout=4 * 3600)
     step, score = final_line(proc)
     print(f"cartpole-balance: step={step} score={score:.3f}")
     assert step == 20000 and score >= 0.7
