@@ -27,6 +27,7 @@ No task ever terminates; every episode truncates after exactly its task's length
 observations with zeros to 128 dims and take 16-dim actions in [-1, 1] whose padded entries never reach the
 real env; `action_masks` marks the real dims of each task. Task conditioning (`task_embeddings`): MMBench's own
 512-d vectors (`mmbench`, the default), MiniLM or CLIP embeddings of this project's instructions, or one-hot.
+Every task is also the gymnasium id `mmbench/<task>-v0` (native dims, `task_embedding`, `render_mode="rgb_array"`).
 
 Command line:
     python envs.py list [--suite S]     tasks with dims, episode length, discount, score rule (--names: names only)
@@ -87,6 +88,8 @@ EMBEDDING_FILE = ASSETS_DIR / "task_embeddings_minilm.npz"
 # MMBench's own task vectors (tasks.json of nicklashansen/newt, MIT License; README "Suites", task conditioning)
 MMBENCH_EMBEDDING_FILE = ASSETS_DIR / "mmbench_clip_text_embeddings.npz"
 CLIP_MODEL = "openai/clip-vit-base-patch32"
+RENDER_SIZE = 224  # MMBench's frame size (pixels and videos)
+VIDEO_FPS = 15  # the recorder's MP4s and render_fps of every task
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -184,14 +187,27 @@ class MMBenchEnv(gym.Env):
 
     `info` carries, at every step, the running `episode_return`, the MMBench `score` of the episode so far (the
     final value is the episode's score) and `success` (0/1; always 0 for tasks without a success notion, which
-    `spec_.has_success` tells apart; a number, never NaN, so that equal episodes give equal infos).
+    `spec_.has_success` tells apart; a number, never NaN, so that equal episodes give equal infos). With
+    `embedding`, `task_embedding` holds the task's vector (`task_embeddings`), also in the info of each reset.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": VIDEO_FPS}
 
-    def __init__(self, task: str, seed: int = 0):
+    def __init__(
+        self, task: str, seed: int = 0, render_mode: str | None = None, embedding: str | None = None
+    ):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unknown render_mode '{render_mode}'; valid: rgb_array (or None)")
         self.spec_ = get_spec(task)
-        self.backend = _BACKEND_MODULES[self.spec_.suite].Backend(self.spec_, seed)
+        self.render_mode, self.instruction = render_mode, self.spec_.instruction
+        self.task_embedding = None if embedding is None else task_embeddings([task], embedding)[0]
+        module = _BACKEND_MODULES[self.spec_.suite]
+        if render_mode is not None and getattr(
+            module, "RENDERS_ON_REQUEST", False
+        ):  # builds a camera only then
+            self.backend = module.Backend(self.spec_, seed, render_size=RENDER_SIZE)
+        else:
+            self.backend = module.Backend(self.spec_, seed)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.spec_.obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.spec_.action_dim,), np.float32)
         self.t, self.episode_return = 0, 0.0
@@ -204,13 +220,20 @@ class MMBenchEnv(gym.Env):
         super().reset(seed=seed)
         self.t, self.episode_return = 0, 0.0
         obs = self.backend.reset(seed)
-        return obs, self._info(0.0)
+        info = self._info(0.0)
+        if self.task_embedding is not None:
+            info["task_embedding"] = self.task_embedding.copy()  # infos must not share objects (gymnasium)
+        return obs, info
 
     def close(self):
         close = getattr(self.backend, "close", None)
         if close is not None:  # simulators that hold native resources (ManiSkill's scene) release them here
             close()
         super().close()
+
+    def render(self) -> np.ndarray | None:
+        """gymnasium's render: the RENDER_SIZE frame of `render_rgb` under render_mode="rgb_array", else None."""
+        return self.render_rgb(RENDER_SIZE) if self.render_mode == "rgb_array" else None
 
     def render_rgb(self, size: int = 224) -> np.ndarray:
         """A (size, size, 3) uint8 frame of the current state, offscreen, from the camera MMBench uses for the
@@ -231,9 +254,22 @@ class MMBenchEnv(gym.Env):
         return obs, float(reward), False, truncated, self._info(success)
 
 
-def make_env(task: str, seed: int = 0) -> MMBenchEnv:
+def make_env(task: str, seed: int = 0, render_mode: str | None = None) -> MMBenchEnv:
     """A single MMBench task (native dims). The same seed gives the same first observation."""
-    return MMBenchEnv(task, seed)
+    return MMBenchEnv(task, seed, render_mode)
+
+
+def _register_gymnasium_ids() -> None:
+    """`gymnasium.make("mmbench/<task>-v0")` (and `make_vec`) for every task: native dims, the task's episode
+    length as `max_episode_steps`, and MMBench's task vector as `task_embedding` (pass `embedding=` to change)."""
+    for name, spec in TASKS.items():
+        env_id = f"mmbench/{name}-v0"
+        if env_id not in gym.registry:  # `python envs.py` imports this file a second time, as `envs`
+            kwargs = {"task": name, "embedding": "mmbench"}
+            gym.register(env_id, MMBenchEnv, max_episode_steps=spec.episode_length, kwargs=kwargs)
+
+
+_register_gymnasium_ids()
 
 
 class PaddedEnv(gym.Wrapper):
@@ -533,7 +569,8 @@ def default_vector_mode(num_envs: int) -> str:
 
 
 def _env_thunk(task: str, seed: int, render_size: int | None = None):
-    return lambda: PaddedEnv(MMBenchEnv(task, seed), render_size)
+    render_mode = None if render_size is None else "rgb_array"  # ManiSkill builds its camera only then
+    return lambda: PaddedEnv(MMBenchEnv(task, seed, render_mode), render_size)
 
 
 def shard_tasks(num_tasks: int, rank: int = 0, world_size: int = 1) -> np.ndarray:
@@ -618,8 +655,6 @@ def make_multitask_env(
 VISION_MODEL = "facebook/dinov2-base"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-RENDER_SIZE = 224
-VIDEO_FPS = 15  # the recorder's MP4s
 
 
 def _torch_module():
@@ -901,13 +936,15 @@ def _cmd_list(suite: str | None, names_only: bool) -> int:
     return 0
 
 
-def check_task(task: str, seed: int = 0) -> None:
-    """gymnasium's own conformance checker (spaces, dtypes, seeding, determinism of reset and step)."""
+def check_task(task: str, seed: int = 0, render: bool = False) -> None:
+    """gymnasium's own conformance checker (spaces, dtypes, seeding, determinism of reset and step; with
+    `render`, also render_mode="rgb_array")."""
     from gymnasium.utils.env_checker import check_env
 
     with warnings.catch_warnings():  # MMBench's observations are unbounded: the space says so on purpose
         warnings.filterwarnings("ignore", message=".*Box observation space (minimum|maximum) value is")
-        check_env(make_env(task, seed), skip_render_check=True)
+        env = gym.make(f"mmbench/{task}-v0", seed=seed, render_mode="rgb_array" if render else None)
+        check_env(env.unwrapped, skip_render_check=not render)  # the checker wants the env gymnasium built
 
 
 def _random_episode(task: str, seed: int) -> tuple[float, float, float]:
@@ -1128,4 +1165,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except BrokenPipeError:  # `python envs.py list | head`: the reader has gone, the listing is not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        sys.exit(0)

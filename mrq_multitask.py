@@ -49,10 +49,9 @@ running maximum).
 
 (1) ScaleMRL samples episodes; with its unnormalised distributional Q a min priority of 1 would be arbitrary.
 
-Model sizes (Newt's, tdmpc2/common/__init__.py; enc_dim / mlp_dim / latent_dim / num_enc_layers / num_q):
-small 128 / 256 / 384 / 2 / 3, base 256 / 512 / 512 / 2 / 5, large 1024 / 1024 / 512 / 3 / 5, xlarge 2048 /
-2048 / 704 / 4 / 7. arch newt: encoder max(num_enc_layers - 1, 1) hidden layers of enc_dim, zsa / policy /
-Q 2 of mlp_dim; arch mrq (MR.Q at base = 512 everywhere): encoder 2 of mlp_dim, Q 3, twin Q; zs, zsa latent.
+Model sizes: Newt's (tdmpc2/common/__init__.py; MODEL_SIZES). arch newt: encoder max(num_enc_layers - 1, 1)
+hidden layers of enc_dim, zsa / policy / Q 2 of mlp_dim; arch mrq (MR.Q at base = 512 everywhere): encoder 2 of
+mlp_dim, Q 3, twin Q; zs and zsa of latent_dim.
 
 Deviations, on purpose: the multi-step return masks rewards after a termination by the product of earlier
 not-done flags (the original multiplies each reward by its own flag); replay actions are stored multiplied by
@@ -69,6 +68,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import difflib
+import importlib.metadata
 import importlib.util
 import json
 import os
@@ -103,7 +103,7 @@ class Args:
     preset: Literal["mmbench", "original"] = "mmbench"
     """hyperparameter preset: the multitask MR.Q of the paper, or MR.Q's own single-task values"""
     model_size: Literal["small", "base", "large", "xlarge"] = "base"
-    """network widths/depths (table in the module docstring)"""
+    """network widths/depths (MODEL_SIZES, Newt's)"""
     embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
     """task conditioning: MMBench's own 512-d vectors, minilm (384-d, any task), clip (local weights), onehot"""
     native_shapes: bool | None = None
@@ -485,12 +485,9 @@ def members_from(num_q: int, generator: torch.Generator) -> torch.Tensor:
 
 
 class MRQAgent:
-    """Online networks, their targets and optimisers, the three losses, and `update`, one RL update.
-
-    Under torchrun (`dist`) each rank updates on its equal share of the global batch (batch_share rows): the
-    gradients are averaged over the ranks before the clip, and every statistic of the batch or the buffer that an
-    update reads is reduced where it is computed, so every rank takes the single-process step on the whole batch.
-    """
+    """Online networks, their targets and optimisers, the three losses, and `update`, one RL update. Under torchrun
+    each rank takes its batch_share of the global batch; gradients are averaged before the clip and every batch or
+    buffer statistic is reduced where it is computed, so every rank takes the single-process step."""
 
     def __init__(self, args, emb, masks, discounts, obs_dim, device, dist=None, rgb_dim=0):
         self.args, self.device, self.dist = args, device, dist or Dist()
@@ -499,10 +496,7 @@ class MRQAgent:
         self.member_gen = torch.Generator(device).manual_seed(args.seed) if self.dist.world_size > 1 else None
         # the task tables; data are as wide as the run's widest task (obs_dim, action_dim)
         self.obs_dim, self.action_dim = obs_dim, int(np.asarray(masks).sum(1).max())
-        self.rgb_dim, self.obs_width = (
-            rgb_dim,
-            obs_dim + rgb_dim,
-        )  # --obs rgb: [state, stacked image features]
+        self.rgb_dim, self.obs_width = rgb_dim, obs_dim + rgb_dim  # rgb: [state, stacked image features]
         self.io = network_io(bool(args.native_shapes), obs_dim, self.action_dim, np.shape(emb)[1], rgb_dim)
         self.emb = torch.as_tensor(emb, dtype=torch.float32, device=device)
         self.masks = torch.as_tensor(masks, dtype=torch.float32, device=device)[:, : self.action_dim]
@@ -626,8 +620,7 @@ class MRQAgent:
     # --- the update --------------------------------------------------------------------------------------
     def update(self, buffer: ReplayBuffer):
         """One RL update on this rank's share of a fresh batch; at a target period's start first MR.Q's reward-scale
-        refresh and, with hard targets, the copy and its burst of encoder steps. No host syncs. Every rank calls it
-        equally often (the counts are global), so the collectives line up across the ranks."""
+        refresh and, with hard targets, the copy and its encoder burst. No host syncs; every rank calls it alike."""
         a, horizon = self.args, max(self.args.enc_horizon, self.args.q_horizon)
         terminates = all_reduce(buffer.terminates, self.dist, "max")  # a termination stored on any rank
         if self.updates % a.target_update_freq == 0:
@@ -654,14 +647,16 @@ class MRQAgent:
         a = self.args
         if buffer.num_envs * buffer.filled > a.target_update_freq * self.batch_share * a.enc_horizon:
             return None
-        obs, task = buffer.filled_records()
-        parts = zip(obs.split(16384), task.split(16384), strict=True)
+        n = buffer.filled  # record (env, slot) is row env * filled + slot (ReplayBuffer.filled_row)
+        obs = buffer.obs.view(buffer.num_envs, buffer.capacity, -1)[:, :n].reshape(-1, buffer.obs.shape[1])
+        parts = zip(obs.split(16384), buffer.env_tasks.repeat_interleave(n).split(16384), strict=True)
         return torch.cat([self.encoder_target.zs(o, t, self.emb) for o, t in parts])
 
     def _optimizer_step(self, opt, loss, params, clip: float, inputs=None):
         opt.zero_grad(set_to_none=True)
         loss.backward(inputs=inputs)
-        average_gradients(params, self.dist)  # before the clip: the global batch's gradient is clipped
+        if self.dist.world_size > 1:  # before the clip: the global batch's gradient is clipped
+            average_gradients(params, self.dist.world_size)
         if clip > 0:
             torch.nn.utils.clip_grad_norm_(params, clip)
         opt.step()
@@ -689,7 +684,10 @@ class MRQAgent:
             q, pre_penalty = self.policy_loss(zs, b.task)
             if a.value_norm == "newt":
                 # RunningScale: P5 / P95 of this batch's Q (every rank's) first, then applied
-                lo, hi = quantiles(all_ranks(q.detach().float(), self.dist), self.quantiles)
+                q_all = q.detach().float()
+                if self.dist.world_size > 1:
+                    q_all = all_gather(q_all, self.dist.world_size)
+                lo, hi = quantiles(q_all, self.quantiles)
                 self.policy_scale.lerp_((hi - lo).clamp_min(1.0), a.tau)
             policy_loss = -(q / self.policy_scale).mean() + a.pre_activ_weight * pre_penalty
             q_mean = q.detach().mean()
@@ -717,11 +715,6 @@ class MRQAgent:
             action = (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1, 1) * mask
         return action
 
-    def state_tensors(self) -> list[torch.Tensor]:
-        """Every tensor an update reads besides the optimiser states: the networks, their targets, the scales."""
-        modules = [t for n in self.nets + self.targets for t in (*n.parameters(), *n.buffers())]
-        return modules + [self.reward_scale, self.target_reward_scale, self.policy_scale]
-
     def param_counts(self) -> dict:
         names = ("encoder", "value", "policy")
         return {k: sum(p.numel() for p in n.parameters()) for k, n in zip(names, self.nets, strict=True)}
@@ -733,7 +726,7 @@ class MRQAgent:
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).state_dict() for k in self.NETS + self.OPTS}
         sd |= {k: getattr(self, k) for k in self.SCALES}
-        return dict(sd, updates=self.updates, metrics=self.metrics)
+        return dict(sd, updates=self.updates, metrics=self.metrics, io=self.io)
 
     def load_state_dict(self, sd: dict, weights_only: bool = False):
         if weights_only:  # the online networks; fresh targets, optimisers and statistics on the new tasks
@@ -741,11 +734,10 @@ class MRQAgent:
                 net.load_state_dict(sd[name])
                 target.load_state_dict(net.state_dict())
             return
-        for k in self.NETS:
+        for k in self.NETS + self.OPTS:
             getattr(self, k).load_state_dict(sd[k])
-        for k in self.OPTS:
-            getattr(self, k).load_state_dict(sd[k])
-            for group in getattr(self, k).param_groups:  # loading adopts the saved flag: this run's decides
+        for opt in (self.encoder_opt, self.value_opt, self.policy_opt):
+            for group in opt.param_groups:  # loading adopts the saved flag: this run's decides
                 group["capturable"] = self.args.cudagraphs
         for k in self.SCALES:
             getattr(self, k).copy_(sd[k])
@@ -776,20 +768,18 @@ class Batch(NamedTuple):
 class ReplayBuffer:
     """All envs in one device buffer: a ring of `capacity` records per env, flat index = env * capacity + slot.
 
-    A record holds (obs_t, a_t, r_t, not_done_t) of one step; the last observation of an episode gets a record
-    of its own, so no observation is stored twice. Observations are stored at the run's widest native size and
-    actions at its widest action size (the networks skip the padding), flags as bools. `valid[i]` marks window
-    starts whose `horizon` steps and following observation belong to one episode; the windows of a terminated
-    episode's last steps stay valid (the losses mask what follows the termination) and `window` repeats the
-    episode's final record past it, so a window never reads another episode or an unwritten slot.
+    A record holds (obs_t, a_t, r_t, not_done_t) of one step at the run's widest obs / action width; an episode's
+    last observation gets a record of its own, so none is stored twice. `valid[i]` marks window starts whose
+    `horizon` steps and next observation belong to one episode; a terminated episode's last windows stay valid
+    (the losses mask past the termination) and `window` repeats its final record, so a window never reads
+    another episode or an unwritten slot.
 
-    Episode table: the valid starts of an episode are contiguous, so each stored episode with at least one of them
-    is an entry (first remaining valid start, number of valid starts), kept per env in age order (a ring of
-    entries, doubled when full). The host updates it on add (it knows every count: no device read) and writes the
-    changed entries to the device copy that sampling reads; a ring overwriting an episode's first start moves it
-    one slot on with one window less, so a partly overwritten episode keeps its remaining windows. Sampling an
-    entry uniformly (episodes) or in proportion to its windows (uniform windows) is a cumulative sum over the
-    entries, not over the records; LAP's per-start priorities need the cumulative sum over the records.
+    Episode table: an episode's valid starts are contiguous, so each stored episode is an entry (first valid
+    start, number of valid starts), per env in age order (a ring of entries, doubled when full). The host keeps
+    it (it knows every count: no device read) and writes the changed entries to the device copy sampling reads;
+    overwriting an episode's first start moves the entry one slot on with one window less. Sampling an entry
+    uniformly (episodes) or by its windows (uniform windows) is a cumulative sum over the entries, not the
+    records; only LAP's per-start priorities need one over the records.
     """
 
     TABLE_START = 64  # entries per env to begin with
@@ -799,8 +789,6 @@ class ReplayBuffer:
     def __init__(
         self, num_envs, capacity, horizon, env_tasks, obs_dim, action_dim, prioritized, sampling, device
     ):
-        if capacity < horizon + 2:
-            raise ValueError(f"a ring of {capacity} records cannot hold a window of {horizon} steps")
         n = num_envs * capacity
         self.num_envs, self.capacity, self.horizon = num_envs, capacity, horizon
         self.prioritized, self.sampling, self.device = prioritized, sampling, device
@@ -830,15 +818,6 @@ class ReplayBuffer:
     def record_bytes(obs_dim: int, action_dim: int, prioritized: bool) -> int:
         """Bytes of one record: obs, action and reward (4 B per entry), 3 bool flags, a LAP priority."""
         return 4 * (obs_dim + action_dim + 1) + 3 + 4 * prioritized
-
-    def layout(self) -> dict:
-        """What the run prints and config.json says about the buffer."""
-        width = self.obs.shape[1]
-        record = self.record_bytes(width, self.action.shape[1], self.prioritized)
-        sizes = dict(envs=self.num_envs, records_per_env=self.capacity, record_bytes=record)
-        return dict(
-            sizes, bytes=self.nbytes, device=str(self.device), sampling=self.sampling, obs_width=width
-        )
 
     def _tensors(self) -> dict[str, torch.Tensor]:
         return {k: getattr(self, k) for k in self.TENSORS + (("priority",) if self.prioritized else ())}
@@ -965,11 +944,6 @@ class ReplayBuffer:
         self.count = np.minimum(self.count + 1 + np.isin(every, done), self.capacity)
         self._write_table()
 
-    def close_episodes(self):
-        """After a resume the envs start new episodes; the open ones just stop (their tails stay unsampled)."""
-        self.ep_len[:] = 0
-        self.open_entry[:] = False
-
     def _nth(self, csum: torch.Tensor, m: int) -> torch.Tensor:
         """m indices drawn with probability proportional to the integer weights whose cumulative sum is `csum`."""
         pick = (torch.rand(m, device=self.device, dtype=torch.float64) * csum[-1]).long()
@@ -1010,11 +984,6 @@ class ReplayBuffer:
         task = self.env_tasks[start // self.capacity]
         return Batch(take(self.obs, idx), take(self.action, steps), reward, not_done, task, target_zs)
 
-    def filled_records(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(obs, task) of every written record, env-major: record (env, slot) is row env * filled + slot."""
-        obs = self.obs.view(self.num_envs, self.capacity, -1)[:, : self.filled]
-        return obs.reshape(-1, self.obs.shape[1]), self.env_tasks.repeat_interleave(self.filled)
-
     def filled_row(self, idx: torch.Tensor) -> torch.Tensor:
         return idx // self.capacity * self.filled + idx % self.capacity
 
@@ -1046,10 +1015,8 @@ class ReplayBuffer:
         return dict(sd, capacity=self.capacity, **flags)
 
     def load_state_dict(self, sd: dict):
-        shape = (sd["obs"].shape[0], sd["capacity"], sd["obs"].shape[2], sd["action"].shape[2])
-        mine = (self.num_envs, self.capacity, self.obs.shape[1], self.action.shape[1])
-        if shape != mine:
-            raise ValueError(f"checkpoint buffer of (envs, records, obs, action) {shape}, this run's {mine}")
+        """A checkpoint's replay (of this layout: the checkpoint checks saw to it). Its open episodes just stop (their
+        tails stay unsampled): a resumed run restarts its envs."""
         for k, t in self._tensors().items():
             if k in sd:  # a run that turns --prioritized on starts its priorities at 1
                 saved = sd[k].to(self.device)
@@ -1057,6 +1024,7 @@ class ReplayBuffer:
         for k in self.HOST:
             setattr(self, k, sd[k].copy())
         self._upload_table()
+        self.ep_len[:], self.open_entry[:] = 0, False
         self.max_priority.copy_(sd["max_priority"])
         self.terminates.copy_(sd["terminates"])
 
@@ -1067,9 +1035,7 @@ class ReplayBuffer:
 
 NET_NAMES = ("actor", "critic", "encoder")
 DORMANT_TAUS = (0.0, 0.025)
-REPR_METRICS = ("srank_zs", "pca95_zs") + tuple(
-    f"dormant_tau{t:g}_{n}" for n in NET_NAMES for t in DORMANT_TAUS
-)
+REPR_METRICS = ("srank_zs", "pca95_zs", *(f"dormant_tau{t:g}_{n}" for n in NET_NAMES for t in DORMANT_TAUS))
 
 
 def srank(features: torch.Tensor, delta: float = 0.01) -> int:
@@ -1118,10 +1084,8 @@ def draw_probe(buffer: ReplayBuffer, size: int, seed: int) -> dict | None:
     """Up to `size` stored states per task of the buffer's envs, uniformly over the task's written records (None
     until every task has some), with a generator of its own: the training's random streams do not change."""
     gen = torch.Generator().manual_seed(seed)
-    count = torch.as_tensor(buffer.count)
-    written = (
-        torch.arange(buffer.capacity) < count.unsqueeze(1)
-    ).flatten()  # flat index = env * capacity + slot
+    # flat index = env * capacity + slot
+    written = (torch.arange(buffer.capacity) < torch.as_tensor(buffer.count).unsqueeze(1)).flatten()
     env_task = torch.as_tensor(buffer.env_tasks.cpu()).repeat_interleave(buffer.capacity)
     picks = []
     for k in torch.unique(env_task).tolist():
@@ -1133,23 +1097,11 @@ def draw_probe(buffer: ReplayBuffer, size: int, seed: int) -> dict | None:
     return dict(obs=buffer.obs[idx].clone(), task=buffer.env_tasks[idx // buffer.capacity].clone())
 
 
-def merge_probes(parts: list[dict], device) -> dict:
-    """The ranks' probes (each of its own tasks) as one, in task order: the metrics are over every task."""
-    task = torch.cat([part["task"].cpu() for part in parts])
-    order = torch.sort(task, stable=True).indices
-    obs = torch.cat([part["obs"].cpu() for part in parts])
-    return dict(obs=obs[order].to(device), task=task[order].to(device))
-
-
 @torch.no_grad()
 def probe_metrics(agent: MRQAgent, probe: dict) -> tuple[dict, torch.Tensor]:
     """srank / 95%-d of zs and the dormant fractions of actor, critic and encoder on the probe; also returns zs."""
     obs, task = probe["obs"][:, : agent.obs_width], probe["task"]
-    enc, pol, val = (
-        agent.encoder,
-        agent.policy,
-        agent.value,
-    )  # (no dropout or batch norm: no eval mode needed)
+    enc, pol, val = agent.encoder, agent.policy, agent.value  # no dropout or batch norm: no eval mode
     zs = enc.zs(obs, task, agent.emb)
     action, _ = pol(zs, task, agent.emb, agent.masks[task])
     zsa = enc.zsa(zs, action)
@@ -1186,8 +1138,7 @@ def pad_actions(action: np.ndarray) -> np.ndarray:
 
 def run_episodes(agent: MRQAgent, vec, episodes: int, seed: int, video: bool = False):
     """Deterministic actions until every sub-env finished `episodes` episodes: one row per task of the env (under
-    torchrun this rank's tasks), each env reset with its single-process seed; with `video` also each task's first
-    episode as MP4 bytes (the env records it: the frames of the states the actions were taken in)."""
+    torchrun this rank's tasks), each env reset with its single-process seed; with `video` the env's MP4 bytes."""
     if video:
         vec.record_videos()
     obs, _ = vec.reset(seed=env_seeds(seed, vec.task_ids, 1))
@@ -1228,9 +1179,7 @@ class Run:
     eval_vec: envs.MultitaskVectorEnv
     agent: MRQAgent
     buffer: ReplayBuffer
-    upload: HostToDevice
     vision: typing.Any = None  # --obs rgb: the frozen envs.VisionEncoder
-    resumed: bool = False  # --checkpoint without --finetune / --eval-only
     global_step: int = 0  # env steps over every rank's envs
     tokens: float = 0.0  # updates owed (--utd accumulates fractions)
     start_time: float = 0.0
@@ -1239,11 +1188,8 @@ class Run:
     last_score: float = float("nan")
     train_scores: list = dataclasses.field(default_factory=list)  # scores of the finished training episodes
     last_log: tuple = (0, 0.0)  # (step, time) of the last train.csv row
-    writer: typing.Any = None  # rank 0: TensorBoard, eval.csv and train.csv
-    eval_log: CSVLog | None = None
-    train_log: CSVLog | None = None
+    logs: Logs | None = None  # rank 0's CSVs, TensorBoard, W&B and videos
     bar: typing.Any = None
-    tb_video: bool = False  # the videos also go to TensorBoard (it needs moviepy 1.x)
 
 
 def evaluate(run: Run, step: int):
@@ -1257,27 +1203,26 @@ def evaluate(run: Run, step: int):
     if run.probe is None and not args.eval_only and step >= args.learning_starts:
         run.probe = draw_probe(run.buffer, args.probe_size, args.seed + 20_000)
         parts = gather_to_main({k: v.cpu() for k, v in run.probe.items()}, dist)
-        run.probe = merge_probes(parts, run.device) if dist.is_main else run.probe
+        if dist.rank == 0:  # every rank's tasks, in task order: the metrics are over every task
+            task, obs = torch.cat([p["task"] for p in parts]), torch.cat([p["obs"] for p in parts])
+            order = torch.sort(task, stable=True).indices
+            run.probe = dict(obs=obs[order].to(run.device), task=task[order].to(run.device))
     run.evaluated_at = step
-    if not dist.is_main:
+    if dist.rank > 0:
         return
     rows = sorted((r for part, _ in gathered for r in part), key=lambda r: run.tasks.index(r["task"]))
-    log_videos(run, step, {name: clip for _, clips in gathered for name, clip in clips.items()})
-    wall, writer = round(time.time() - run.start_time, 2), run.writer
-    run.eval_log.write([dict(r, step=step, wallclock_s=wall) for r in rows])
-    for r in rows:
-        writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
-        writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
+    run.logs.videos(step, {name: clip for _, clips in gathered for name, clip in clips.items()})
+    scalars = {f"eval/score/{r['task']}": r["score"] for r in rows}
+    scalars |= {f"eval/return/{r['task']}": r["episode_return"] for r in rows}
     for suite in sorted({r["suite"] for r in rows}):
-        suite_scores = [r["score"] for r in rows if r["suite"] == suite]
-        writer.add_scalar(f"eval/suite/{suite}", np.mean(suite_scores), step)
-    run.last_score = float(np.mean([r["score"] for r in rows]))
-    writer.add_scalar("eval/avg_score", run.last_score, step)
+        scalars[f"eval/suite/{suite}"] = np.mean([r["score"] for r in rows if r["suite"] == suite])
+    run.last_score = scalars["eval/avg_score"] = float(np.mean([r["score"] for r in rows]))
+    wall = round(time.time() - run.start_time, 2)
+    run.logs.write("eval", [dict(r, step=step, wallclock_s=wall) for r in rows], scalars, step)
     if run.probe is not None and not args.eval_only:
         metrics, _ = probe_metrics(run.agent, run.probe)
-        run.train_log.write([dict(metrics, step=step, wallclock_s=wall)])
-        for k, v in metrics.items():
-            writer.add_scalar(f"repr/{k}", v, step)
+        repr_scalars = {f"repr/{k}": v for k, v in metrics.items()}
+        run.logs.write("train", [dict(metrics, step=step, wallclock_s=wall)], repr_scalars, step)
 
 
 def log_train(run: Run):
@@ -1285,40 +1230,39 @@ def log_train(run: Run):
     ranks), the steps per second and the mean score of the training episodes since the last row (rank 0's)."""
     metrics = torch.stack([run.agent.metrics[k] for k in METRICS])
     row = dict(zip(METRICS, (all_reduce(metrics, run.dist) / run.dist.world_size).tolist(), strict=True))
-    if not run.dist.is_main:
+    if run.dist.rank > 0:
         return
     now, step = time.time(), run.global_step
     sps = (step - run.last_log[0]) / max(now - run.last_log[1], 1e-9)
     score = float(np.mean(run.train_scores)) if run.train_scores else float("nan")
     run.last_log, run.train_scores = (step, now), []
+    scalars = {f"losses/{k}" if k.endswith("loss") else f"charts/{k}": row[k] for k in METRICS}
     row |= dict(step=step, wallclock_s=round(now - run.start_time, 2), sps=round(sps, 1), avg_score=score)
-    run.train_log.write([dict(row, updates=run.agent.updates)])
-    run.writer.add_scalar("charts/sps", sps, step)
-    run.writer.add_scalar("charts/avg_score", score, step)
-    for k in METRICS:
-        run.writer.add_scalar(f"losses/{k}" if k.endswith("loss") else f"charts/{k}", row[k], step)
+    scalars |= {"charts/sps": sps, "charts/avg_score": score}
+    run.logs.write("train", [dict(row, updates=run.agent.updates)], scalars, step)
     run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.last_score:.3f}")
 
 
 def main(argv: list[str] | None = None):
     args = parse_args(argv)
-    run = setup(args, Dist.from_env())
+    run = setup(args)
     if args.eval_only:
         return teardown(run)
-    vec, n = run.vec, len(run.tasks) * args.envs_per_task  # every count is over every rank's envs
+    vec, agent, upload = run.vec, run.agent, HostToDevice(run.device)
+    n = len(run.tasks) * args.envs_per_task  # every count is over every rank's envs
     task_ids = torch.as_tensor(vec.task_ids, device=run.device)
-    masks = vec.action_masks[vec.task_ids][:, : run.agent.action_dim]
+    masks = vec.action_masks[vec.task_ids][:, : agent.action_dim]
     if args.eval_every > 0 and run.global_step == 0:
         evaluate(run, 0)
     seeds = env_seeds(args.seed + run.global_step, vec.task_ids, args.envs_per_task)
-    obs = run.upload(vec.reset(seed=seeds)[0])
+    obs = upload(vec.reset(seed=seeds)[0])
     while run.global_step < args.total_timesteps:
         if run.global_step < args.learning_starts:
-            action = np.random.uniform(-1, 1, (vec.num_envs, run.agent.action_dim)).astype(np.float32)
+            action = np.random.uniform(-1, 1, (vec.num_envs, agent.action_dim)).astype(np.float32)
         else:
-            action = run.agent.act(obs, task_ids, explore=True).cpu().numpy()
+            action = agent.act(obs, task_ids, explore=True).cpu().numpy()
         next_obs, reward, term, trunc, infos = vec.step(pad_actions(action))
-        next_obs = run.upload(next_obs)  # under --obs rgb a tensor already: [state, stacked image features]
+        next_obs = upload(next_obs)  # under --obs rgb a tensor already: [state, stacked image features]
         run.buffer.add(obs, action * masks, reward, term, trunc, infos.get("final_obs"))
         if "final_info" in infos:
             run.train_scores += list(infos["final_info"]["score"][infos["final_info"]["_score"]])
@@ -1328,7 +1272,7 @@ def main(argv: list[str] | None = None):
         if run.global_step >= args.learning_starts:
             run.tokens += n * args.utd
             for _ in range(int(run.tokens)):
-                run.agent.update(run.buffer)
+                agent.update(run.buffer)
             run.tokens -= int(run.tokens)
         if crossed(before, run.global_step, args.eval_every):
             evaluate(run, run.global_step)
@@ -1349,66 +1293,102 @@ def crossed(before: int, after: int, every: int) -> bool:
 # ==============================================================================================================
 
 
-def setup(args: Args, dist: Dist) -> Run:
+def setup(args: Args) -> Run:
     """Everything that can fail is checked and built before torchrun's process group is joined, so a bad input
-    fails every rank alike, in one line with exit 2; then the process group, the run dir and its logs."""
-    try:
-        run = build(args, dist)
+    fails every rank alike, in one line with exit 2; then the process group, the run dir and its outputs."""
+    env = os.environ  # torchrun's; rank 0 of 1 without it
+    dist = Dist(int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0)))
+    try:  # the flags, the tasks (a resume or an evaluation defaults to its checkpoint's), the checkpoint, the run
+        tasks, resume = validate(args, dist), bool(args.checkpoint) and not (args.finetune or args.eval_only)
+        ckpt = read_checkpoint(args.checkpoint, mmap=resume and dist.rank > 0) if args.checkpoint else None
+        if ckpt is not None and not args.finetune and not args.tasks:
+            tasks = ckpt["tasks"]
+        envs.shard_tasks(len(tasks), dist.rank, dist.world_size)  # more processes than tasks: refused
+        resolve_defaults(args, tasks)
+        if resume and args.run_dir is None:  # a resume goes on in the checkpoint's run dir
+            args.run_dir = os.path.dirname(os.path.dirname(os.path.abspath(args.checkpoint)))
+        if ckpt is not None:
+            ckpt = check_checkpoint(ckpt, args, tasks, resume, dist)
+        run = build(args, dist, tasks, ckpt, resume)
     except ValueError as e:  # envs.NotAvailableError included (a missing model, weights or package)
         fail(str(e))
-    join(dist, args.dist_timeout, run.device)
+    if dist.world_size > 1:  # a rank that hangs past --dist-timeout fails the job instead of blocking it
+        timeout, cuda = timedelta(seconds=args.dist_timeout), args.device == "cuda"
+        tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+        dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
     open_outputs(run)
     return run
 
 
-def build(args: Args, dist: Dist) -> Run:
-    """The checked inputs, the device, the vision encoder, the envs, the agent and its replay (a resume's state)."""
-    tasks, resuming = validate(args, dist), bool(args.checkpoint) and not (args.finetune or args.eval_only)
-    ckpt = load_checkpoint(args.checkpoint, mmap=resuming and dist.rank > 0) if args.checkpoint else None
-    if ckpt is not None and (resuming or args.eval_only) and not args.tasks:
-        tasks = ckpt["tasks"]  # a resume / evaluation defaults to the checkpoint's own tasks
-    resolve_shapes(args, tasks)
-    own_tasks = envs.shard_tasks(len(tasks), dist.rank, dist.world_size)  # more processes than tasks: refused
-    ckpt = check_checkpoint(ckpt, args, tasks, resuming, dist) if ckpt is not None else None
-    device = pick_device(args, dist)
+def resolve_defaults(args: Args, tasks: list[str]):
+    """The defaults that depend on the run's tasks, resolved into args (config.json and the checkpoints hold them)."""
+    args.num_q = network_dims(args)["num_q"]
+    if args.native_shapes is None:
+        args.native_shapes = args.preset == "original" and len(tasks) == 1 and args.obs == "state"
+    if args.native_shapes and (len(tasks) > 1 or args.obs == "rgb"):  # MR.Q's pixel networks: a CNN on frames
+        raise ValueError(
+            "--native-shapes (MR.Q's own networks) takes one task, --obs state; or --native-shapes False"
+        )
+    n, horizon = len(tasks) * args.envs_per_task, max(args.enc_horizon, args.q_horizon)
+    if args.learning_starts is None:
+        args.learning_starts = 5 * n * max(envs.TASKS[t].episode_length for t in tasks)
+    args.learning_starts = max(args.learning_starts, n * (horizon + 2))  # every ring needs a window
+    if args.eval_every is None:
+        args.eval_every = 10_000 * n
+    if args.save_every is None:
+        args.save_every = 5 * args.eval_every or args.total_timesteps
+
+
+def build(args: Args, dist: Dist, tasks: list[str], ckpt: dict | None, resume: bool) -> Run:
+    """The device, then in the order they draw random numbers the vision encoder, the task embeddings, the envs and
+    the agent (the same networks on every rank), its replay, and the checkpoint's state."""
+    torch.set_float32_matmul_precision(args.matmul_precision)
+    device = torch.device(f"cuda:{dist.local_rank}" if args.device == "cuda" else "cpu")
+    if args.device == "cuda":
+        torch.cuda.set_device(device)
+    else:
+        torch.set_num_threads(args.torch_threads)
     seed_everything(args.seed)  # every rank: the same networks, built below
     specs = [envs.TASKS[t] for t in tasks]
-    n_global, n_local = len(tasks) * args.envs_per_task, len(own_tasks) * args.envs_per_task
     obs_dim, action_dim = max(s.obs_dim for s in specs), max(s.action_dim for s in specs)
-    lengths, horizon = [s.episode_length for s in specs], max(args.enc_horizon, args.q_horizon)
-    vision, dtype = None, torch.bfloat16 if args.vision_bf16 else None
+    vision, rgb_dim = None, 0
     if args.obs == "rgb":  # every rank its own frozen copy on its device
+        dtype = torch.bfloat16 if args.vision_bf16 else None
         vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype)
-    rgb_dim = vision.feature_dim * args.frame_stack if vision is not None else 0
-    # rings of the single-process size per env: each rank's buffer is its n_local / n_global share
-    capacity = ckpt["buffer"]["capacity"] if resuming else replay_capacity(args, n_global, lengths, horizon)
+        rgb_dim = vision.feature_dim * args.frame_stack
+    # rings of the single-process size per env: each rank's buffer holds its own envs'
+    own_envs = len(envs.shard_tasks(len(tasks), dist.rank, dist.world_size)) * args.envs_per_task
     record = ReplayBuffer.record_bytes(obs_dim + rgb_dim, action_dim, args.prioritized)
-    check_buffer_fits(args, n_local, capacity, record, device)
+    capacity = replay_capacity(args, specs, own_envs, record, device, resume and ckpt["buffer"]["capacity"])
     emb = np.zeros((len(tasks), 0), np.float32)  # MR.Q's own networks take no task input
     if not args.native_shapes:  # computed once here; the envs' own copy is never read (onehot is free)
         emb = envs.task_embeddings(tasks, args.embedding)
     io = network_io(args.native_shapes, obs_dim, action_dim, emb.shape[1], rgb_dim)
-    if ckpt is not None and ckpt["network_io"] != io:
-        raise ValueError(f"checkpoint networks take widths {ckpt['network_io']}, this run's {io}")
-    vec, eval_vec = make_envs(args, tasks, dist, vision, obs_dim)
-    if args.learning_starts is None:
-        args.learning_starts = 5 * n_global * max(lengths)
-    args.learning_starts = max(args.learning_starts, n_global * (horizon + 2))  # every ring needs a window
-    if args.eval_every is None:
-        args.eval_every = 10_000 * n_global
-    if args.save_every is None:
-        args.save_every = 5 * args.eval_every or args.total_timesteps
+    if ckpt is not None and ckpt["agent"]["io"] != io:
+        raise ValueError(f"checkpoint networks take widths {ckpt['agent']['io']}, this run's {io}")
+    # this rank's envs; under --obs rgb they return [state[:, :obs_dim], stacked image features] on the vision
+    # device, and the evaluation envs skip the final frames (nothing reads them)
+    pixels = dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack, state_dim=obs_dim)
+    shard = dict(encoder="onehot", rank=dist.rank, world_size=dist.world_size, **pixels)
+    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, **shard)
+    eval_vec = envs.make_multitask_env(tasks, args.seed + 10_000, **shard, final_obs=False)
+    if vision is not None:  # a domain that cannot render fails here, in one line (the runs reset again)
+        vec.reset(seed=env_seeds(args.seed, vec.task_ids, args.envs_per_task))
+        eval_vec.reset(seed=env_seeds(args.seed + 10_000, eval_vec.task_ids, 1))
     agent = MRQAgent(args, emb, vec.action_masks, vec.discounts, obs_dim, device, dist, rgb_dim)
     if dist.rank:  # rank 0 goes on with the single-process stream, the others draw their own from here on
         seed_everything(args.seed + dist.rank)
     layout = (vec.task_ids, obs_dim + rgb_dim, action_dim, args.prioritized, args.sampling, device)
-    buffer = ReplayBuffer(n_local, capacity, horizon, *layout)
-    run = Run(args, dist, device, tasks, vec, eval_vec, agent, buffer, HostToDevice(device), vision, resuming)
+    buffer = ReplayBuffer(own_envs, capacity, max(args.enc_horizon, args.q_horizon), *layout)
+    run = Run(args, dist, device, tasks, vec, eval_vec, agent, buffer, vision, start_time=time.time())
     if ckpt is not None:
-        agent.load_state_dict(ckpt["agent"], weights_only=not resuming)
-    run.start_time = time.time()
-    if resuming:
-        resume(run, ckpt)
+        agent.load_state_dict(ckpt["agent"], weights_only=not resume)
+    if resume:  # this rank's replay (its open episodes closed: the envs restart), counters, RNG states, probe
+        buffer.load_state_dict(ckpt["buffer"])
+        run.global_step, run.tokens = ckpt["counters"]["global_step"], ckpt["counters"]["tokens"]
+        run.start_time = time.time() - ckpt["counters"]["wallclock"]
+        set_rng_states(ckpt["rng"], agent)
+        run.probe = None if ckpt["probe"] is None else {k: v.to(device) for k, v in ckpt["probe"].items()}
     return run
 
 
@@ -1418,310 +1398,102 @@ def seed_everything(seed: int):
     torch.manual_seed(seed)
 
 
-def pick_device(args: Args, dist: Dist) -> torch.device:
-    """CUDA (torchrun: LOCAL_RANK's GPU) or the CPU with --torch-threads threads; the float32 matmul precision."""
-    torch.set_float32_matmul_precision(args.matmul_precision)
-    if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
-        if dist.world_size > 1:
-            torch.cuda.set_device(dist.local_rank)
-        return torch.device(f"cuda:{dist.local_rank}" if dist.world_size > 1 else "cuda")
-    threads = args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1
-    torch.set_num_threads(threads)
-    return torch.device("cpu")
-
-
-def make_envs(args: Args, tasks: list[str], dist: Dist, vision, state_dim: int):
-    """This rank's training and evaluation envs (a task whose package is missing: a ValueError with its line).
-    Under --obs rgb they return [state[:, :state_dim], stacked image features] tensors on the vision device, and
-    the evaluation envs skip the final frames (nothing reads them)."""
-    pixels = dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack, state_dim=state_dim)
-    shard = dict(encoder="onehot", rank=dist.rank, world_size=dist.world_size, **pixels)
-    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, **shard)
-    eval_vec = envs.make_multitask_env(tasks, args.seed + 10_000, **shard, final_obs=False)
-    if vision is not None:  # a domain that cannot render fails here, in one line (the runs reset again)
-        vec.reset(seed=env_seeds(args.seed, vec.task_ids, args.envs_per_task))
-        eval_vec.reset(seed=env_seeds(args.seed + 10_000, eval_vec.task_ids, 1))
-    return vec, eval_vec
-
-
 def open_outputs(run: Run):
-    """The run dir (every rank writes its latest.pt there); rank 0 alone prints and writes the rest."""
-    args, dist = run.args, run.dist
-    if args.run_dir is None and run.resumed:  # a resume goes on in the checkpoint's run dir
-        args.run_dir = os.path.dirname(os.path.dirname(os.path.abspath(args.checkpoint)))
-    elif args.run_dir is None:  # named after rank 0's clock
+    """The run dir (every rank writes its latest file there); rank 0 alone prints, writes config.json and logs."""
+    args, dist, agent, buffer, v = run.args, run.dist, run.agent, run.buffer, run.vision
+    if args.run_dir is None:  # named after rank 0's clock
         label = f"{len(run.tasks)}tasks" if args.tasks else args.suite
         label = run.tasks[0] if len(run.tasks) == 1 else label
-        name = f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
-        args.run_dir = broadcast_object(os.path.join("runs", name), dist)
+        box = [os.path.join("runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}")]
+        if dist.world_size > 1:
+            tdist.broadcast_object_list(box, src=0, group=dist.group)
+        args.run_dir = box[0]
     os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
-    if dist.is_main:
-        write_config(run, describe(run))
-        open_logs(run)
-    hide = not dist.is_main or args.eval_only
+    hide = dist.rank > 0 or args.eval_only
     run.bar = tqdm(total=args.total_timesteps, initial=run.global_step, unit="step", disable=hide)
     run.last_log = (run.global_step, time.time())
-
-
-def describe(run: Run) -> dict | None:
-    """Rank 0's start-up lines (task input, parameters, vision encoder, replay); returns config.json's `vision`."""
-    args, agent, v, r = run.args, run.agent, run.vision, run.buffer.layout()
-    note = " -- MR.Q's own networks take no task input" if args.native_shapes else ""
+    if dist.rank > 0:
+        return
+    n, record = agent.param_counts(), buffer.nbytes // (buffer.num_envs * buffer.capacity)
     embedding = "none" if args.native_shapes else args.embedding
-    print(f"task embedding: {embedding} ({agent.emb.shape[1]}-d){note}")
-    n = agent.param_counts()
     print(
-        f"parameters: encoder {n['encoder']:,}  value ({agent.value.num_q} Q) {n['value']:,}  policy "
-        f"{n['policy']:,}  total {sum(n.values()):,}"
+        f"task embedding: {embedding} ({agent.emb.shape[1]}-d); parameters: encoder {n['encoder']:,}, value "
+        f"({args.num_q} Q) {n['value']:,}, policy {n['policy']:,}, total {sum(n.values()):,}"
     )
-    vision, image = None, ""
+    print(
+        f"{'replay buffer' if dist.world_size == 1 else 'replay per rank'}: {buffer.num_envs} envs x "
+        f"{buffer.capacity:,} records of {record} B = {buffer.nbytes / 2**20:,.1f} MiB on {run.device}, "
+        f"sampling {args.sampling}{' + LAP' if args.prioritized else ''}"
+    )
     if v is not None:
-        image = f" ({4 * r['obs_width']} B of them the observation: {4 * agent.rgb_dim} B image features)"
-        vision = dict(model=v.name, parameters=v.num_parameters, feature_dim=v.feature_dim)
-        vision |= dict(frame_stack=args.frame_stack, input_dim=agent.rgb_dim)
-        vision["dtype"] = "bfloat16" if args.vision_bf16 else "float32"
+        dtype = "bfloat16" if args.vision_bf16 else "float32"
         print(
-            f"vision: {v.name} frozen ({v.num_parameters:,} parameters, {vision['dtype']} on {run.device}), "
+            f"vision: {v.name} frozen ({v.num_parameters:,} parameters, {dtype} on {run.device}), "
             f"{v.feature_dim}-d CLS features x {args.frame_stack} frame(s) beside the {agent.obs_dim}-d state"
         )
-    ranks = run.dist.world_size
-    where = f" (rank 0 of {ranks}, each with its tasks' envs)" if ranks > 1 else ""
-    print(
-        f"{'replay buffer' if ranks == 1 else 'replay per rank'}: {r['envs']} envs x {r['records_per_env']:,} "
-        f"records of {r['record_bytes']} B{image} = {r['bytes']:,} bytes ({human_bytes(r['bytes'])}) on "
-        f"{run.device}{where}, sampling {args.sampling}{' + LAP' if args.prioritized else ''}"
-    )
-    return vision
-
-
-def write_config(run: Run, vision: dict | None):
-    """config.json: the resolved flags, tasks, networks, replay, device, package versions and git commit."""
-    args, agent = run.args, run.agent
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        cmd = ["git", "rev-parse", "HEAD"]
-        git = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=here)
-        commit = git.stdout.strip() or None
-    except (OSError, subprocess.CalledProcessError):
+    try:  # no git, or not a checkout: null
+        git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
+        commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
+    except OSError:
         commit = None
-    import gymnasium
-    import mujoco
-
-    versions = {m.__name__: m.__version__ for m in (torch, np, gymnasium, mujoco, tyro)}
-    embedding = dict(encoder="none" if args.native_shapes else args.embedding, dim=agent.emb.shape[1])
-    config = dict(args=dataclasses.asdict(args), resolved_tasks=run.tasks, network=agent.dims)
-    config |= dict(device=str(run.device), versions=dict(python=sys.version.split()[0], **versions))
-    config |= dict(git_commit=commit)
-    config |= dict(task_embedding=embedding, network_io=agent.io, replay=run.buffer.layout())
+    versions = {m: importlib.metadata.version(m) for m in ("torch", "numpy", "gymnasium", "mujoco", "tyro")}
+    config = dict(args=dataclasses.asdict(args), tasks=run.tasks, world_size=dist.world_size, parameters=n)
+    config |= dict(network_io=agent.io, replay_bytes=buffer.nbytes, records_per_env=buffer.capacity)
+    config |= dict(versions=dict(python=sys.version.split()[0], **versions), git_commit=commit)
     with open(os.path.join(args.run_dir, "config.json"), "w") as f:
-        json.dump(dict(config, world_size=run.dist.world_size, vision=vision), f, indent=2)
+        json.dump(config, f, indent=2)
+    run.logs = Logs(args)
 
 
-def open_logs(run: Run):
-    """Rank 0: TensorBoard (and W&B with --track), eval.csv and, unless --eval-only, train.csv."""
-    args = run.args
-    from torch.utils.tensorboard import SummaryWriter
+class Logs:
+    """Rank 0's outputs: eval.csv, train.csv (a resume appends to both), TensorBoard (W&B with --track), videos."""
 
-    if args.track:
-        import wandb
+    FIELDS = dict(eval=["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])
+    FIELDS["train"] = ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS]
 
-        name, config = os.path.basename(args.run_dir), dataclasses.asdict(args)
-        wandb.init(
-            project=args.wandb_project, config=config, name=name, sync_tensorboard=True, resume="allow"
-        )
-    run.writer = SummaryWriter(args.run_dir)
-    run.tb_video = args.capture_video and tensorboard_video_ok()
-    if args.capture_video and not run.tb_video:
-        print(
-            "--capture-video: TensorBoard's add_video needs moviepy 1.x (pip install moviepy==1.0.3); the videos "
-            f"go to {os.path.join(args.run_dir, 'videos')}{' and W&B' if args.track else ''} only"
-        )
-    fields = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-    run.eval_log = CSVLog(os.path.join(args.run_dir, "eval.csv"), fields)
-    if not args.eval_only:
-        fields = ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS]
-        run.train_log = CSVLog(os.path.join(args.run_dir, "train.csv"), fields)
+    def __init__(self, args: Args):
+        from torch.utils.tensorboard import SummaryWriter
 
-
-def log_videos(run: Run, step: int, clips: dict[str, bytes]):
-    """Rank 0: runs/<run>/videos/<task>/step_N.mp4 per task, and the same episodes to TensorBoard / W&B."""
-    ordered = {t: clips[t] for t in run.tasks if t in clips}
-    for name, path in envs.write_videos(os.path.join(run.args.run_dir, "videos"), step, ordered).items():
-        if run.tb_video:  # (N, T, C, H, W) uint8, read back from the file (other ranks' tasks arrive as MP4)
-            import imageio
-
-            frames = np.stack(imageio.v2.mimread(path, format="FFMPEG", memtest=False))
-            run.writer.add_video(
-                f"videos/{name}", frames.transpose(0, 3, 1, 2)[None], step, fps=envs.VIDEO_FPS
-            )
-        if run.args.track:
+        if args.track:
             import wandb
 
-            wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
-
-
-def teardown(run: Run):
-    """The last evaluation and checkpoint, --save-features, and the closing line."""
-    args, dist, probe = run.args, run.dist, run.probe
-    run.bar.close()
-    if run.evaluated_at != run.global_step:
-        evaluate(run, run.global_step)
-    if not args.eval_only:
-        save(run)
-    if args.save_features and dist.is_main and not args.eval_only:
-        if probe is None:
-            print("--save-features: no probe set (the run ended before the seeding phase)", file=sys.stderr)
-        else:
-            zs = probe_metrics(run.agent, probe)[1].cpu().numpy().astype(np.float32)
-            task_ids, names = probe["task"].cpu().numpy().astype(np.int64), np.array(run.tasks, dtype=str)
-            np.savez(os.path.join(args.run_dir, "features.npz"), zs=zs, task_ids=task_ids, task_names=names)
-    run.vec.close()
-    run.eval_vec.close()
-    if dist.is_main:
-        run.writer.close()
-        print(f"final: step={run.global_step} avg_score={run.last_score:.3f}")
-    if dist.world_size > 1:
-        tdist.destroy_process_group()
-
-
-# --- checkpoints ---------------------------------------------------------------------------------------------
-
-# 2: the replay buffer in latest.pt only, bool flags and episode heads in it, `network_io` (native shapes);
-# `world_size` (absent: 1) and, under torchrun, the rank files latest.rank{r}.pt were added within format 2
-CHECKPOINT_FORMAT = 2
-# the flags that fix the networks (and, for a resume, the task list): a checkpoint must agree on them
-SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "native_shapes", "embedding")
-SHAPE_DEFAULTS = dict(obs="state", frame_stack=1)  # also fixed; what checkpoints from before --obs rgb had
-
-
-def save(run: Run):
-    """checkpoints/step_N.pt (rank 0: networks, optimisers, scales, counters, no replay) and latest.pt, the same
-    plus this rank's replay and RNG states (rank r > 0 writes latest.rank{r}.pt), what a resume reads."""
-    folder, dist = os.path.join(run.args.run_dir, "checkpoints"), run.dist
-    probe = None if run.probe is None else {k: v.cpu() for k, v in run.probe.items()}
-    state = dict(format=CHECKPOINT_FORMAT, agent=run.agent.state_dict(), network_io=run.agent.io)
-    state |= dict(world_size=dist.world_size, global_step=run.global_step, tokens=run.tokens)
-    state |= dict(wallclock=time.time() - run.start_time, rng=rng_states(run.agent), tasks=run.tasks)
-    state |= dict(args=dataclasses.asdict(run.args), probe=probe)
-    if dist.is_main:
-        atomic_save(state, os.path.join(folder, f"step_{run.global_step}.pt"))
-    latest = rank_file(os.path.join(folder, "latest.pt"), dist.rank)
-    atomic_save(dict(state, buffer=run.buffer.state_dict()), latest)
-
-
-def resume(run: Run, ckpt: dict):
-    """A resume: this rank's replay (its open episodes closed: the envs restart), counters, RNG states, probe."""
-    run.buffer.load_state_dict(ckpt["buffer"])
-    run.buffer.close_episodes()
-    run.global_step, run.tokens = ckpt["global_step"], ckpt["tokens"]
-    run.start_time = time.time() - ckpt["wallclock"]
-    set_rng_states(ckpt["rng"], run.agent)
-    if ckpt.get("probe") is not None:
-        run.probe = {k: v.to(run.device) for k, v in ckpt["probe"].items()}
-
-
-def atomic_save(obj, path: str):
-    torch.save(obj, path + ".tmp")
-    os.replace(path + ".tmp", path)
-
-
-def rank_file(path: str, rank: int) -> str:
-    """latest.pt for rank 0; latest.rank{r}.pt next to it for rank r."""
-    stem, ext = os.path.splitext(path)
-    return path if rank == 0 else f"{stem}.rank{rank}{ext}"
-
-
-def load_checkpoint(path: str, mmap: bool = False) -> dict:
-    if not os.path.isfile(path):
-        raise ValueError(f"checkpoint '{path}' does not exist")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
-    except Exception as e:  # any unpickling failure is a bad input, not a crash
-        raise ValueError(f"cannot read checkpoint '{path}': {type(e).__name__}") from None
-    if not isinstance(ckpt, dict) or not {"args", "tasks"} <= ckpt.keys():
-        raise ValueError(f"'{path}' is not a mrq_multitask.py checkpoint")
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"'{path}' was written by an older mrq_multitask.py (checkpoint format "
-            f"{ckpt.get('format', 1)}, this one reads {CHECKPOINT_FORMAT}); start a new run"
-        )
-    return ckpt
-
-
-def check_checkpoint(ckpt: dict, args: Args, tasks: list[str], resume: bool, dist: Dist) -> dict:
-    """Refuses a checkpoint that does not fit this run. Returns it, or for a resume under torchrun rank r's own
-    latest.rank{r}.pt (rank r > 0 read only latest.pt's step, mapped), which must be of the same step."""
-    path, world = args.checkpoint, ckpt.get("world_size", 1)  # absent: one process
-    if resume and world != dist.world_size:
-        raise ValueError(
-            f"'{path}' was written by {world} process(es), this run has {dist.world_size}: resume under "
-            f"torchrun --nproc-per-node {world} (1: no torchrun), or use --finetune / --eval-only"
-        )
-    for k in (*SHAPE_FLAGS, *SHAPE_DEFAULTS):
-        saved, flag = ckpt["args"].get(k, SHAPE_DEFAULTS.get(k)), "--" + k.replace("_", "-")
-        if saved != getattr(args, k) and not (k == "embedding" and args.native_shapes):  # no task input
-            raise ValueError(
-                f"checkpoint was made with {flag} {saved}, this run has {getattr(args, k)}; pass {flag} {saved}"
+            name, config = os.path.basename(args.run_dir), dataclasses.asdict(args)
+            wandb.init(
+                project=args.wandb_project, config=config, name=name, sync_tensorboard=True, resume="allow"
             )
-    if resume and (ckpt["tasks"], ckpt["args"]["envs_per_task"]) != (tasks, args.envs_per_task):
-        raise ValueError(
-            f"checkpoint was made for tasks {' '.join(ckpt['tasks'])} with --envs-per-task "
-            f"{ckpt['args']['envs_per_task']}; resume with the same, or use --finetune"
-        )
-    if resume and isinstance(ckpt.get("buffer"), list):  # the layout before the rank files
-        raise ValueError(f"'{path}' holds every rank's replay (older mrq_multitask.py): resume with that one")
-    if resume and "buffer" not in ckpt:
-        latest = os.path.join(os.path.dirname(os.path.abspath(path)), "latest.pt")
-        raise ValueError(
-            f"'{path}' holds no replay buffer (only latest.pt does): resume from {latest}, or load "
-            "these weights with --finetune or --eval-only"
-        )
-    if not (resume and dist.rank):
-        return ckpt
-    mine = rank_file(path, dist.rank)
-    if not os.path.isfile(mine):
-        raise ValueError(f"'{mine}' does not exist: a resume under torchrun reads the file each rank wrote")
-    own = load_checkpoint(mine)
-    if own["global_step"] != ckpt["global_step"]:
-        raise ValueError(f"'{mine}' is of step {own['global_step']}, '{path}' of step {ckpt['global_step']}")
-    return own
+        self.args, self.writer = args, SummaryWriter(args.run_dir)
+        self.tb_video = args.capture_video and tensorboard_video_ok()
+        if args.capture_video and not self.tb_video:
+            print(
+                "--capture-video: TensorBoard's add_video needs moviepy 1.x (pip install moviepy==1.0.3); the videos "
+                f"go to {os.path.join(args.run_dir, 'videos')}{' and W&B' if args.track else ''} only"
+            )
 
-
-def rng_states(agent: MRQAgent) -> dict:
-    """This process's RNG states (under torchrun also the ensemble-member generator, the same on every rank)."""
-    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
-    states = dict(
-        python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(), cuda=cuda
-    )
-    return states if agent.member_gen is None else dict(states, members=agent.member_gen.get_state())
-
-
-def set_rng_states(s: dict, agent: MRQAgent):
-    random.setstate(s["python"])
-    np.random.set_state(s["numpy"])
-    torch.set_rng_state(s["torch"])
-    if s["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(s["cuda"])
-    if agent.member_gen is not None and "members" in s:
-        agent.member_gen.set_state(s["members"])
-
-
-# --- outputs -------------------------------------------------------------------------------------------------
-
-
-class CSVLog:
-    """Append-only CSV (a resumed run continues the same file), flushed after every write."""
-
-    def __init__(self, path: str, fields: list[str]):
+    def write(self, name: str, rows: list[dict], scalars: dict, step: int):
+        """Rows appended to <name>.csv (its header first when the file is new), scalars to TensorBoard."""
+        path = os.path.join(self.args.run_dir, f"{name}.csv")
         new = not os.path.exists(path) or os.path.getsize(path) == 0
-        self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        if new:
-            self.writer.writeheader()
+        with open(path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=self.FIELDS[name])
+            if new:
+                writer.writeheader()
+            writer.writerows(rows)
+        for k, v in scalars.items():
+            self.writer.add_scalar(k, v, step)
 
-    def write(self, rows: list[dict]):
-        self.writer.writerows(rows)
-        self.file.flush()
+    def videos(self, step: int, clips: dict[str, bytes]):
+        """videos/<task>/step_N.mp4 per task, and the same episodes to TensorBoard / W&B."""
+        for name, path in envs.write_videos(os.path.join(self.args.run_dir, "videos"), step, clips).items():
+            if self.tb_video:  # (N, T, C, H, W) uint8, read back (other ranks' tasks arrive as MP4 bytes)
+                import imageio
+
+                frames = np.stack(imageio.v2.mimread(path, format="FFMPEG", memtest=False))
+                video = frames.transpose(0, 3, 1, 2)[None]
+                self.writer.add_video(f"videos/{name}", video, step, fps=envs.VIDEO_FPS)
+            if self.args.track:
+                import wandb
+
+                wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
 
 
 def tensorboard_video_ok() -> bool:
@@ -1733,64 +1505,141 @@ def tensorboard_video_ok() -> bool:
     return True
 
 
+def teardown(run: Run):
+    """The last evaluation and checkpoint, --save-features, and the closing line."""
+    args, dist, probe = run.args, run.dist, run.probe
+    run.bar.close()
+    if run.evaluated_at != run.global_step:
+        evaluate(run, run.global_step)
+    if not args.eval_only:
+        save(run)
+    if args.save_features and dist.rank == 0 and not args.eval_only:
+        if probe is None:
+            print("--save-features: no probe set (the run ended before the seeding phase)", file=sys.stderr)
+        else:
+            zs = probe_metrics(run.agent, probe)[1].cpu().numpy().astype(np.float32)
+            task_ids, names = probe["task"].cpu().numpy().astype(np.int64), np.array(run.tasks, dtype=str)
+            np.savez(os.path.join(args.run_dir, "features.npz"), zs=zs, task_ids=task_ids, task_names=names)
+    run.vec.close()
+    run.eval_vec.close()
+    if dist.rank == 0:
+        run.logs.writer.close()
+        print(f"final: step={run.global_step} avg_score={run.last_score:.3f}")
+    if dist.world_size > 1:
+        tdist.destroy_process_group()
+
+
+# --- checkpoints ---------------------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = 3  # 3: {format, args, tasks, world_size, agent, counters, rng, probe}, + buffer in latest
+# the flags that fix the networks: a checkpoint must agree on them
+SHAPE_FLAGS = ("arch", "model_size", "num_q", "q_bins", "reward_bins", "za_dim", "native_shapes", "embedding")
+SHAPE_FLAGS += ("obs", "frame_stack")
+
+
+def save(run: Run):
+    """checkpoints/step_N.pt (rank 0, no replay) and latest.pt, the same plus this rank's replay (rank r > 0 writes
+    latest.rank{r}.pt), the file a resume reads. Each is written to a temporary file first, then renamed."""
+    folder, rank = os.path.join(run.args.run_dir, "checkpoints"), run.dist.rank
+    counters = dict(global_step=run.global_step, tokens=run.tokens, wallclock=time.time() - run.start_time)
+    probe = None if run.probe is None else {k: v.cpu() for k, v in run.probe.items()}
+    state = dict(format=CHECKPOINT_FORMAT, args=dataclasses.asdict(run.args), tasks=run.tasks)
+    state |= dict(world_size=run.dist.world_size, agent=run.agent.state_dict(), counters=counters)
+    state |= dict(rng=rng_states(run.agent), probe=probe)
+    files = {f"step_{run.global_step}.pt": state} if rank == 0 else {}
+    files["latest.pt" if rank == 0 else f"latest.rank{rank}.pt"] = dict(state, buffer=run.buffer.state_dict())
+    for name, obj in files.items():
+        torch.save(obj, os.path.join(folder, name + ".tmp"))
+        os.replace(os.path.join(folder, name + ".tmp"), os.path.join(folder, name))
+
+
+def read_checkpoint(path: str, mmap: bool = False) -> dict:
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint '{path}' does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except Exception as e:  # any unpickling failure is a bad input, not a crash
+        raise ValueError(f"cannot read checkpoint '{path}': {type(e).__name__}") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"'{path}' is no checkpoint of this version of mrq_multitask.py; start a new run")
+    return ckpt
+
+
+def check_checkpoint(ckpt: dict, args: Args, tasks: list[str], resume: bool, dist: Dist) -> dict:
+    """Refuses a checkpoint that does not fit this run: its networks, and for a resume its processes, tasks and
+    replay. Returns it, or for a resume under torchrun rank r's own latest.rank{r}.pt, of the same step."""
+    path, world = args.checkpoint, ckpt["world_size"]
+    if resume and world != dist.world_size:
+        raise ValueError(
+            f"'{path}' was written by {world} process(es), this run has {dist.world_size}: resume under "
+            f"torchrun --nproc-per-node {world} (1: no torchrun), or use --finetune / --eval-only"
+        )
+    for k in SHAPE_FLAGS + (("envs_per_task",) if resume else ()):
+        saved, mine, flag = ckpt["args"][k], getattr(args, k), "--" + k.replace("_", "-")
+        if saved != mine and not (k == "embedding" and args.native_shapes):  # no task input
+            raise ValueError(f"the checkpoint has {flag} {saved}, this run {mine}; pass {flag} {saved}")
+    if resume and ckpt["tasks"] != tasks:
+        raise ValueError(f"the checkpoint's tasks are {' '.join(ckpt['tasks'])}: resume them, or --finetune")
+    if resume and "buffer" not in ckpt:
+        raise ValueError(f"'{path}' has no replay: resume from latest.pt (or --finetune / --eval-only)")
+    if not (resume and dist.rank):
+        return ckpt
+    own_path = os.path.join(os.path.dirname(path), f"latest.rank{dist.rank}.pt")  # written next to latest.pt
+    own = read_checkpoint(own_path)
+    if own["counters"]["global_step"] != ckpt["counters"]["global_step"]:
+        steps = own["counters"]["global_step"], ckpt["counters"]["global_step"]
+        raise ValueError(f"'{own_path}' is of step {steps[0]}, '{path}' of step {steps[1]}")
+    return own
+
+
+def rng_states(agent: MRQAgent) -> dict:
+    """This process's RNG states (under torchrun also the ensemble-member generator, the same on every rank)."""
+    states = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states if agent.member_gen is None else dict(states, members=agent.member_gen.get_state())
+
+
+def set_rng_states(states: dict, agent: MRQAgent):
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+    if agent.member_gen is not None:
+        agent.member_gen.set_state(states["members"])
+
+
 # --- torchrun ----------------------------------------------------------------------------------------------------
 
 
 @dataclass
 class Dist:
-    """This process's place in a torchrun job, read from torchrun's environment (rank 0 of 1 without torchrun)."""
+    """This process's place in a torchrun job (rank 0 of 1 without torchrun)."""
 
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
-    group: typing.Any = None  # the gloo group of the object collectives (rows, videos, probe), set by join()
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @staticmethod
-    def from_env() -> Dist:
-        env = os.environ
-        return Dist(int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0)))
+    group: typing.Any = None  # the gloo group of the object collectives (rows, videos, probe), set in setup()
 
 
-def join(dist: Dist, timeout_s: float, device: torch.device):
-    """Joins torchrun's process group (NCCL on CUDA, gloo on CPU) once every input was checked; a rank that hangs
-    past --dist-timeout fails the job instead of blocking it forever."""
-    if dist.world_size > 1:
-        timeout, cuda = timedelta(seconds=timeout_s), device.type == "cuda"
-        tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
-        dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
-
-
-def average_gradients(params: list[torch.Tensor], dist: Dist):
+@torch.compiler.disable  # a collective: the compiled update breaks its graph here (called under torchrun only)
+def average_gradients(params: list[torch.Tensor], world_size: int):
     """Mean of the ranks' gradients in place: one flat all-reduce (a missing gradient counts as zeros)."""
-    if dist.world_size == 1:
-        return
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-    _all_reduce_mean([p.grad for p in params], dist.world_size)
-
-
-@torch.compiler.disable  # a collective: the compiled update breaks its graph here (torchrun only)
-def _all_reduce_mean(grads: list[torch.Tensor], world_size: int):
+    grads = [p.grad for p in params]
     flat = torch.cat([g.reshape(-1) for g in grads])
     tdist.all_reduce(flat)
     flat /= world_size
-    torch._foreach_copy_(
-        grads, [f.view_as(g) for f, g in zip(flat.split([g.numel() for g in grads]), grads, strict=True)]
-    )
+    parts = flat.split([g.numel() for g in grads])
+    torch._foreach_copy_(grads, [f.view_as(g) for f, g in zip(parts, grads, strict=True)])
 
 
-def all_ranks(x: torch.Tensor, dist: Dist) -> torch.Tensor:
-    """Every rank's x (same shape on all) concatenated along dim 0 in rank order; x itself in one process."""
-    return x if dist.world_size == 1 else _all_gather(x, dist.world_size)
-
-
-@torch.compiler.disable
-def _all_gather(x: torch.Tensor, world_size: int) -> torch.Tensor:
+@torch.compiler.disable  # (called under torchrun only)
+def all_gather(x: torch.Tensor, world_size: int) -> torch.Tensor:
+    """Every rank's x (same shape on all) concatenated along dim 0 in rank order."""
     out = x.new_empty((world_size * x.shape[0], *x.shape[1:]))
     tdist.all_gather_single(out, x.contiguous())
     return out
@@ -1809,17 +1658,9 @@ def gather_to_main(obj, dist: Dist) -> list | None:
     """Every rank's `obj` (picklable) in a list on rank 0, None elsewhere; [obj] in a single process."""
     if dist.world_size == 1:
         return [obj]
-    out = [None] * dist.world_size if dist.is_main else None
+    out = [None] * dist.world_size if dist.rank == 0 else None
     tdist.gather_object(obj, out, dst=0, group=dist.group)
     return out
-
-
-def broadcast_object(obj, dist: Dist):
-    """Rank 0's `obj` on every rank (the default run dir, named after rank 0's clock)."""
-    box = [obj]
-    if dist.world_size > 1:
-        tdist.broadcast_object_list(box, src=0, group=dist.group)
-    return box[0]
 
 
 # --- GPU -----------------------------------------------------------------------------------------------------
@@ -1828,14 +1669,13 @@ def broadcast_object(obj, dist: Dist):
 class CudaGraphed:
     """`fn(*args)` replayed as one CUDA graph per key: the non-tensor arguments and the tensors' shapes and dtypes.
 
-    The first `warmup` calls of a key run eagerly on a side stream (they create the optimisers' lazy state and the
-    cuBLAS workspaces, and compile under --compile); the next call captures fn on static copies of its tensor
-    arguments (a Batch's fields included) and replays the graph, so it updates as any call; later calls copy their
-    tensors into those static inputs and replay. The outputs are the graph's own tensors, overwritten by the next
-    call of the same key: read them before. fn must update its state in place (a rebound attribute would stay
-    frozen in the graph) and must not sync with the host. Each graph has a memory pool of its own: graphs that
-    share one could hand one graph's live buffers (a gradient another capture freed) to another's outputs; private
-    pools cost memory, not correctness, and need no copies of the outputs.
+    The first `warmup` calls of a key run eagerly on a side stream (the optimisers' lazy state, cuBLAS workspaces,
+    --compile's compilation); the next captures fn on static copies of its tensors (a Batch's fields included) and
+    replays it; later calls copy their tensors into those and replay. The outputs are the graph's own tensors,
+    overwritten by the next call of the key. fn must update its state in place (a rebound attribute stays frozen
+    in the graph) and not sync with the host. Each graph has a private memory pool: graphs sharing one can hand
+    one graph's live buffers (a gradient another capture freed) to another's outputs; private pools cost memory,
+    not correctness, and need no copies of the outputs.
     """
 
     def __init__(self, fn, warmup: int = 3):
@@ -1882,9 +1722,8 @@ class CudaGraphed:
 
 
 class HostToDevice:
-    """The one upload of a vector step's observations: on CUDA through a pinned host buffer and a non-blocking copy
-    (the buffer is rewritten only once the previous copy has read it), elsewhere a copy (the tensor outlives the
-    env's next step). A tensor (the --obs rgb env's, already on the device) passes through."""
+    """The one upload of a vector step's observations: on CUDA a pinned buffer and a non-blocking copy, elsewhere a
+    copy (the tensor outlives the env's next step); the --obs rgb env's device tensors pass through."""
 
     def __init__(self, device: torch.device):
         self.device, self.pinned, self.copied = device, None, None
@@ -1894,40 +1733,33 @@ class HostToDevice:
             return x
         if self.device.type != "cuda":
             return torch.tensor(x, dtype=torch.float32, device=self.device)
-        x = np.asarray(x, dtype=np.float32)
-        if self.pinned is None or self.pinned.shape != x.shape:
-            self.pinned, self.copied = torch.empty(x.shape, pin_memory=True), torch.cuda.Event()
-        else:
-            self.copied.synchronize()  # long done in the loop (an action was read back since)
+        if self.pinned is None:  # the training envs' observations: one shape for the run
+            self.pinned, self.copied = torch.empty(np.shape(x), pin_memory=True), torch.cuda.Event()
+        self.copied.synchronize()  # long done in the loop (an action was read back since)
         self.pinned.numpy()[...] = x
         out = self.pinned.to(self.device, non_blocking=True)
         self.copied.record()
         return out
 
 
-# --- the size of the replay ------------------------------------------------------------------------------------
-
-
-def replay_capacity(args: Args, num_envs: int, lengths: list[int], horizon: int) -> int:
-    """Records per env ring: --buffer-size transitions shared by the envs plus their episodes' last observations,
-    capped at what the run can fill, and at least one whole episode (an episode never overwrites itself)."""
-    per_env, longest = args.buffer_size // num_envs, max(lengths)
-    if per_env < longest:
-        raise ValueError(
-            f"--buffer-size {args.buffer_size:,} leaves {per_env:,} transitions per env, less than one "
-            f"episode ({longest} steps); use at least {num_envs * longest:,}"
-        )
-    steps = min(per_env, -(-args.total_timesteps // num_envs))  # what the run can fill
-    return max(steps + steps // min(lengths) + 2, longest + 2, horizon + 2)
-
-
-def human_bytes(n: int) -> str:
-    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
-
-
-def check_buffer_fits(args: Args, num_envs: int, capacity: int, record: int, device: torch.device):
-    """The buffer plus its sampling scratch (LAP: float weights and their cumulative sum, 8 B per record) must fit
-    in 90% of the device's free memory (CUDA's, or the kernel's MemAvailable), before any env is built."""
+def replay_capacity(
+    args: Args, specs: list, num_envs: int, record: int, device: torch.device, saved=None
+) -> int:
+    """Records per env ring (a resume: its checkpoint's): --buffer-size transitions shared by every rank's envs plus
+    their episodes' last observations, capped at what the run can fill, and at least one whole episode (an episode
+    never overwrites itself). This rank's rings and their sampling scratch (LAP: float weights and their cumulative
+    sum, 8 B per record) must fit in 90% of the device's free memory (CUDA's, or the kernel's MemAvailable)."""
+    capacity, lengths = saved, [s.episode_length for s in specs]
+    if not saved:
+        every_env, longest = len(specs) * args.envs_per_task, max(lengths)
+        per_env, horizon = args.buffer_size // every_env, max(args.enc_horizon, args.q_horizon)
+        if per_env < longest:
+            raise ValueError(
+                f"--buffer-size {args.buffer_size:,} leaves {per_env:,} transitions per env, less than one "
+                f"episode ({longest} steps); use at least {every_env * longest:,}"
+            )
+        steps = min(per_env, -(-args.total_timesteps // every_env))  # what the run can fill
+        capacity = max(steps + steps // min(lengths) + 2, longest + 2, horizon + 2)
     need, free = num_envs * capacity * (record + 8 * args.prioritized), None  # free None: unknown, no check
     if device.type == "cuda":
         free = torch.cuda.mem_get_info(device)[0]
@@ -1936,10 +1768,11 @@ def check_buffer_fits(args: Args, num_envs: int, capacity: int, record: int, dev
             free = next((int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")), None)
     if free is not None and need > 0.9 * free:
         raise ValueError(
-            f"the replay buffer needs {human_bytes(need)} ({num_envs} envs x {capacity:,} records of "
-            f"{record} B + sampling scratch) but {device} has {human_bytes(free)} free; lower "
-            f"--buffer-size (now {args.buffer_size:,} transitions)"
+            f"the replay buffer needs {need / 2**30:.2f} GiB ({num_envs} envs x {capacity:,} records of {record} B "
+            f"+ sampling scratch) but {device} has {free / 2**30:.2f} GiB free; lower --buffer-size (now "
+            f"{args.buffer_size:,} transitions)"
         )
+    return capacity
 
 
 # --- the command line and its checks -----------------------------------------------------------------------------
@@ -2003,56 +1836,37 @@ def parse_args(argv: list[str] | None = None) -> Args:
         raise
 
 
-POSITIVE = ("eval_episodes", "batch_size", "buffer_size", "envs_per_task", "log_every", "target_update_freq")
-POSITIVE += ("enc_horizon", "q_horizon", "probe_size", "frame_stack", "video_every")
-NON_NEGATIVE = ("total_timesteps", "utd", "learning_starts", "eval_every", "save_every")
+MINIMUMS = dict.fromkeys(("total_timesteps", "utd", "learning_starts", "eval_every", "save_every"), 0)
+MINIMUMS |= dict.fromkeys(("eval_episodes", "batch_size", "buffer_size", "envs_per_task", "log_every"), 1)
+MINIMUMS |= dict.fromkeys(("target_update_freq", "enc_horizon", "q_horizon", "probe_size", "frame_stack"), 1)
+MINIMUMS |= dict(video_every=1)
 
 
 def validate(args: Args, dist: Dist) -> list[str]:
     """Every check of the flags by themselves (ranges, combinations, the device); returns the run's task list."""
-    for k in POSITIVE + NON_NEGATIVE:
-        low = 1 if k in POSITIVE else 0
+    for k, low in MINIMUMS.items():
         if (getattr(args, k) or 0) < low:
             raise ValueError(f"--{k.replace('_', '-')} must be >= {low}, got {getattr(args, k)}")
-    args.num_q = network_dims(args)["num_q"]
-    cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
     if args.dist_timeout <= 0:
         raise ValueError(f"--dist-timeout must be > 0, got {args.dist_timeout}")
     if (args.finetune or args.eval_only) and not args.checkpoint:
         raise ValueError("--finetune and --eval-only need --checkpoint PATH")
     if args.batch_size % dist.world_size:
-        raise ValueError(
-            f"--batch-size must be divisible by the {dist.world_size} processes, got {args.batch_size}"
-        )
-    if args.q_bins == 1 or args.reward_bins < 2 or args.num_q < 2:
-        raise ValueError("--q-bins must be 0 (scalar) or >= 2, --reward-bins >= 2, --num-q >= 2")
+        raise ValueError(f"--batch-size {args.batch_size} does not divide among {dist.world_size} processes")
+    if args.q_bins == 1 or args.reward_bins < 2 or args.num_q == 1 or args.num_q < 0:
+        raise ValueError("--q-bins must be 0 (scalar) or >= 2, --reward-bins >= 2, --num-q 0 (auto) or >= 2")
     if args.prioritized and args.sampling != "windows":  # LAP's priorities are per window, not per episode
         raise ValueError("--prioritized (LAP) needs --sampling windows; or pass --no-prioritized")
     if args.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
-            f"--device cuda: no CUDA device here (torch {torch.__version__}); valid here: auto, cpu"
-        )
-    if args.cudagraphs and (not cuda or dist.world_size > 1):
+        raise ValueError(f"--device cuda: no CUDA here (torch {torch.__version__}); valid here: auto, cpu")
+    if args.device == "auto":
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    args.torch_threads = args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count()
+    if args.cudagraphs and (args.device == "cpu" or dist.world_size > 1):
         raise ValueError("--cudagraphs needs CUDA and one process (on CPU or under torchrun use --compile)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise ValueError("--track needs wandb: pip install wandb")
     return envs.resolve_tasks(None if args.tasks else args.suite, args.tasks)
-
-
-def resolve_shapes(args: Args, tasks: list[str]):
-    """Resolves --native-shapes for the run's final task list (a resume defaults to the checkpoint's tasks)."""
-    if args.native_shapes is None:
-        args.native_shapes = args.preset == "original" and len(tasks) == 1 and args.obs == "state"
-    if args.native_shapes and len(tasks) > 1:
-        raise ValueError(
-            f"--native-shapes (MR.Q's own networks) takes one task, not {len(tasks)}; pass --native-shapes False"
-        )
-    if (
-        args.native_shapes and args.obs == "rgb"
-    ):  # MR.Q's own pixel networks are a CNN on raw frames, not DINOv2's
-        raise ValueError(
-            "--native-shapes (MR.Q's own state networks) does not take --obs rgb; pass --native-shapes False"
-        )
 
 
 if __name__ == "__main__":

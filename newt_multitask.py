@@ -24,7 +24,7 @@ Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/
 
 | group    | setting                                                       | value                      |
 |----------|---------------------------------------------------------------|----------------------------|
-| model    | size (S/B/L/XL table below); ScaleMRL runs end up at B        | base                       |
+| model    | size (S/B/L/XL: MODEL_SIZES); ScaleMRL runs end up at B       | base                       |
 | model    | task embedding: MMBench's CLIP text vectors (tasks.json)      | mmbench, 512-d             |
 | model    | num_bins, vmin, vmax (symlog space); simnorm group            | 101, -10, 10; 8            |
 | model    | Q dropout (TD-MPC2: 0.01, Newt: none)                         | 0.0                        |
@@ -41,9 +41,6 @@ Default hyperparameters (source: nicklashansen/newt `tdmpc2/config.py`, `common/
 | MPPI     | iterations, samples (incl. policy), elites, policy trajs      | 6, 512, 64, 24             |
 | MPPI     | min/max std, temperature                                      | 0.05, 2.0, 0.5             |
 | MPPI     | constrained planning start / final (env steps); pi std        | 2M, 10M; unbiased          |
-
-Model sizes (`--model-size`): enc_dim / mlp_dim / latent_dim / encoder layers / num_q =
-small 128/256/384/2/3, base 256/512/512/2/5, large 1024/1024/512/3/5, xlarge 2048/2048/704/4/7.
 
 Replay (as Newt's torchrl buffer): records of T + 1 per episode (the reset observation first), windows of H + 1
 records never crossing episodes; `--sampling episodes` (default) draws a stored episode uniformly and then a
@@ -66,12 +63,11 @@ stores the features, never pixels.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import difflib
+import importlib.metadata
 import importlib.util
-import io
 import json
 import math
 import os
@@ -81,7 +77,7 @@ import sys
 import time
 import typing
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from datetime import timedelta
 from pathlib import Path
 from typing import Literal
@@ -105,11 +101,10 @@ class Args:
     tasks: list[str] | None = None
     """explicit task list; overrides --suite; one task = a single-task run"""
     obs: Literal["state", "rgb"] = "state"
-    """what the networks observe: state (the padded state vector) or rgb (as Newt: the padded state followed by the
-    frozen DINOv2's CLS features of a 224 x 224 render of every env, computed once per env step)"""
+    """what the networks observe: state (the padded state) or rgb (as Newt: the state and the frozen DINOv2's
+    CLS features of a 224 x 224 render of every env, computed once per env step)"""
     vision_model: str = envs.VISION_MODEL
-    """--obs rgb: the frozen image encoder, a model name in the local Hugging Face cache or a folder with config.json
-    and the weights (never downloaded)"""
+    """--obs rgb: the frozen image encoder, a model in the local Hugging Face cache or a folder (no fetch)"""
     frame_stack: int = 1
     """--obs rgb: feature vectors stacked per env, oldest first (Newt stacks DINOv2 features, not frames; 1 as Newt)"""
     capture_video: bool = False
@@ -117,13 +112,12 @@ class Args:
     video_every: int = 1
     """with --capture-video: record at every k-th evaluation of this process (the first one always)"""
     embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
-    """task vector that conditions every network: mmbench (MMBench's own 512-d CLIP vectors, as Newt), minilm
-    (384-d, of this project's instructions; for tasks MMBench has no vector for), clip (512-d, CLIP text tower on
-    the instructions; needs the weights locally), onehot (the task's index in the registry)"""
+    """the task vector of every network: mmbench (MMBench's 512-d CLIP vectors, as Newt), minilm (384-d) or
+    clip (512-d, local weights) of the project's instructions (tasks MMBench lacks), onehot (task index)"""
     envs_per_task: int = 1
     """parallel environments per task (Newt: 1)"""
     model_size: Literal["small", "base", "large", "xlarge"] = "base"
-    """network widths/depths (table in the module docstring)"""
+    """network widths/depths (MODEL_SIZES: Newt's S/B/L/XL)"""
     utd: float = 0.075
     """gradient updates per environment step, counted over all parallel envs; fractions accumulate"""
     total_timesteps: int = 10_000_000
@@ -155,13 +149,11 @@ class Args:
     wandb_project: str = "scalable-mtrl"
     """Weights & Biases project"""
     compile: bool = False
-    """torch.compile the whole update (forwards, losses, optimizer steps, target EMA, running scale; graph breaks at
-    the backward passes) and acting"""
+    """torch.compile the whole update (graph breaks at the backward passes) and acting"""
     cudagraphs: bool = False
     """replay the update and acting as CUDA graphs (CUDA, one process; with or without --compile)"""
     bf16: bool = False
-    """bf16 autocast of the networks' forward passes in update and acting (weights, gradients, optimizer state
-    stay float32)"""
+    """bf16 autocast of the forward passes in update and acting (weights, gradients, Adam state: float32)"""
     matmul_precision: Literal["highest", "high", "medium"] = "highest"
     """float32 matmul precision: highest = exact fp32; high/medium allow TF32 on CUDA, medium bf16 on CPU"""
     dist_timeout: float = 600.0
@@ -244,8 +236,8 @@ MODEL_SIZES = {
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 EVAL_SEED_OFFSET = 10_000
 LOSSES = ("total_loss", "consistency_loss", "reward_loss", "value_loss", "policy_loss")
-CHARTS = ("q_mean", "pi_entropy", "pi_scale")  # TensorBoard's charts/ (the other metrics go under losses/)
-TRAIN_METRICS = (*LOSSES, *CHARTS, "grad_norm", "pi_grad_norm")  # train.csv's columns
+# train.csv's columns (TensorBoard: the losses and gradient norms under losses/, the rest under charts/)
+TRAIN_METRICS = (*LOSSES, "q_mean", "pi_entropy", "pi_scale", "grad_norm", "pi_grad_norm")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -267,11 +259,9 @@ class SimNorm(nn.Module):
 
 
 class Mish(nn.Mish):
-    """x tanh(softplus(x)); without autograd as x n(n+2) / (n(n+2) + 2) with n = e^x (the same function).
-
-    The rational form needs one exp instead of three transcendentals: ~3x faster on CPU, which matters in MPPI
-    (planning is all no-grad forwards). Under autograd the fused kernel is kept, its backward being cheaper.
-    """
+    """x tanh(softplus(x)); without autograd as x n(n+2) / (n(n+2) + 2), n = e^x: one exp instead of three
+    transcendentals, ~3x faster on CPU, which matters in MPPI (all no-grad forwards). Under autograd the fused
+    kernel is kept, its backward being cheaper."""
 
     def forward(self, x):
         if x.requires_grad:
@@ -315,10 +305,8 @@ class TaskLinear(nn.Linear):
 
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None, task_dim: int = 0):
-    """NormedLinear hidden layers; the output is NormedLinear with `out_act` if given, else a plain Linear.
-
-    With `task_dim`, the first layer is a TaskLinear and the network is called as `net((x, task_emb, task))`.
-    """
+    """NormedLinear hidden layers, then NormedLinear with `out_act` if given, else a plain Linear. With
+    `task_dim` the first layer is a TaskLinear and the network is called as `net((x, task_emb, task))`."""
     dims = [in_dim, *hidden]
     layers = [NormedLinear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)]
     if task_dim:
@@ -328,22 +316,17 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None 
 
 
 class QEnsemble(nn.Module):
-    """`num_q` Q-networks [z, a, e] -> 2 NormedLinear(mlp_dim) -> num_bins logits, as one batched computation.
+    """`num_q` Q-networks [z, a, e] -> 2 NormedLinear(mlp_dim) -> num_bins logits, as one batched computation:
+    weights stacked over members, batched matmuls. `members` picks a subset (the two random members of a min/avg
+    reduction), `detach` freezes the weights (gradient only through the inputs). With `task_dim` the first
+    layer's last `task_dim` input rows take the task embedding, once per task as in TaskLinear: `q(x, task_emb,
+    task)` with x = [z, a]."""
 
-    Weights are stacked over members and applied with batched matmuls; `members` picks a subset (the two random
-    members of a min/avg reduction) and `detach` evaluates with frozen weights (gradient only through inputs).
-    With `task_dim`, the last `task_dim` input rows of the first layer take the task embedding, applied once per
-    task as in TaskLinear: call `q(x, task_emb, task)` with x = [z, a].
-    """
-
-    def __init__(
-        self, num_q: int, in_dim: int, mlp_dim: int, out_dim: int, dropout: float, task_dim: int = 0
-    ):
+    def __init__(self, num_q: int, in_dim: int, mlp_dim: int, out_dim: int, dropout: float, task_dim=0):
         super().__init__()
         dims = [in_dim + task_dim, mlp_dim, mlp_dim, out_dim]
-        self.weights = nn.ParameterList(
-            [nn.Parameter(torch.empty(num_q, i, o)) for i, o in zip(dims[:-1], dims[1:], strict=True)]
-        )
+        layers = zip(dims[:-1], dims[1:], strict=True)
+        self.weights = nn.ParameterList([nn.Parameter(torch.empty(num_q, i, o)) for i, o in layers])
         self.biases = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, o)) for o in dims[1:]])
         self.ln_weights = nn.ParameterList([nn.Parameter(torch.ones(num_q, 1, mlp_dim)) for _ in range(2)])
         self.ln_biases = nn.ParameterList([nn.Parameter(torch.zeros(num_q, 1, mlp_dim)) for _ in range(2)])
@@ -421,10 +404,8 @@ def init_linear(m: nn.Module):
 class WorldModel(nn.Module):
     """Encoder, latent dynamics, reward, policy prior and Q ensemble (+ EMA target), all task-conditioned.
 
-    `task` indexes rows of the task tables (embedding, action mask, discount) and its shape is a prefix of the input's
-    leading shape (the embedding is broadcast over the remaining dims). With `rgb_dim` (--obs rgb) the encoder's
-    input is [padded state (128), image features (rgb_dim), e], Newt's [state, e, rgb] with the task block last;
-    every other network sees only latents and is unchanged.
+    `task` indexes rows of the task tables (embedding, action mask, discount); its shape is a prefix of the
+    input's leading shape. With `rgb_dim` the encoder's input is [padded state (128), image features, e].
     """
 
     def __init__(self, args: Args, task_emb: np.ndarray, action_masks, discounts, rgb_dim: int = 0):
@@ -504,12 +485,10 @@ class WorldModel(nn.Module):
 class Agent:
     """World model, its two Adam optimizers and the running Q scale S; `update` and `act` make no host sync.
 
-    `update` is one function (model loss and step, target EMA, policy prior loss and step, running scale),
-    compiled whole under --compile and replayed as one CUDA graph under --cudagraphs, as is acting (a graph per
-    explore / use_plan / shape): every state tensor is updated in place, so a captured graph updates the live
-    state. Under torchrun `update` takes this rank's share of the global batch and makes the single-process update
-    of the whole batch: gradients averaged over the ranks, the scale's percentiles over the gathered Q(z_0), and
-    the two random ensemble members from `update_rng`, seeded alike on every rank (one process: the global RNG).
+    Every state tensor is updated in place, so a captured CUDA graph updates the live state. Under torchrun
+    `update` takes this rank's share of the global batch and makes the single-process update of the whole
+    batch: gradients averaged over the ranks, the scale's percentiles over the gathered Q(z_0), and the two
+    random ensemble members from `update_rng`, seeded alike on every rank (one process: the global RNG).
     """
 
     def __init__(self, args: Args, vec, device, dist: Dist | None = None, rgb_dim: int = 0):
@@ -529,9 +508,7 @@ class Agent:
         self.model_params = [p for g in self.model_optim.param_groups for p in g["params"]]
         self.target_params, self.online_q_params = list(m.target_qs.parameters()), list(m.qs.parameters())
         self.scale = torch.ones((), device=device)
-        self.update_rng = (
-            None if self.dist.world_size == 1 else torch.Generator(device).manual_seed(args.seed)
-        )
+        self.update_rng = torch.Generator(device).manual_seed(args.seed) if self.dist.world_size > 1 else None
         rho = args.rho ** torch.arange(args.horizon + 1, dtype=torch.float32, device=device)
         self.rho = rho / rho.sum()
         self._update, self._act = self._update_impl, self._act_impl
@@ -584,7 +561,8 @@ class Agent:
     def update_scale(self, q0: torch.Tensor):
         """S <- lerp(S, max(P95 - P5 of Q(z_0), 1), tau): Newt's RunningScale moves at the target rate `tau`. The
         percentiles are those of the global batch (all ranks' rows, gathered here, once per update)."""
-        q0 = all_gather_batch(q0, self.dist)
+        if self.dist.world_size > 1:  # checked here: a single process's compiled update has no graph break
+            q0 = all_gather(q0)
         self.scale.lerp_(torch.clamp(percentile(q0, 95) - percentile(q0, 5), min=1.0), self.args.tau)
 
     def update(self, obs, action, reward, task) -> dict[str, torch.Tensor]:
@@ -603,24 +581,17 @@ class Agent:
             pi_loss, q0, entropy = self.policy_prior_loss(zs, action, task)
         pi_grad_norm = self._step(pi_loss, self.pi_optim, self.pi_params)
         self.update_scale(q0.float())
-        return {
-            "total_loss": total.detach(),
-            "consistency_loss": consistency.detach(),
-            "reward_loss": reward_loss.detach(),
-            "value_loss": value_loss.detach(),
-            "policy_loss": pi_loss.detach(),
-            "q_mean": q0.mean(),
-            "pi_entropy": entropy,
-            "pi_scale": self.scale.clone(),
-            "grad_norm": grad_norm,
-            "pi_grad_norm": pi_grad_norm,
-        }
+        losses = (total, consistency, reward_loss, value_loss, pi_loss)
+        metrics = {k: v.detach() for k, v in zip(LOSSES, losses, strict=True)}
+        charts = dict(q_mean=q0.mean(), pi_entropy=entropy, pi_scale=self.scale.clone())
+        return {**metrics, **charts, "grad_norm": grad_norm, "pi_grad_norm": pi_grad_norm}
 
     def _step(self, loss, optim, params):
         """zero_grad, backward, the ranks' mean gradient, clip, Adam step; returns the gradient norm."""
         optim.zero_grad(set_to_none=True)
         loss.backward()
-        average_gradients(params, self.dist)
+        if self.dist.world_size > 1:
+            average_gradients(params, self.dist.world_size)
         grad_norm = nn.utils.clip_grad_norm_(params, self.args.grad_clip_norm)
         optim.step()
         return grad_norm
@@ -763,9 +734,7 @@ def replay_slots(capacity: int, env_lengths: np.ndarray, total_envs: int | None 
     return -(-capacity // ((total_envs or len(env_lengths)) * env_lengths)) + 1
 
 
-def replay_bytes(
-    capacity: int, env_lengths, obs_dim: int, action_dim: int, total_envs: int | None = None
-) -> int:
+def replay_bytes(capacity: int, env_lengths, obs_dim: int, action_dim: int, total_envs=None) -> int:
     """Bytes of an EpisodeReplay's storage: float32 observation, action and reward per record."""
     rows = int((replay_slots(capacity, env_lengths, total_envs) * (env_lengths + 1)).sum())
     return rows * (obs_dim + action_dim + 1) * 4
@@ -774,18 +743,14 @@ def replay_bytes(
 class EpisodeReplay:
     """Whole episodes per env in rings on the training device, sampled as (horizon+1)-record windows.
 
-    Env i owns one contiguous region of the storage: `slots[i]` episode slots of T_i + 1 records (as Newt): record
-    0 is the reset observation, record k holds (obs_k, a_{k-1}, r_{k-1}); the final record of an episode holds the
-    true last observation. Every MMBench episode has exactly T_i steps, so all indexing is arithmetic on per-env
-    counters (kept on the host and mirrored on the device when an episode ends). Observations come in and go out
-    as [padded state (128), `feature_dim` image features (--obs rgb)] and are stored at the mixture's largest
-    native state size; actions at its largest native action size (the padding is restored at sampling).
-
-    Sampling follows torchrl's SliceSampler as Newt uses it: a window never crosses episodes, a finished episode
-    has T_i - H + 1 windows and the episode being written pos_i - H + 1, so it counts as one more episode once it
-    has a window (Newt adds an episode when it ends: at most one episode per env differs). `episodes`: a stored
-    episode uniformly, then a window in it; `windows`: uniformly over all windows. `capacity` counts transitions
-    over `total_envs` envs (default: these; under torchrun each rank holds its envs' single-process share).
+    Env i owns one contiguous region: `slots[i]` episode slots of T_i + 1 records (as Newt): record 0 is the
+    reset observation, record k holds (obs_k, a_{k-1}, r_{k-1}), the last one the true last observation. Every
+    MMBench episode has exactly T_i steps, so all indexing is arithmetic on per-env counters (on the host,
+    mirrored on the device). Observations come and go as [padded state (128), `feature_dim` image features]
+    and are stored at the mixture's largest native state size, actions at its largest native action size
+    (padding restored at sampling). A finished episode has T_i - H + 1 windows, the open one pos_i - H + 1
+    (the sampling rule: the module docstring). `capacity` counts transitions over `total_envs` envs (default:
+    these; under torchrun each rank holds its envs' single-process share).
     """
 
     def __init__(
@@ -847,15 +812,11 @@ class EpisodeReplay:
         rows = torch.as_tensor(episode_start + self.pos[env], device=self.device)
         if action is None:
             action, reward = np.zeros((len(env), self.action_dim), np.float32), np.zeros(len(env))
-        if self.feature_dim:  # [state, features]: the state's zero padding is dropped
-            obs = torch.cat([obs[:, : self.obs_dim], obs[:, envs.MAX_OBS_DIM :]], dim=-1)
-        else:
-            obs = obs[:, : self.obs_dim]
-        self.obs[rows] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        self.action[rows] = torch.as_tensor(
-            action[:, : self.action_dim], dtype=torch.float32, device=self.device
-        )
-        self.reward[rows] = torch.as_tensor(reward, dtype=torch.float32, device=self.device)
+        as_float = dict(dtype=torch.float32, device=self.device)
+        obs = torch.as_tensor(obs, **as_float)  # [state, features], stored without the state's zero padding
+        self.obs[rows] = torch.cat([obs[:, : self.obs_dim], obs[:, envs.MAX_OBS_DIM :]], dim=-1)
+        self.action[rows] = torch.as_tensor(action[:, : self.action_dim], **as_float)
+        self.reward[rows] = torch.as_tensor(reward, **as_float)
 
     def start(self, obs):
         """Begin a new episode in every env (run start or resume) with its reset observation."""
@@ -877,10 +838,7 @@ class EpisodeReplay:
 
     def padded_obs(self, rows: torch.Tensor) -> torch.Tensor:
         """Stored observations at `rows`, the state zero-padded back to MAX_OBS_DIM (features after it)."""
-        obs = self.obs[rows]
-        if not self.feature_dim:
-            return F.pad(obs, (0, envs.MAX_OBS_DIM - self.obs_dim))
-        state, features = obs.split([self.obs_dim, self.feature_dim], dim=-1)
+        state, features = self.obs[rows].split([self.obs_dim, self.feature_dim], dim=-1)
         return torch.cat([F.pad(state, (0, envs.MAX_OBS_DIM - self.obs_dim)), features], dim=-1)
 
     def sample(self, batch_size: int):
@@ -912,7 +870,7 @@ class EpisodeReplay:
         return self.padded_obs(rows), action, self.reward[rows[:, 1:]], self.task[env]
 
     def _layout(self) -> dict:
-        dims = [self.obs_dim, self.action_dim] + ([self.feature_dim] if self.feature_dim else [])
+        dims = [self.obs_dim, self.action_dim, self.feature_dim]
         return {"slots": self.slots.tolist(), "T": self.T.tolist(), "dims": dims}
 
     def _prefix_rows(self, used) -> torch.Tensor:
@@ -923,24 +881,16 @@ class EpisodeReplay:
     def state_dict(self):
         """The layout, the counters and, per env, only the rows written so far, on the CPU."""
         used = np.minimum(self.episodes + 1, self.slots) * (self.T + 1)
-        rows, layout = self._prefix_rows(used), self._layout()
-        state = {
-            "layout": layout,
-            "used": used,
-            "episodes": self.episodes.copy(),
-            "obs": self.obs[rows].cpu(),
-        }
-        return {**state, "action": self.action[rows].cpu(), "reward": self.reward[rows].cpu()}
+        rows = self._prefix_rows(used)
+        stored = {k: getattr(self, k)[rows].cpu() for k in ("obs", "action", "reward")}
+        return dict(layout=self._layout(), used=used, episodes=self.episodes.copy(), **stored)
 
     def load_state_dict(self, state):
-        if not isinstance(state, dict) or state.get("layout") != self._layout():  # c157852's torchrun: a list
-            raise ValueError(
-                "checkpoint replay layout differs from this run's (tasks, buffer size or version)"
-            )
+        if state["layout"] != self._layout():
+            raise ValueError("the checkpoint's replay has another layout (envs per task or buffer size)")
         rows = self._prefix_rows(state["used"])
-        self.obs[rows] = state["obs"].to(self.device)
-        self.action[rows] = state["action"].to(self.device)
-        self.reward[rows] = state["reward"].to(self.device)
+        for k in ("obs", "action", "reward"):
+            getattr(self, k)[rows] = state[k].to(self.device)
         self.episodes[:] = state["episodes"]
         self._sync_counts()
 
@@ -952,11 +902,7 @@ class EpisodeReplay:
 
 DORMANT_TAUS = (0.0, 0.025)
 REPR_NETS = ("actor", "critic", "model")
-REPR_METRICS = (
-    "srank_z",
-    "pca95_z",
-    *[f"dormant_tau{tau:g}_{net}" for net in REPR_NETS for tau in DORMANT_TAUS],
-)
+REPR_METRICS = ("srank_z", "pca95_z", *(f"dormant_tau{t:g}_{net}" for net in REPR_NETS for t in DORMANT_TAUS))
 
 
 def srank(features: torch.Tensor, delta: float = 0.01) -> int:
@@ -1039,17 +985,14 @@ def probe_metrics(model: WorldModel, obs: torch.Tensor, task: torch.Tensor) -> t
         mean = model.pi_net(model._in(z, task)).chunk(2, dim=-1)[0]
         action = torch.tanh(mean * model.mask(task, mean))
         out = {"srank_z": float(srank(z)), "pca95_z": float(pca_dim(z))}
+
+        def model_forward():
+            return model.encode(obs, task), model.next(z, action, task), model.reward_logits(z, action, task)
+
         nets = {
             "actor": ([model.pi_net], lambda: model.pi_net(model._in(z, task))),
             "critic": ([model.qs], lambda: model.qs(*model._in(z, task, action))),
-            "model": (
-                [model.encoder, model.dynamics, model.reward_net],
-                lambda: (
-                    model.encode(obs, task),
-                    model.next(z, action, task),
-                    model.reward_logits(z, action, task),
-                ),
-            ),
+            "model": ([model.encoder, model.dynamics, model.reward_net], model_forward),
         }
         for name, (modules, forward) in nets.items():
             for tau, frac in dormant_fractions(modules, forward).items():
@@ -1097,56 +1040,47 @@ def evaluate(agent: Agent, vec, episodes: int, seed, step: int, use_plan: bool) 
 
 @dataclass
 class Run:
-    """What the loop works on: the pieces setup() builds, the schedule (env steps over all ranks' envs) and the
-    counters a checkpoint keeps."""
+    """What the loop works on: the pieces setup() builds and the counters (env steps over all ranks' envs)."""
 
     args: Args
     dist: Dist
     device: torch.device
     tasks: list[str]
-    config: dict  # the settings a checkpoint must share with the run that loads it (and the tasks)
-    capacity: int  # replay transitions over all ranks' envs
-    resumed: bool = False
-    vec: envs.MultitaskVectorEnv | None = None
-    eval_vec: envs.MultitaskVectorEnv | None = None
-    upload: HostToDevice | None = None  # host observations to the device
-    agent: Agent | None = None
-    buffer: EpisodeReplay | None = None  # None under --eval-only
-    env_index: np.ndarray | None = None  # this rank's envs among all ranks' envs (env j resets with seed + j)
-    n_global: int = 0  # the envs of all ranks together
-    learning_starts: int = 0
-    eval_every: int = 0
-    save_every: int = 0
-    summary: dict | None = None  # what config.json adds to the flags
+    vec: envs.MultitaskVectorEnv
+    eval_vec: envs.MultitaskVectorEnv
+    agent: Agent
+    buffer: EpisodeReplay | None  # None under --eval-only
+    n_global: int  # the envs of all ranks together
+    train_scores: deque  # recent episodes' scores (this rank's)
     run_dir: Path | None = None
     writer: object = None  # rank 0 alone writes files
-    eval_log: CsvLog | None = None
-    train_log: CsvLog | None = None
+    eval_log: object = None  # csv writers
+    train_log: object = None
     bar: object = None
     global_step: int = 0
     num_updates: int = 0
     utd_tokens: float = 0.0
-    wallclock_offset: float = 0.0  # a resumed run's wallclock so far
-    start_time: float = 0.0
-    train_scores: deque = field(default_factory=deque)  # recent episodes' scores (this rank's)
+    # a resume moves it back by the run's wallclock so far
+    start_time: float = dataclasses.field(default_factory=time.time)
+    last_log: tuple = (0, 0.0)  # (step, time) of the last train.csv row, for its sps
     probe: tuple | None = None  # rank 0: every task's probe states (obs, task); other ranks: their own part
     metrics: dict | None = None  # the last update's
     replay_ready: bool = False  # every rank's replay holds a window (never reverts)
     evaluations: int = 0
     last_avg: float = float("nan")
     last_eval_step: int = -1
-    sps_step: int = 0
-    sps_time: float = 0.0
 
     def wallclock(self) -> float:
-        return self.wallclock_offset + time.time() - self.start_time
+        return time.time() - self.start_time
 
     def print(self, message: str):
         if self.dist.is_main:  # the other ranks print only errors
             print(message)
 
     def env_seeds(self, seed: int) -> list[int]:
-        return [seed + int(j) for j in self.env_index]
+        """Env k of task t resets with seed + t x envs_per_task + k, as in a single process."""
+        per_task = self.args.envs_per_task
+        return [seed + int(t) * per_task + i % per_task for i, t in enumerate(self.vec.task_ids)]
 
 
 def main(argv: list[str] | None = None):
@@ -1157,29 +1091,29 @@ def main(argv: list[str] | None = None):
         fail(str(err))
     if args.eval_only:
         return teardown(run)  # which evaluates the checkpoint
-    if not run.resumed:
+    if not args.checkpoint or args.finetune:
         log_eval(run)  # the untrained agent
-    n, device = run.vec.num_envs, run.device
-    obs = run.upload(run.vec.reset(seed=run.env_seeds(args.seed + run.global_step))[0])
+    n, device, upload = run.vec.num_envs, run.device, HostToDevice(run.device)
+    obs = upload(run.vec.reset(seed=run.env_seeds(args.seed + run.global_step))[0])
     run.buffer.start(obs)
     task, masks = torch.as_tensor(run.vec.task_ids, device=device), run.vec.action_masks[run.vec.task_ids]
     prev_mean = torch.zeros(n, args.horizon, envs.MAX_ACTION_DIM, device=device)
     is_first, pi_weight = torch.ones(n, dtype=torch.bool, device=device), torch.zeros((), device=device)
     next_log, next_eval, next_save = (
         (run.global_step // every + 1) * every
-        for every in (args.log_every, run.eval_every or 1, run.save_every)
+        for every in (args.log_every, args.eval_every or 1, args.save_every)
     )
     while run.global_step < args.total_timesteps:
-        if run.global_step < run.learning_starts and not args.finetune:  # seeding the replay
+        if run.global_step < args.learning_starts and not args.finetune:  # seeding the replay
             actions = np.random.uniform(-1, 1, (n, envs.MAX_ACTION_DIM)).astype(np.float32)
         else:  # MPPI (--no-mpc: the policy prior) from the end of seeding, exploring
             pi_weight.fill_(run.agent.pi_weight(run.global_step))
-            use_plan = args.mpc and run.global_step >= run.learning_starts
+            use_plan = args.mpc and run.global_step >= args.learning_starts
             action, prev_mean = run.agent.act(obs, task, prev_mean, is_first, pi_weight, True, use_plan)
             actions = action.cpu().numpy()
         next_obs, rewards, term, trunc, infos = run.vec.step(actions)
         done = term | trunc
-        next_obs, last_obs = observe(run.upload, next_obs, infos, done)  # last: the final one where done
+        next_obs, last_obs = observe(upload, next_obs, infos, done)  # last: the final one where done
         run.buffer.add(last_obs, actions * masks, rewards, done, next_obs)
         if done.any():
             run.train_scores.extend(infos["final_info"]["score"][done].tolist())
@@ -1190,11 +1124,11 @@ def main(argv: list[str] | None = None):
         if run.global_step >= next_log:
             next_log += args.log_every
             log_train(run)
-        if run.eval_every and run.global_step >= next_eval:
-            next_eval += run.eval_every
+        if args.eval_every and run.global_step >= next_eval:
+            next_eval += args.eval_every
             log_eval(run)
         if next_save <= run.global_step < args.total_timesteps:
-            next_save += run.save_every
+            next_save += args.save_every
             save(run)
     teardown(run)
 
@@ -1212,9 +1146,8 @@ def learn(run: Run):
     """--utd updates per env step (fractions accumulate), from the end of seeding once every rank's replay holds a
     window (asked of the ranks until it does, so that all ranks update at the same vector steps)."""
     args = run.args
-    if run.global_step < run.learning_starts:
-        return
-    run.replay_ready = run.replay_ready or all_ranks(run.buffer.ready, run.dist)
+    if run.global_step >= args.learning_starts and not run.replay_ready:
+        run.replay_ready = all(all_gather_object(run.buffer.ready, run.dist))
     if not run.replay_ready:
         return
     run.utd_tokens += run.n_global * args.utd
@@ -1230,17 +1163,14 @@ def log_train(run: Run):
     if not run.dist.is_main:
         return
     step, now = run.global_step, time.time()
-    sps = (step - run.sps_step) / max(now - run.sps_time, 1e-9)
-    run.sps_step, run.sps_time = step, now
+    sps = (step - run.last_log[0]) / max(now - run.last_log[1], 1e-9)
+    run.last_log = (step, now)
     avg_score = float(np.mean(run.train_scores)) if run.train_scores else float("nan")
-    run.writer.add_scalar("charts/sps", sps, step)
-    run.writer.add_scalar("charts/avg_score", avg_score, step)
-    run.writer.add_scalar("charts/num_updates", run.num_updates, step)
-    for k, v in values.items():
-        run.writer.add_scalar(f"charts/{k}" if k in CHARTS else f"losses/{k}", v, step)
+    for k, v in dict(sps=sps, avg_score=avg_score, num_updates=run.num_updates, **values).items():
+        run.writer.add_scalar(f"losses/{k}" if k in LOSSES or "grad" in k else f"charts/{k}", v, step)
     metrics = [fmt(values.get(k)) for k in TRAIN_METRICS]
     row = [step, f"{run.wallclock():.1f}", f"{sps:.1f}", fmt(avg_score), *metrics]
-    run.train_log.write([*row, *[""] * len(REPR_METRICS)])
+    run.train_log.writerow([*row, *[""] * len(REPR_METRICS)])
     run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.last_avg:.3f}")
 
 
@@ -1264,7 +1194,7 @@ def log_eval(run: Run):
         wall = f"{run.wallclock():.1f}"
         for r in rows:
             cells = [fmt(r["episode_return"]), fmt(r["score"]), fmt(r["success"])]
-            run.eval_log.write([step, wall, r["task"], r["suite"], *cells])
+            run.eval_log.writerow([step, wall, r["task"], r["suite"], *cells])
             run.writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
             run.writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
         for suite in sorted({r["suite"] for r in rows}):
@@ -1281,9 +1211,9 @@ def log_probe(run: Run):
     first evaluation past seeding with a finished episode of every task: each rank draws its own tasks' states and
     rank 0 gathers them in task order."""
     args, dist = run.args, run.dist
-    if run.probe is None and run.buffer is not None and run.global_step >= run.learning_starts:
+    if run.probe is None and run.buffer is not None and run.global_step >= args.learning_starts:
         local = draw_probe(run.buffer, run.vec.task_ids, args.probe_size, args.seed + EVAL_SEED_OFFSET)
-        if all_ranks(local is not None, dist):
+        if all(all_gather_object(local is not None, dist)):
             run.probe = local
             parts = gather_to_main(tuple(x.cpu() for x in local), dist)
             if dist.is_main:
@@ -1296,7 +1226,7 @@ def log_probe(run: Run):
     for k, v in values.items():
         run.writer.add_scalar(f"repr/{k}", v, run.global_step)
     cells = [*[""] * (2 + len(TRAIN_METRICS)), *[fmt(values[k]) for k in REPR_METRICS]]
-    run.train_log.write([run.global_step, f"{run.wallclock():.1f}", *cells])
+    run.train_log.writerow([run.global_step, f"{run.wallclock():.1f}", *cells])
 
 
 def teardown(run: Run):
@@ -1327,7 +1257,7 @@ def teardown(run: Run):
 
 def setup(args: Args) -> Run:
     """Checks every input and builds the run before torchrun's process group is joined (a bad input raises a
-    one-line ValueError on every rank alike), then joins it and opens rank 0's files."""
+    one-line ValueError on every rank alike), then joins it and opens the outputs."""
     dist = read_dist()
     validate(args, dist)
     device = pick_device(args, dist)
@@ -1336,210 +1266,162 @@ def setup(args: Args) -> Run:
     envs.shard_tasks(len(tasks), dist.rank, dist.world_size)  # more processes than tasks: one line
     if args.track and importlib.util.find_spec("wandb") is None:
         raise ValueError("--track needs Weights & Biases: pip install wandb")
-    # The task vectors and the frozen image encoder first: a missing optional model fails here, in one line
-    embedding_dim = int(quietly(envs.task_embeddings, tasks, args.embedding).shape[1])
-    # (DINOv2 in float32 on the training device, as Newt's PretrainedEncoder)
-    vision = quietly(envs.VisionEncoder, args.vision_model, device=device) if args.obs == "rgb" else None
-    feature_dim = 0 if vision is None else vision.feature_dim
-    config = dict(asdict(args), tasks=tasks, embedding_dim=embedding_dim, vision_feature_dim=feature_dim)
-    ckpt = read_checkpoint(args, dist, device, config) if args.checkpoint else None
+    envs.task_embeddings(tasks, args.embedding)  # a missing model or vector fails here, before any env
+    # DINOv2 in float32 on the training device, as Newt's PretrainedEncoder; missing weights: one line
+    vision = envs.VisionEncoder(args.vision_model, device=device) if args.obs == "rgb" else None
+    ckpt = read_checkpoint(args, dist, tasks) if args.checkpoint else None
     resumed = ckpt is not None and not (args.finetune or args.eval_only)
-    # a resumed run keeps its replay's layout, even when it extends the budget (the rings then wrap)
-    capacity = ckpt["buffer_capacity"] if resumed else min(args.buffer_size, max(args.total_timesteps, 1))
-    run = build(args, dist, device, tasks, vision, config, capacity)
-    run.resumed = resumed
+    run = build(args, dist, device, tasks, vision, ckpt["args"] if resumed else None)
     if ckpt is not None:
         try:
             run.agent.load_state_dict(ckpt["agent"], weights_only=args.finetune)
-        except RuntimeError as exc:
-            first = str(exc).splitlines()[0]
-            raise ValueError(f"checkpoint networks do not fit this configuration ({first})") from None
+        except RuntimeError as exc:  # e.g. image features of another width (another --vision-model)
+            detail = str(exc).splitlines()[-1].strip()
+            raise ValueError(f"checkpoint networks do not fit this run ({detail})") from None
         if args.eval_only:
-            run.global_step = ckpt["global_step"]
+            run.global_step = ckpt["counters"]["global_step"]
     if resumed:
         resume(run, ckpt)
-    join(dist, args, device)
+    if dist.world_size > 1:  # joined once everything is checked and built: NCCL on CUDA, gloo on the CPU
+        timeout, cuda = timedelta(seconds=args.dist_timeout), device.type == "cuda"
+        torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+        dist.group = torch_dist.new_group(backend="gloo", timeout=timeout) if cuda else torch_dist.group.WORLD
     open_outputs(run, vision)
     if resumed:  # last, so that nothing draws from them before the loop
         set_rng_state(ckpt["rng"])
     return run
 
 
-def build(args: Args, dist: Dist, device, tasks: list[str], vision, config: dict, capacity: int) -> Run:
-    """The replay is sized (and refused if it does not fit) before any env is built; then, in the order of their
-    random draws: the seed, the envs, the networks (identical on every rank: ranks > 0 then take seed + rank)."""
-    run = Run(args, dist, device, tasks, config=config, capacity=capacity)
+def build(args: Args, dist: Dist, device, tasks: list[str], vision, resumed_args: dict | None) -> Run:
+    """The task-dependent defaults go into args (config.json and the checkpoints keep them) and the replay is
+    sized (and refused if it does not fit) before any env is built; then, in the order of their random draws:
+    the seed, the envs, the networks (identical on every rank: ranks > 0 then take seed + rank)."""
     specs = [envs.TASKS[t] for t in tasks]
+    n_global = len(tasks) * args.envs_per_task  # the envs a single process steps
+    if args.learning_starts is None:
+        args.learning_starts = 5 * n_global * max(sp.episode_length for sp in specs)
+    if args.eval_every is None:
+        args.eval_every = 20 * 500 * n_global
+    if args.save_every is None:
+        args.save_every = 5 * args.eval_every if args.eval_every else args.total_timesteps or 1
+    # a resumed run keeps its replay's layout, even when it extends the budget (the rings then wrap)
+    capacity = min(args.buffer_size, args.total_timesteps or 1)
+    args.buffer_size = resumed_args["buffer_size"] if resumed_args else capacity
     local_tasks = envs.shard_tasks(len(tasks), dist.rank, dist.world_size)
-    run.n_global = len(tasks) * args.envs_per_task  # the envs a single process steps
-    lengths = np.repeat([specs[t].episode_length for t in local_tasks], args.envs_per_task).astype(np.int64)
+    lengths = np.repeat([specs[t].episode_length for t in local_tasks], args.envs_per_task)
     obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
-    rgb_dim = config["vision_feature_dim"] * args.frame_stack  # image-feature columns after the state
-    buffer_bytes = replay_bytes(capacity, lengths, obs_dim + rgb_dim, action_dim, run.n_global)
-    if not args.eval_only and buffer_bytes > free_memory(device):
+    rgb_dim = 0 if vision is None else vision.feature_dim * args.frame_stack  # the columns after the state
+    need = replay_bytes(args.buffer_size, lengths, obs_dim + rgb_dim, action_dim, n_global)
+    if not args.eval_only and need > free_memory(device):
         raise ValueError(
-            f"the replay buffer needs {buffer_bytes / 1e9:.2f} GB for {capacity:,} transitions but {device} has "
-            f"{free_memory(device) / 1e9:.2f} GB free; lower --buffer-size"
+            f"the replay buffer needs {need / 1e9:.2f} GB for {args.buffer_size:,} transitions but {device} "
+            f"has {free_memory(device) / 1e9:.2f} GB free; lower --buffer-size"
         )
     seed_everything(args.seed)
     # --obs rgb: observations are [padded state, the frozen encoder's stacked features], a tensor on the device
     pixels = dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack, encoder=args.embedding)
     shard = dict(rank=dist.rank, world_size=dist.world_size, **pixels)
-    run.vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, **shard)
+    vec = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, **shard)
     eval_seed = args.seed + EVAL_SEED_OFFSET  # its final frames are not encoded (evaluation never reads them)
-    run.eval_vec = envs.make_multitask_env(tasks, eval_seed, args.envs_per_task, final_obs=False, **shard)
-    run.agent = Agent(args, run.vec, device, dist, rgb_dim)
+    eval_vec = envs.make_multitask_env(tasks, eval_seed, args.envs_per_task, final_obs=False, **shard)
+    agent = Agent(args, vec, device, dist, rgb_dim)
     if dist.rank:  # the networks above are every rank's; from here each rank draws numbers of its own
         seed_everything(args.seed + dist.rank)
-    run.upload = HostToDevice(device)
+    buffer = None
     if not args.eval_only:
-        dims = (obs_dim, action_dim, args.horizon, device, args.sampling)
-        run.buffer = EpisodeReplay(
-            capacity, run.vec.task_ids, run.vec.episode_lengths, *dims, run.n_global, rgb_dim
-        )
-    # each env's index among all ranks' envs: its reset seed is seed + that index, as in a single process
-    run.env_index = np.flatnonzero(np.isin(np.repeat(np.arange(len(tasks)), args.envs_per_task), local_tasks))
-    run.train_scores = deque(maxlen=max(run.vec.num_envs, 10))
-    max_len = int(run.vec.episode_lengths.max())
-    run.learning_starts = 5 * run.n_global * max_len if args.learning_starts is None else args.learning_starts
-    run.eval_every = 20 * 500 * run.n_global if args.eval_every is None else args.eval_every
-    run.save_every = args.save_every or (5 * run.eval_every if run.eval_every else args.total_timesteps or 1)
-    run.summary = dict(
-        learning_starts=run.learning_starts,
-        eval_every=run.eval_every,
-        save_every=run.save_every,
-        embedding_dim=config["embedding_dim"],
-        buffer_capacity=capacity,
-        buffer_bytes=buffer_bytes,
-        world_size=dist.world_size,
-        bytes_per_transition=(obs_dim + rgb_dim + action_dim + 1) * 4,  # float32 observation, action, reward
-        vision_model_name=None if vision is None else vision.name,
-        vision_num_parameters=None if vision is None else vision.num_parameters,
-        vision_feature_dim=None if vision is None else vision.feature_dim,
-    )
-    return run
+        dims = (obs_dim, action_dim, args.horizon, device, args.sampling, n_global, rgb_dim)
+        buffer = EpisodeReplay(args.buffer_size, vec.task_ids, vec.episode_lengths, *dims)
+    scores = deque(maxlen=max(vec.num_envs, 10))
+    return Run(args, dist, device, tasks, vec, eval_vec, agent, buffer, n_global, scores)
 
 
 def open_outputs(run: Run, vision):
-    """The run dir (rank 0's clock names a default one), the start-up lines and rank 0's files: config.json,
-    TensorBoard (and W&B with --track), eval.csv and train.csv."""
+    """The run dir, the start-up lines and rank 0's files: config.json, TensorBoard (W&B), eval.csv, train.csv."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    args, dist = run.args, run.dist
-    run.run_dir = default_run_dir(run) if args.run_dir is None else Path(args.run_dir)
+    args, dist, tasks, buf, world = run.args, run.dist, run.tasks, run.buffer, run.dist.world_size
+    if args.run_dir is not None:
+        run.run_dir = Path(args.run_dir)
+    elif args.checkpoint and not args.finetune:  # a resume's or evaluation's: the checkpoint's run
+        run.run_dir = Path(args.checkpoint).resolve().parent.parent
+    else:  # named by rank 0's clock
+        label = "-".join(tasks) if len(tasks) <= 2 else f"{len(tasks)}tasks"
+        label = args.suite if args.tasks is None else label
+        name = f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
+        run.run_dir = Path("runs") / all_gather_object(name, dist)[0]
     num_params = sum(p.numel() for p in run.agent.model.parameters() if p.requires_grad)
-    announce(run, num_params, vision)
+    embedding_dim = int(run.vec.task_embeddings.shape[1])
+    processes = f" in {world} processes" if world > 1 else ""
+    run.print(
+        f"newt: {len(tasks)} tasks, {run.n_global} envs{processes}, model {args.model_size} ({num_params:,} "
+        f"params), {args.embedding} task embedding ({embedding_dim}-d), device {run.device}, run dir "
+        f"{run.run_dir}"
+    )
+    if buf is not None:  # each rank holds its envs' single-process share
+        cap = args.buffer_size
+        held = f"{cap * run.vec.num_envs // run.n_global:,} of {cap:,} transitions on rank 0"
+        held = f"{cap:,} transitions" if world == 1 else held
+        images = f" ({buf.feature_dim} of them image features)" if buf.feature_dim else ""
+        run.print(
+            f"replay: {held}, {buf.nbytes:,} bytes on {run.device}, {buf.obs.shape[1]} floats per observation"
+            f"{images}, sampling {args.sampling}"
+        )
+    if vision is not None:
+        run.print(
+            f"observations: state + {args.frame_stack} x {vision.feature_dim}-d CLS features of "
+            f"{vision.name} ({vision.num_parameters:,} params, frozen)"
+        )
+    if args.capture_video and not tensorboard_video_available():
+        run.print("--capture-video: MP4 files only (TensorBoard's add_video needs moviepy 1.x)")
     hide = not dist.is_main or args.eval_only
     run.bar = tqdm(
         total=args.total_timesteps, initial=run.global_step, unit="step", dynamic_ncols=True, disable=hide
     )
-    run.start_time = run.sps_time = time.time()
-    run.sps_step = run.global_step
+    run.last_log = (run.global_step, time.time())
     if not dist.is_main:
         return
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    meta = {**asdict(args), "resolved_tasks": run.tasks, "device": str(run.device), **run_versions()}
-    meta.update(model=MODEL_SIZES[args.model_size], num_params=num_params, **run.summary)
+    config = dict(args=asdict(args), tasks=tasks, device=str(run.device), world_size=world, **run_versions())
+    config.update(model=MODEL_SIZES[args.model_size], num_params=num_params, embedding_dim=embedding_dim)
+    config.update(replay_bytes=None if buf is None else buf.nbytes, vision=None)
+    if vision is not None:
+        config["vision"] = dict(
+            name=vision.name, params=vision.num_parameters, feature_dim=vision.feature_dim
+        )
     if not args.eval_only:
-        (run.run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+        (run.run_dir / "config.json").write_text(json.dumps(config, indent=2))
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project, config=meta, name=run.run_dir.name, sync_tensorboard=True)
+        wandb.init(project=args.wandb_project, config=config, name=run.run_dir.name, sync_tensorboard=True)
     run.writer = SummaryWriter(str(run.run_dir))
-    header = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-    run.eval_log = CsvLog(run.run_dir / "eval.csv", header)
+    columns = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
+    run.eval_log = open_csv(run.run_dir / "eval.csv", columns)
     if not args.eval_only:
-        header = ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
-        run.train_log = CsvLog(run.run_dir / "train.csv", header)
-
-
-def default_run_dir(run: Run) -> Path:
-    """A resume's or an evaluation's: the checkpoint's run; else runs/{exp_name}__{suite or tasks}__{seed}__{unix
-    time}, named by rank 0's clock."""
-    args, tasks = run.args, run.tasks
-    if run.resumed or args.eval_only:
-        return Path(args.checkpoint).resolve().parent.parent
-    label = args.suite if args.tasks is None else "-".join(tasks) if len(tasks) <= 2 else f"{len(tasks)}tasks"
-    return Path("runs") / broadcast_object(
-        f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}", run.dist
-    )
-
-
-def announce(run: Run, num_params: int, vision):
-    """The start-up lines (rank 0): tasks, model, device, run dir, processes, observations, replay."""
-    args, n, cap, world = run.args, run.vec.num_envs, run.capacity, run.dist.world_size
-    specs = [envs.TASKS[t] for t in run.tasks]
-    obs_dim, action_dim = max(sp.obs_dim for sp in specs), max(sp.action_dim for sp in specs)
-    params = f"{num_params / 1e6:.2f}M params"
-    run.print(
-        f"newt: {len(run.tasks)} tasks, {run.n_global} envs, model {args.model_size} ({params}), device "
-        f"{run.device}, run dir {run.run_dir}"
-    )
-    if world > 1:
-        run.print(
-            f"torchrun: {world} processes, {n} envs on rank 0 (task i on rank i mod {world}), "
-            f"{args.batch_size // world} of every {args.batch_size} windows from each rank's replay"
-        )
-    run.print(f"task embedding: {args.embedding} ({run.config['embedding_dim']}-d)")
-    if vision is not None:
-        run.print(
-            f"observations: rgb: state ({obs_dim} of {envs.MAX_OBS_DIM} dims) + {args.frame_stack} x "
-            f"{vision.feature_dim}-d CLS features of {vision.name} ({vision.num_parameters:,} params, frozen) on "
-            f"{run.device}, {envs.RENDER_SIZE}x{envs.RENDER_SIZE} frames encoded once per env step"
-        )
-    if args.capture_video and not tensorboard_video_available():
-        run.print(
-            "--capture-video: MP4 files only; TensorBoard's add_video needs moviepy 1.x (pip install moviepy==1.0.3)"
-        )
-    if args.eval_only:
-        return
-    held = f": {cap:,} transitions"
-    if world > 1:  # each rank sizes and checks its own
-        held = f" per rank: {cap * n // run.n_global:,} of {cap:,} transitions on rank 0 ({n} of {run.n_global} envs)"
-    rgb_dim, size = run.buffer.feature_dim, run.summary["buffer_bytes"]
-    images = f", {rgb_dim} of them image features" if rgb_dim else ""
-    run.print(
-        f"replay{held}, {size:,} bytes ({size / 1e9:.2f} GB) on {run.device}; observations stored at {obs_dim} of "
-        f"{envs.MAX_OBS_DIM} dims, actions at {action_dim} of {envs.MAX_ACTION_DIM}; sampling {args.sampling}; "
-        f"{run.summary['bytes_per_transition']:,} bytes per transition ({obs_dim + rgb_dim} observation "
-        f"floats{images})"
-    )
+        columns = ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
+        run.train_log = open_csv(run.run_dir / "train.csv", columns)
 
 
 def run_versions() -> dict:
     """The library versions and the git commit (config.json)."""
-    import dm_control
-    import gymnasium
-    import mujoco
-
+    git = dict(capture_output=True, text=True, cwd=Path(__file__).parent, timeout=10)
     try:
-        git = ["git", "rev-parse", "HEAD"]
-        commit = subprocess.run(
-            git, capture_output=True, text=True, cwd=Path(__file__).parent, timeout=10
-        ).stdout
-    except (OSError, subprocess.SubprocessError):
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], **git).stdout
+    except (OSError, subprocess.SubprocessError):  # no git
         commit = ""
-    versions = {"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__}
-    versions.update(gymnasium=gymnasium.__version__, mujoco=mujoco.__version__)
-    versions["dm_control"] = getattr(dm_control, "__version__", "unknown")
+    libraries = ("torch", "numpy", "gymnasium", "mujoco", "dm_control")
+    versions = {"python": sys.version.split()[0], **{k: importlib.metadata.version(k) for k in libraries}}
     return {"versions": versions, "git_commit": commit.strip() or None}
 
 
-class CsvLog:
-    """Appends rows to a CSV (header written once), flushed after every write so killed runs keep them."""
-
-    def __init__(self, path: Path, header: list[str]):
-        new = not path.exists() or path.stat().st_size == 0
-        self.file = open(path, "a", newline="")
-        self.writer = csv.writer(self.file)
-        if new:
-            self.write(header)
-
-    def write(self, row: list):
-        self.writer.writerow(row)
-        self.file.flush()
+def open_csv(path: Path, header: list[str]):
+    """A csv.writer appending to `path` (the header once), line-buffered: a killed run keeps every row."""
+    new = not path.exists() or path.stat().st_size == 0
+    writer = csv.writer(open(path, "a", newline="", buffering=1))
+    if new:
+        writer.writerow(header)
+    return writer
 
 
 def fmt(x: float) -> str:
@@ -1547,8 +1429,7 @@ def fmt(x: float) -> str:
 
 
 def write_videos(run: Run, clips: dict[str, bytes]):
-    """runs/<run>/videos/<task>/step_N.mp4 (rank 0), and each to TensorBoard (a GIF, when moviepy 1.x is there)
-    and W&B (the MP4) when they are on."""
+    """runs/<run>/videos/<task>/step_N.mp4 (rank 0), also to TensorBoard (if it can) and W&B (--track)."""
     clips = {t: clips[t] for t in run.tasks if t in clips}
     for name, path in envs.write_videos(run.run_dir / "videos", run.global_step, clips).items():
         if tensorboard_video_available():
@@ -1564,160 +1445,112 @@ def write_videos(run: Run, clips: dict[str, bytes]):
 
 
 def tensorboard_video_available() -> bool:
-    """Whether SummaryWriter.add_video can write: torch's summary encodes a GIF with `moviepy.editor`, which only
-    moviepy 1.x has (2.x removed it; then add_video prints a warning and writes nothing)."""
-    try:
-        return importlib.util.find_spec("moviepy.editor") is not None
-    except ImportError:  # moviepy itself missing
-        return False
+    """SummaryWriter.add_video needs `moviepy.editor`, which only moviepy 1.x has (with 2.x it writes nothing)."""
+    return (
+        importlib.util.find_spec("moviepy") is not None
+        and importlib.util.find_spec("moviepy.editor") is not None
+    )
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Checkpoints
-# ---------------------------------------------------------------------------------------------------------------
+# --- checkpoints: {format, args, tasks, world_size, agent, counters, rng, probe}, the latest files + buffer ---
 
-# Settings a checkpoint must share with the run that loads it (networks and buffer layout depend on them)
-CHECKPOINT_KEYS = ("model_size", "embedding", "embedding_dim", "horizon", "num_bins", "simnorm_dim", "obs")
-CHECKPOINT_KEYS += ("frame_stack", "vision_feature_dim")
-# What checkpoints written before --obs rgb existed held (state observations)
-OBS_DEFAULTS = {"obs": "state", "frame_stack": 1, "vision_feature_dim": 0}
-# First-layer input order [x, action, task embedding]; checkpoints of the earlier [x, e, a] order have no tag and
-# would load without a shape error, so they are refused by it.
-NET_LAYOUT = "task-embedding-last"
+CHECKPOINT_FORMAT = 2  # 1: c537015 and before
+# The flags a checkpoint must share with the run that loads it (network shapes; horizon and obs: the replay)
+SHAPE_FLAGS = ("model_size", "embedding", "horizon", "num_bins", "simnorm_dim", "obs", "frame_stack")
 
 
 def save(run: Run):
-    """step_N.pt (rank 0): networks, optimizers, scale and counters, enough for --finetune and --eval-only.
-    latest.pt (rank 0) and latest.rank{r}.pt (rank r > 0) add what a resume of that rank needs: its replay (GBs at
-    the references' 10M transitions), RNG states, recent scores and probe. Each rank writes its own: no gather."""
-    dist, step = run.dist, run.global_step
-    state = {
-        "config": run.config,
-        "layout": NET_LAYOUT,
-        "world_size": dist.world_size,
-        "global_step": step,
-        "num_updates": run.num_updates,
-        "utd_tokens": run.utd_tokens,
-        "wallclock_s": run.wallclock(),
-        "agent": run.agent.state_dict(),
-    }
+    """step_N.pt (rank 0) and this rank's latest file (latest.pt, or latest.rank{r}.pt on rank r > 0), which
+    adds this rank's replay (GBs at the references' 10M transitions: only a resume needs it). No gather."""
+    counters = dict(global_step=run.global_step, num_updates=run.num_updates, utd_tokens=run.utd_tokens)
+    counters.update(wallclock_s=run.wallclock(), train_scores=list(run.train_scores))
+    probe = None if run.probe is None else tuple(x.cpu() for x in run.probe)
+    state = dict(
+        format=CHECKPOINT_FORMAT, args=asdict(run.args), tasks=run.tasks, world_size=run.dist.world_size
+    )
+    state.update(agent=run.agent.state_dict(), counters=counters, rng=rng_state(), probe=probe)
     folder = run.run_dir / "checkpoints"
-    if dist.is_main:
-        save_checkpoint(folder / f"step_{step}.pt", state)
-    latest = {
-        **state,
-        "rng": rng_state(all_devices=dist.world_size == 1),  # under torchrun each process owns one GPU
-        "buffer_capacity": run.capacity,
-        "train_scores": list(run.train_scores),
-        "probe": None if run.probe is None else tuple(x.cpu() for x in run.probe),
-        "buffer": run.buffer.state_dict(),
-    }
-    save_checkpoint(rank_file(folder / "latest.pt", dist.rank), latest)
+    if run.dist.is_main:
+        save_checkpoint(folder / f"step_{run.global_step}.pt", state)
+    latest = rank_file(folder / "latest.pt", run.dist.rank)
+    save_checkpoint(latest, {**state, "buffer": run.buffer.state_dict()})
 
 
 def save_checkpoint(path: Path, state: dict):
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # a run killed while writing keeps the previous file
+    torch.save(state, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)  # a run killed while writing keeps the previous file
 
 
 def rank_file(latest: Path, rank: int) -> Path:
-    """Rank r's latest file: latest.pt itself on rank 0, latest.rank{r}.pt next to it on rank r > 0."""
     return latest if rank == 0 else latest.with_name(f"{latest.stem}.rank{rank}{latest.suffix}")
 
 
-def load_checkpoint(path: Path, device, mmap: bool = False) -> dict:
+def load_checkpoint(path: Path, mmap: bool = False) -> dict:
+    """On the CPU: torch's and the update generator's RNG states must be there; the loaders move the rest."""
     if not path.is_file():
         raise ValueError(f"checkpoint '{path}' does not exist")
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False, mmap=mmap)
-        valid = isinstance(ckpt, dict) and {"config", "agent", "global_step"} <= set(ckpt)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     except Exception:  # unreadable or not a torch file
-        valid = False
-    if not valid:
+        ckpt = None
+    if not isinstance(ckpt, dict) or "agent" not in ckpt:
         raise ValueError(f"'{path}' is not a newt_multitask checkpoint")
-    if ckpt.get("layout") != NET_LAYOUT:
-        raise ValueError(f"'{path}' was written by an older newt_multitask.py (other layer layout)")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"'{path}' was written by an older newt_multitask.py; start a new run")
     return ckpt
 
 
-def read_checkpoint(args: Args, dist: Dist, device, config: dict) -> dict:
-    """The checkpoint this rank starts from, if it fits this run (else a one-line ValueError). A resume needs the
-    tasks and world size it was written with, and reads rank r's own file (latest.rank{r}.pt, its replay and RNG
-    states) of the same save; --finetune and --eval-only read the file named, on every rank, in any world size."""
+def read_checkpoint(args: Args, dist: Dist, tasks: list[str]) -> dict:
+    """The checkpoint this rank starts from, if it fits this run (else a one-line ValueError): --finetune and
+    --eval-only read the file named, on every rank; a resume reads this rank's latest file of one save."""
     path, resume = Path(args.checkpoint), not (args.finetune or args.eval_only)
-    ckpt = load_checkpoint(path, "cpu" if resume and dist.rank else device, mmap=resume and dist.rank > 0)
-    # "task_encoder": the --embedding flag's former name; OBS_DEFAULTS: what checkpoints before --obs rgb held
-    saved = {"embedding": ckpt["config"].get("task_encoder"), **OBS_DEFAULTS, **ckpt["config"]}
-    for key in CHECKPOINT_KEYS:
-        if key in saved and saved[key] != config[key]:
-            hint = f"; pass --{key.replace('_', '-')} {saved[key]}" if key in asdict(args) else ""
-            raise ValueError(f"checkpoint has {key}={saved[key]!r}, this run {config[key]!r}{hint}")
-    if not args.finetune and saved["tasks"] != config["tasks"]:
-        raise ValueError(
-            f"checkpoint was trained on tasks {saved['tasks']}; resume/eval needs the same tasks (use --finetune "
-            "for new tasks)"
-        )
+    ckpt = load_checkpoint(path, mmap=resume and dist.rank > 0)  # rank r > 0 reads rank 0's replay no further
+    for flag in SHAPE_FLAGS:
+        saved, this, name = ckpt["args"][flag], getattr(args, flag), "--" + flag.replace("_", "-")
+        if saved != this:
+            raise ValueError(
+                f"checkpoint was made with {name} {saved}, this run has {this}; pass {name} {saved}"
+            )
+    if not args.finetune and ckpt["tasks"] != tasks:
+        raise ValueError(f"checkpoint was trained on tasks {ckpt['tasks']}; use --finetune for other tasks")
     if not resume:
         return ckpt
     if "buffer" not in ckpt:
+        raise ValueError(f"'{path}' holds no replay; resume from latest.pt, or use --finetune or --eval-only")
+    if ckpt["world_size"] != dist.world_size:
         raise ValueError(
-            f"'{path}' holds no replay buffer (only latest.pt does); resume from checkpoints/latest.pt, or use it "
-            "with --finetune or --eval-only"
+            f"'{path}' was written with world size {ckpt['world_size']} and this run has {dist.world_size}: "
+            f"resume with torchrun --nproc-per-node {ckpt['world_size']} (1: without torchrun), or use "
+            "--finetune or --eval-only"
         )
-    written = ckpt.get("world_size", 1)
-    if written != dist.world_size:
-        how = "without torchrun (one process)"
-        if written > 1:
-            how = (
-                f"with torchrun --nproc-per-node {written} newt_multitask.py ... ({written} processes in all)"
-            )
+    own = rank_file(path, dist.rank)
+    if not dist.rank:
+        return ckpt
+    mine, step = load_checkpoint(own), ckpt["counters"]["global_step"]
+    if mine["counters"]["global_step"] != step:
         raise ValueError(
-            f"'{path}' was written with world size {written} and this run has world size {dist.world_size}; "
-            f"resume it {how}, or use it with --finetune or --eval-only"
+            f"'{own}' is of step {mine['counters']['global_step']} and '{path}' of step {step}: resume from "
+            "the latest files of one save"
         )
-    if dist.rank:
-        own = rank_file(path, dist.rank)
-        if not own.is_file():
-            raise ValueError(
-                f"'{own}' does not exist: rank {dist.rank} resumes from the replay it wrote there"
-            )
-        mine = load_checkpoint(own, device)
-        if mine["global_step"] != ckpt["global_step"] or mine.get("world_size") != written:
-            raise ValueError(
-                f"'{own}' is of step {mine['global_step']} and '{path}' of step {ckpt['global_step']}: resume "
-                "from the latest files of one save"
-            )
-        ckpt = mine
-    return ckpt
+    return mine
 
 
 def resume(run: Run, ckpt: dict):
-    """A resume's counters, this rank's replay, recent scores and probe (its RNG states last, in setup)."""
-    run.global_step, run.num_updates = ckpt["global_step"], ckpt["num_updates"]
-    run.utd_tokens, run.wallclock_offset = ckpt["utd_tokens"], ckpt["wallclock_s"]
-    try:
-        run.buffer.load_state_dict(ckpt["buffer"])
-    except (ValueError, RuntimeError) as exc:
-        raise ValueError(str(exc).splitlines()[0]) from None
-    run.train_scores.extend(ckpt["train_scores"])
-    if ckpt.get("probe") is not None:
+    """A resume's counters, this rank's replay, recent scores and probe (the RNG states: last, in setup)."""
+    counters = ckpt["counters"]
+    run.global_step, run.num_updates = counters["global_step"], counters["num_updates"]
+    run.utd_tokens, run.start_time = counters["utd_tokens"], run.start_time - counters["wallclock_s"]
+    run.train_scores.extend(counters["train_scores"])
+    run.buffer.load_state_dict(ckpt["buffer"])
+    if ckpt["probe"] is not None:
         run.probe = tuple(x.to(run.device) for x in ckpt["probe"])
 
 
-def rng_state(all_devices: bool = True) -> dict:
-    """Python, numpy, torch and CUDA RNG states; CUDA's of every device, or with all_devices=False of this process's
-    device only."""
-    cuda = None
-    if torch.cuda.is_available():
-        cuda = torch.cuda.get_rng_state_all() if all_devices else torch.cuda.get_rng_state()
-    return {
-        "python": random.getstate(),
-        "numpy": np.random.get_state(),
-        "torch": torch.get_rng_state(),
-        "cuda": cuda,
-    }
+def rng_state() -> dict:
+    """Python's, numpy's and torch's RNG states, and CUDA's of this process's device."""
+    cuda = torch.cuda.get_rng_state() if torch.cuda.is_available() else None
+    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(), cuda=cuda)
 
 
 def set_rng_state(state: dict):
@@ -1725,10 +1558,7 @@ def set_rng_state(state: dict):
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])
     if state["cuda"] is not None and torch.cuda.is_available():
-        if isinstance(state["cuda"], torch.Tensor):  # this process's device only (torchrun)
-            torch.cuda.set_rng_state(state["cuda"])
-        else:
-            torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state(state["cuda"])
 
 
 def seed_everything(seed: int):
@@ -1737,15 +1567,12 @@ def seed_everything(seed: int):
     torch.manual_seed(seed)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# torchrun: data parallelism
-# ---------------------------------------------------------------------------------------------------------------
+# --- torchrun: data parallelism -----------------------------------------------------------------------------
 
 
 @dataclass
 class Dist:
-    """This process's place in a torchrun job (rank 0 of 1 without torchrun); `group` is the gloo group of the
-    object and flag collectives, set when the job is joined."""
+    """This process's place in a torchrun job (rank 0 of 1 without it); `group`: the objects' gloo group."""
 
     rank: int = 0
     world_size: int = 1
@@ -1762,51 +1589,28 @@ SINGLE_PROCESS = Dist()
 
 def read_dist() -> Dist:
     """torchrun's RANK, WORLD_SIZE and LOCAL_RANK, read before anything else (nothing is joined yet)."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size == 1:
-        return SINGLE_PROCESS
-    return Dist(int(os.environ["RANK"]), world_size, int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def join(dist: Dist, args: Args, device: torch.device):
-    """Joins the torchrun job once everything is checked and built: NCCL on CUDA, gloo on the CPU, the collectives'
-    timeout --dist-timeout."""
-    if dist.world_size == 1:
-        return
-    timeout = timedelta(seconds=args.dist_timeout)
-    cuda = device.type == "cuda"
-    torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
-    dist.group = torch_dist.new_group(backend="gloo", timeout=timeout) if cuda else torch_dist.group.WORLD
-
-
-def average_gradients(params: list[torch.Tensor], dist: Dist):
-    """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
-    of the batch, so the average is the gradient of the global-batch mean loss (the single-process update)."""
-    if dist.world_size > 1:  # checked first: a single process's compiled update has no graph break here
-        _all_reduce_gradients(params, dist)
+    env = os.environ
+    return Dist(int(env.get("RANK", "0")), int(env.get("WORLD_SIZE", "1")), int(env.get("LOCAL_RANK", "0")))
 
 
 @torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
-def _all_reduce_gradients(params: list[torch.Tensor], dist: Dist):
+def average_gradients(params: list[torch.Tensor], world_size: int):
+    """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
+    of the batch, so the average is the gradient of the global-batch mean loss (the single-process update)."""
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-    grads = [p.grad for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads])
+    flat = torch.cat([p.grad.reshape(-1) for p in params])
     torch_dist.all_reduce(flat)
-    flat.div_(dist.world_size)
-    for g, mean in zip(grads, flat.split([g.numel() for g in grads]), strict=True):
-        g.copy_(mean.view_as(g))
-
-
-def all_gather_batch(x: torch.Tensor, dist: Dist) -> torch.Tensor:
-    """A per-row tensor of the global batch: every rank's rows, concatenated in rank order (no host sync)."""
-    return x if dist.world_size == 1 else _all_gather_rows(x, dist)
+    flat.div_(world_size)
+    for p, mean in zip(params, flat.split([p.numel() for p in params]), strict=True):
+        p.grad.copy_(mean.view_as(p))
 
 
 @torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
-def _all_gather_rows(x: torch.Tensor, dist: Dist) -> torch.Tensor:
-    out = x.new_empty((dist.world_size * x.shape[0], *x.shape[1:]))
+def all_gather(x: torch.Tensor) -> torch.Tensor:
+    """Every rank's rows of a per-row tensor, concatenated in rank order (no host sync)."""
+    out = x.new_empty((torch_dist.get_world_size() * x.shape[0], *x.shape[1:]))
     torch_dist.all_gather_single(out, x.contiguous())
     return out
 
@@ -1820,22 +1624,13 @@ def mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, fl
     return dict(zip(values, stacked.tolist(), strict=True))
 
 
-def all_ranks(flag: bool, dist: Dist) -> bool:
-    """Whether `flag` holds on every rank (a host flag: one tiny all-reduce on the gloo group)."""
+def all_gather_object(obj, dist: Dist) -> list:
+    """Every rank's `obj` (a host value), in rank order, on every rank."""
     if dist.world_size == 1:
-        return bool(flag)
-    t = torch.tensor(int(flag))
-    torch_dist.all_reduce(t, op=torch_dist.ReduceOp.MIN, group=dist.group)
-    return bool(t)
-
-
-def broadcast_object(obj, dist: Dist):
-    """Rank 0's `obj` on every rank."""
-    if dist.world_size == 1:
-        return obj
-    box = [obj]
-    torch_dist.broadcast_object_list(box, src=0, group=dist.group)
-    return box[0]
+        return [obj]
+    out = [None] * dist.world_size
+    torch_dist.all_gather_object(out, obj, group=dist.group)
+    return out
 
 
 def gather_to_main(obj, dist: Dist) -> list | None:
@@ -1847,22 +1642,18 @@ def gather_to_main(obj, dist: Dist) -> list | None:
     return out
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# CUDA graphs, host-to-device copies
-# ---------------------------------------------------------------------------------------------------------------
+# --- CUDA graphs, host-to-device copies ---------------------------------------------------------------------
 
 
 class CudaGraphed:
-    """`fn(*args)` replayed as one CUDA graph per key: the non-tensor arguments and the tensors' shapes and dtypes.
+    """`fn(*args)` replayed as a CUDA graph per key: the non-tensor arguments, the tensors' shapes and dtypes.
 
-    The first `warmup` calls of a key run eagerly on a side stream (they create the optimizers' lazy state and the
-    cuBLAS workspaces, and compile under --compile); the next call captures fn on static copies of its tensor
-    arguments and replays the graph, so it updates as any call; later calls copy their tensors into those static
-    inputs and replay. The outputs are the graph's own tensors, overwritten by the next call of the same key: read
-    them before (a planner mean fed back is copied into the static input before the replay overwrites it). fn must
-    update its state in place (a rebound attribute would stay frozen in the graph) and must not sync with the host.
-    Each graph has a memory pool of its own: graphs that share one could hand one graph's live buffers (a gradient
-    another capture freed) to another's outputs; private pools cost memory, not correctness, and need no copies.
+    A key's first `warmup` calls run eagerly on a side stream (optimizer state, cuBLAS workspaces,
+    compilation); the next captures fn on static copies of its tensors, later ones copy theirs in. The outputs
+    are the graph's own, overwritten by the key's next call. fn updates its state in place, without host
+    syncs. Each graph has a memory pool of its own: graphs that share one could hand one graph's live buffers
+    (a gradient another capture freed) to another's outputs; private pools cost memory, not correctness, and
+    need no output copies.
     """
 
     def __init__(self, fn, warmup: int = 3):
@@ -1897,9 +1688,9 @@ class CudaGraphed:
 
 
 class HostToDevice:
-    """Host observations to the training device, in one place. On CUDA through a pinned buffer and a non-blocking
-    copy (the buffer is rewritten only once the previous copy has read it); elsewhere a copy (the tensor outlives
-    the env's next step). A torch tensor (what an --obs rgb env returns) passes through unchanged."""
+    """Host observations to the training device, in one place: on CUDA through a pinned buffer, rewritten once
+    the last non-blocking copy out of it is done; elsewhere a copy (the tensor outlives the env's next step).
+    A tensor (what an --obs rgb env returns) passes through."""
 
     def __init__(self, device):
         self.device = torch.device(device)
@@ -1911,7 +1702,7 @@ class HostToDevice:
             return array
         if self.copied is None:
             return torch.tensor(array, dtype=torch.float32, device=self.device)
-        self.copied.synchronize()  # the last copy out of the buffer is done (returns at once before the first)
+        self.copied.synchronize()  # returns at once before the first copy
         if self.pinned is None or self.pinned.numel() < array.size:
             self.pinned = torch.empty(array.size, dtype=torch.float32, pin_memory=True)
         host = self.pinned[: array.size].view(array.shape)
@@ -1922,9 +1713,8 @@ class HostToDevice:
 
 
 def match_capturable(optim: torch.optim.Optimizer, capturable: bool):
-    """A loaded optimizer state takes this run's `capturable` (the checkpoint may come from a run with or without
-    --cudagraphs, and load_state_dict adopts the saved flag): every group's flag, and each step counter where
-    torch.optim keeps it (on the parameter's device when capturable, else on the CPU)."""
+    """A loaded optimizer takes this run's `capturable` (load_state_dict adopts the saved one), and its step
+    counters the device torch.optim keeps them on (the parameter's when capturable, else the CPU)."""
     for group in optim.param_groups:
         group["capturable"] = capturable
         for p in group["params"]:
@@ -1933,24 +1723,22 @@ def match_capturable(optim: torch.optim.Optimizer, capturable: bool):
                 state["step"] = state["step"].to(p.device if capturable else "cpu", torch.float32)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Validation and the command line
-# ---------------------------------------------------------------------------------------------------------------
+# --- validation and the command line ------------------------------------------------------------------------
 
 
 def validate(args: Args, dist: Dist):
     """Every range and combination of flags, before anything is built (a one-line ValueError)."""
     a = args
-    least = dict(total_timesteps=0, utd=0, learning_starts=0, eval_every=0, constrained_start=0)
-    least.update(constrained_final=0, save_every=1, eval_episodes=1, envs_per_task=1, batch_size=1)
-    least.update(
-        buffer_size=1, log_every=1, horizon=1, iterations=1, frame_stack=1, video_every=1, num_bins=2
-    )
-    for name, minimum in least.items():
-        value = getattr(args, name)
-        if value is not None and value < minimum:  # None: the default
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
-    latent_dim = MODEL_SIZES[a.model_size]["latent_dim"]
+    at_least = [(0, "total_timesteps utd learning_starts eval_every constrained_start constrained_final")]
+    at_least += [(1, "save_every eval_episodes envs_per_task batch_size buffer_size log_every horizon")]
+    at_least += [(1, "iterations frame_stack video_every"), (2, "num_bins")]
+    for minimum, names in at_least:
+        for name in names.split():
+            value = getattr(args, name)
+            if value is not None and value < minimum:  # None: the default
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
+    latent_dim, has_cuda = MODEL_SIZES[a.model_size]["latent_dim"], torch.cuda.is_available()
+    cuda, one_process = a.device == "cuda" or (a.device == "auto" and has_cuda), dist.world_size == 1
     checks = {
         "--num-pi-trajs must be in [0, --num-samples)": 0 <= a.num_pi_trajs < a.num_samples,
         "--num-elites must be in [1, --num-samples]": 1 <= a.num_elites <= a.num_samples,
@@ -1962,6 +1750,10 @@ def validate(args: Args, dist: Dist):
         "--dist-timeout must be > 0": a.dist_timeout > 0,
         f"--batch-size {a.batch_size} is not divisible by the {dist.world_size} processes (each rank samples an "
         "equal share of the global batch)": a.batch_size % dist.world_size == 0,
+        # the update's collectives cannot be captured
+        "--cudagraphs runs in one process; under torchrun use --compile": not a.cudagraphs or one_process,
+        "--device cuda requested but CUDA is not available; valid: auto, cpu": a.device != "cuda" or has_cuda,
+        "--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile": not a.cudagraphs or cuda,
     }
     for message, ok in checks.items():
         if not ok:
@@ -1969,16 +1761,8 @@ def validate(args: Args, dist: Dist):
 
 
 def pick_device(args: Args, dist: Dist) -> torch.device:
-    """The training device: under torchrun this process's GPU (LOCAL_RANK). --cudagraphs needs CUDA and one
-    process (the update's collectives cannot be captured)."""
-    if args.cudagraphs and dist.world_size > 1:
-        raise ValueError("--cudagraphs runs in one process; under torchrun use --compile")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda requested but CUDA is not available; valid: auto, cpu")
-    cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
-    if args.cudagraphs and not cuda:
-        raise ValueError("--cudagraphs needs CUDA (this run's device is cpu); on CPU use --compile")
-    if not cuda:
+    """The training device (validate checked CUDA's presence), under torchrun this process's GPU."""
+    if args.device == "cpu" or (args.device == "auto" and not torch.cuda.is_available()):
         return torch.device("cpu")
     if dist.world_size == 1:
         return torch.device("cuda")
@@ -1993,16 +1777,6 @@ def free_memory(device: torch.device) -> int:
     with open("/proc/meminfo") as f:
         fields = dict(line.split(":", 1) for line in f)
     return int(fields["MemAvailable"].split()[0]) * 1024
-
-
-def quietly(fn, *args, **kwargs):
-    """fn(*args, **kwargs), with what libraries print to stderr on the way passed on only if it succeeds: a missing
-    model's one-line error then stands alone (without, e.g., huggingface_hub's download retries)."""
-    captured = io.StringIO()
-    with contextlib.redirect_stderr(captured):
-        out = fn(*args, **kwargs)
-    sys.stderr.write(captured.getvalue())
-    return out
 
 
 # Every flag or value tyro would refuse is refused here first, in one line with exit 2 (an unknown flag with a

@@ -11,7 +11,7 @@ scripts write them) and draws, as PNG and PDF:
 | `score_vs_hours_<suite>` | the same against wall-clock hours |
 | `per_task_<suite>` | one panel per task of the suite |
 | `representation_<metric>` | SRank, 95%-d and dormant-neuron fractions from `train.csv` over training, one panel per feature or network |
-| `score_vs_model_size`, `score_vs_utd` | final score of runs that differ only in model size, or only in UTD |
+| `score_vs_model_size`, `score_vs_utd`, `score_vs_data` | final score (95% bootstrap CI over seeds) of runs that differ only in model size, in UTD, or in `--total-timesteps` (data scaling) |
 | `ppo_return_vs_model_size` | final PPO evaluation return against model size, with and without `--mb-rep` |
 | `pca_<run>` | 2-D PCA of the features a run saved with `--save-features`, coloured by task |
 
@@ -46,7 +46,7 @@ LABELS = {
 STYLES = {"mrq_multitask": "-", "newt_multitask": "--", "td3_multitask": ":", "ppo_mbrep": "-."}
 MODEL_SIZES = ["small", "medium", "base", "large", "xlarge"]
 SETTING_KEYS = ("suite", "tasks", "env_id", "preset", "model_size", "utd", "mb_rep", "mpc", "encoder", "obs",
-                "frame_stack")  # fmt: skip
+                "frame_stack", "total_timesteps")  # fmt: skip
 SETTING_DEFAULTS = {"obs": "state", "frame_stack": 1}  # runs written before the flags existed
 METRIC_PREFIXES = {
     "srank_": "SRank",
@@ -240,31 +240,57 @@ def _final(run: Run, value: int) -> float:
     return list(c.values())[-1][0]
 
 
-def plot_scaling(runs: list[Run], key: str, out: Path, written: list[Path]) -> None:
-    """Final score against `key` for runs whose settings differ only in `key` (and seed)."""
+# the scaling figures: key -> (file name, axis label, title)
+SCALING = {
+    "model_size": ("score_vs_model_size", "model size", "model size"),
+    "utd": ("score_vs_utd", "updates per environment step (UTD)", "UTD"),
+    "total_timesteps": (
+        "score_vs_data",
+        "training budget (environment steps, --total-timesteps)",
+        "training data",
+    ),
+}
+
+
+def scaling_points(runs: list[Run], key: str) -> dict[tuple, tuple[list, np.ndarray, np.ndarray, np.ndarray]]:
+    """(algo, setting) -> (values of `key`, mean final score, 95% bootstrap low, high) over the seeds of runs whose
+    settings differ only in `key` (groups with a single value of `key` are left out)."""
     groups: dict[tuple, list[Run]] = defaultdict(list)
     for run in runs:
         if key in run.config and run.algo != "ppo_mbrep":
             groups[(run.algo, run.setting(key))].append(run)
-    groups = {g: m for g, m in groups.items() if len({str(r.config[key]) for r in m}) > 1}
-    if not groups:
-        return
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for (algo, _), members in groups.items():
+    points = {}
+    for group, members in groups.items():
         values = sorted({r.config[key] for r in members}, key=_order(key))
-        finals = [[_final(r, 5) for r in members if r.config[key] == v] for v in values]
+        if len(values) > 1:
+            bands = [
+                bootstrap_band(np.array([[_final(r, 5)] for r in members if r.config[key] == v]))
+                for v in values
+            ]
+            points[group] = (values, *(np.array([band[i][0] for band in bands]) for i in range(3)))
+    return points
+
+
+def plot_scaling(runs: list[Run], key: str, out: Path, written: list[Path]) -> None:
+    """Final score against `key` (`scaling_points`): mean over seeds, 95% bootstrap interval (none for one seed)."""
+    points = scaling_points(runs, key)
+    if not points:
+        return
+    name, axis_label, title = SCALING[key]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (algo, _), (values, mean, low, high) in points.items():
         x = np.arange(len(values)) if key == "model_size" else np.array(values, dtype=float)
-        ax.errorbar(x, [np.mean(f) for f in finals], yerr=[np.std(f) for f in finals], fmt="o" + STYLES.get(algo, "-"),
-                    capsize=3, label=LABELS.get(algo, algo))  # fmt: skip
+        ax.errorbar(x, mean, yerr=[mean - low, high - mean], fmt="o" + STYLES.get(algo, "-"), capsize=3,
+                    label=LABELS.get(algo, algo))  # fmt: skip
         if key == "model_size":
             ax.set_xticks(x, values)
-    ax.set_xlabel("model size" if key == "model_size" else "updates per environment step (UTD)")
+    if key == "total_timesteps":
+        ax.set_xscale("log")
+    ax.set_xlabel(axis_label)
     ax.set_ylabel("final normalised score (mean over tasks)")
-    ax.set_title(
-        f"Final score against {'model size' if key == 'model_size' else 'UTD'} (mean ± std over seeds)"
-    )
+    ax.set_title(f"Final score against {title} (mean, 95% bootstrap CI over seeds)")
     ax.legend(fontsize=7)
-    _save(fig, out, f"score_vs_{'model_size' if key == 'model_size' else 'utd'}", written)
+    _save(fig, out, name, written)
 
 
 def _order(key: str):
@@ -353,6 +379,7 @@ def main(argv: list[str] | None = None) -> int:
     plot_representation_metrics(runs, args.out, written)
     plot_scaling(runs, "model_size", args.out, written)
     plot_scaling(runs, "utd", args.out, written)
+    plot_scaling(runs, "total_timesteps", args.out, written)
     plot_ppo_sizes(runs, args.out, written)
     plot_pca(runs, args.out, written)
     print(f"{len(runs)} runs, {len(written)} files written to {args.out}:")

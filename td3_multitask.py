@@ -40,29 +40,17 @@ Defaults and where they come from (ScaleMRL = MR.Q's `mmbench` preset, johanoban
 | UTD, seeding | 0.075 updates per env step summed over envs; 5 x num_envs x max episode length random steps | ScaleMRL |
 | evaluation | every 10,000 x num_envs env steps, 2 deterministic episodes per task | Newt / ScaleMRL |
 
-Model sizes. The actor and every critic keep the depth of MR.Q's policy and Q networks (two hidden layers); the
-one width per size is the multiple of 32 whose total (actor + critic ensemble) is closest to MR.Q's total (encoder
-+ za + zsa + model head + Q ensemble + policy, Newt's size table) with the 512-d embedding; both are printed.
-
-| size | hidden width x layers | members | TD3 params (mmbench) | MR.Q params (mmbench) |
-|---|---|---|---|---|
-| small | 352 x 2 | 3 | 1.53M | 1.53M |
-| base | 640 x 2 | 5 | 5.32M | 5.23M |
-| large | 1280 x 2 | 5 | 15.56M | 15.45M |
-| xlarge | 2560 x 2 | 7 | 67.80M | 67.07M |
+Model sizes (MODEL_SIZES): the actor and every critic keep the depth of MR.Q's policy and Q networks (two hidden
+layers); the one width per size is the multiple of 32 whose total (actor + critics) is closest to MR.Q's total
+(Newt's size table) with the 512-d embedding: small 352 x 3 critics 1.53M (MR.Q 1.53M), base 640 x 5 5.32M
+(5.23M), large 1280 x 5 15.56M (15.45M), xlarge 2560 x 7 67.80M (67.07M); both counts are printed.
 
 Pixels (`--obs rgb`): as Newt's encoder input ([s, e, f], nicklashansen/newt `tdmpc2/common/world_model.py`), the
-networks take f, the frozen DINOv2 CLS features of the last `--frame-stack` 224 x 224 frames, beside the state:
-the actor sees [s, f, e] and every critic [s, f, e, a]; only the first layers grow (and MR.Q's printed count adds
-the same inputs to its encoder). The replay stores the features, never pixels.
+networks also take f, the frozen DINOv2 CLS features of the last `--frame-stack` 224 x 224 frames: the actor sees
+[s, f, e] and every critic [s, f, e, a]; only the first layers grow (MR.Q's printed count adds f to its encoder).
 
-Metrics (the functions of mrq_multitask.py): at every evaluation after seeding, srank / pca95 of `input` = [s, e]
-and `critic_hidden` (member 0's last hidden layer on [s, e, pi(s, e)]) and the dormant fractions (tau 0, 0.025) of
-the actor's and the critic's hidden units, on `--probe-size` replay states per task drawn once.
-
-UTD is counted over all envs, so a single-task run gets only 0.075 updates per env step (1,312 updates in 20k
-steps; cartpole-balance scored 0.38 there); the learning check (tests/test_td3.py, slow) uses `--utd 0.5
---batch-size 128`, about the preset's samples per env step (64 vs 77).
+UTD is counted over all envs, so a single task gets only 0.075 updates per env step (cartpole-balance: 0.38 after
+20k steps); the learning check (tests/test_td3.py, slow) uses `--utd 0.5 --batch-size 128` (64 vs 77 samples).
 """
 
 from __future__ import annotations
@@ -71,6 +59,7 @@ import copy
 import csv
 import dataclasses
 import difflib
+import importlib.util
 import json
 import math
 import os
@@ -215,12 +204,7 @@ MRQ_PARAMS = {
     "xlarge": (64_969_337, 2048 + 2048, 2048),
 }
 NUM_BINS, VMIN, VMAX = 101, -10.0, 10.0
-SEEDING_ROUNDS = 5
-SCALE_TAU = 0.01  # RunningScale's own rate (Newt), independent of the target tau
-Q_SCALE_QUANTILES = (0.05, 0.95)  # RunningScale's spread: P95 - P5 of the batch's Q
 EVAL_SEED_OFFSET = 10_000  # evaluation at step N resets its envs with seed + 10,000 + N (as mrq_multitask.py)
-DEFAULT_BUFFER_STEPS = 10_000_000
-FREE_MEMORY_SHARE = 0.9  # of the device's free memory the buffer may take (the rest: networks, batches)
 
 
 def mrq_param_count(size: str, task_dim: int, feature_dim: int = 0) -> int:
@@ -257,15 +241,13 @@ def init_weights(module: nn.Module) -> None:
     if isinstance(module, nn.Linear):
         nn.init.trunc_normal_(module.weight, std=0.02)
         nn.init.zeros_(module.bias)
-    elif isinstance(module, CriticEnsemble):
+    elif isinstance(module, CriticEnsemble):  # its biases start at zero
         for w in module.weights:
             nn.init.trunc_normal_(w, std=0.02)
-        for b in module.biases:
-            nn.init.zeros_(b)
 
 
 def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> nn.Sequential:
-    """Newt's mlp: `num_layers` x (Linear -> LayerNorm -> Mish), then a plain Linear."""
+    """Newt's mlp: `num_layers` x (Linear -> LayerNorm -> Mish), then a plain Linear. The actor is one."""
     layers, dims = [], [in_dim] + [hidden_dim] * num_layers
     for a, b in zip(dims[:-1], dims[1:], strict=True):
         layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.Mish()]
@@ -273,26 +255,15 @@ def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> nn.Seque
     return nn.Sequential(*layers)
 
 
-class Actor(nn.Module):
-    """pi([s, e]) -> pre-tanh action (B, 16); s is `obs_dim` wide (128, or 128 + image features under rgb)."""
-
-    def __init__(self, task_dim: int, hidden_dim: int, num_layers: int, obs_dim: int = envs.MAX_OBS_DIM):
-        super().__init__()
-        self.net = mlp(obs_dim + task_dim, hidden_dim, num_layers, envs.MAX_ACTION_DIM)
-
-    def forward(self, obs_task: torch.Tensor) -> torch.Tensor:
-        return self.net(obs_task)
-
-
 class CriticEnsemble(nn.Module):
     """num_q Newt mlps on [s, e, a] with stacked weights (E, in, out): one batched matmul per layer. `members`
     evaluates only those (the target and the actor loss need two), as MR.Q's QEnsemble does. Output (E, B,
     NUM_BINS) logits, or (E, B, 1) for a scalar critic."""
 
-    def __init__(self, task_dim, hidden_dim, num_layers, num_q, out_dim, obs_dim=envs.MAX_OBS_DIM):
+    def __init__(self, in_dim: int, hidden_dim: int, num_layers: int, num_q: int, out_dim: int):
         super().__init__()
         self.num_q = num_q
-        dims = [obs_dim + task_dim + envs.MAX_ACTION_DIM] + [hidden_dim] * num_layers + [out_dim]
+        dims = [in_dim] + [hidden_dim] * num_layers + [out_dim]
         pairs = list(zip(dims[:-1], dims[1:], strict=True))
         self.weights = nn.ParameterList(nn.Parameter(torch.empty(num_q, a, b)) for a, b in pairs)
         self.biases = nn.ParameterList(nn.Parameter(torch.zeros(num_q, 1, b)) for b in dims[1:])
@@ -337,11 +308,9 @@ def nstep_target(reward, terminated, discount, next_q) -> torch.Tensor:
 
 
 def two_members(num_q: int, generator: torch.Generator) -> torch.Tensor | None:
-    """Two distinct random ensemble members (Newt's Q reduction); None (= both) for a twin critic, as MR.Q.
-
-    From the agent's own generator, seeded from --seed on every rank, so all ranks of a torchrun job evaluate the
-    same members without a collective. update() draws them outside the compiled / captured step and passes them
-    in (a CUDA graph would need the generator registered), so every path draws the same members."""
+    """Two distinct random ensemble members (Newt's Q reduction); None (= both) for a twin critic, as MR.Q. From
+    the agent's own generator, seeded alike on every rank (no collective), drawn outside the compiled / captured
+    step (a CUDA graph would need the generator registered), so every path and rank draws the same members."""
     return None if num_q == 2 else torch.randperm(num_q, generator=generator, device=generator.device)[:2]
 
 
@@ -362,11 +331,10 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
 
 
 class TD3Agent(nn.Module):
-    """Actor, critic ensemble, their targets and optimizers; `update` is the training step, `act` the policy.
+    """Actor, critics, their targets and optimizers; `tables`: the tasks' embeddings, action masks and discounts.
+    update and act never sync with the host and change every piece of state in place (for --cudagraphs)."""
 
-    `tables` are the task embeddings, action masks and discounts of the task list, `size` a MODEL_SIZES entry.
-    Neither update nor act syncs with the host; under --compile / --cudagraphs they run compiled and / or as CUDA
-    graphs, so every piece of state (parameters, targets, optimizer state, q_scale) changes in place."""
+    NETWORKS = ("actor", "critic", "actor_target", "critic_target")
 
     def __init__(self, tables, args: Args, size: dict, device="cpu", dist=None, obs_dim=envs.MAX_OBS_DIM):
         super().__init__()
@@ -376,40 +344,37 @@ class TD3Agent(nn.Module):
             self.register_buffer(name, torch.as_tensor(table, dtype=torch.float32))
         self.register_buffer("q_scale", torch.ones(()))
         self.register_buffer("bins", torch.linspace(VMIN, VMAX, NUM_BINS))
-        task_dim, hidden, layers = self.task_emb.shape[1], size["hidden_dim"], size["num_layers"]
-        self.actor = Actor(task_dim, hidden, layers, obs_dim)
+        in_dim, hidden, layers = obs_dim + self.task_emb.shape[1], size["hidden_dim"], size["num_layers"]
+        self.actor = mlp(in_dim, hidden, layers, envs.MAX_ACTION_DIM)  # pi([s, e]) -> pre-tanh action
         out_dim = NUM_BINS if args.distributional else 1
-        self.critic = CriticEnsemble(task_dim, hidden, layers, size["num_q"], out_dim, obs_dim)
+        self.critic = CriticEnsemble(in_dim + envs.MAX_ACTION_DIM, hidden, layers, size["num_q"], out_dim)
         self.apply(init_weights)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.to(device)
         self.device_type = torch.device(device).type
         # capturable: the optimizers' step counts live on the device, so a CUDA graph advances them
-        fused = self.device_type in ("cpu", "cuda")
-        opt = dict(lr=args.lr, weight_decay=args.weight_decay, fused=fused, capturable=args.cudagraphs)
-        self.actor_params, self.critic_params = list(self.actor.parameters()), list(self.critic.parameters())
-        self.actor_opt = torch.optim.AdamW(self.actor_params, **opt)
-        self.critic_opt = torch.optim.AdamW(self.critic_params, **opt)
+        opt = dict(lr=args.lr, weight_decay=args.weight_decay, fused=True, capturable=args.cudagraphs)
+        self.actor_opt = torch.optim.AdamW(self.actor.parameters(), **opt)
+        self.critic_opt = torch.optim.AdamW(self.critic.parameters(), **opt)
         self.act_fn, self.update_fn = self._act, self._update
         if args.compile:  # static shapes: one graph per acting shape (train / eval envs)
             self.act_fn, self.update_fn = (torch.compile(f, dynamic=False) for f in (self._act, self._update))
         if args.cudagraphs:
             self.act_fn, self.update_fn = CudaGraphed(self.act_fn), CudaGraphed(self.update_fn)
 
-    def autocast(self) -> torch.autocast:
-        """bf16 autocast of the networks' forward passes under --bf16 (a no-op otherwise); no weight cache, which
-        a CUDA graph could not hold across replays."""
-        return torch.autocast(self.device_type, torch.bfloat16, enabled=self.args.bf16, cache_enabled=False)
+    def forward_f32(self, net: nn.Module, *inputs) -> torch.Tensor:
+        """net(*inputs) in float32, under bf16 autocast with --bf16 (no weight cache: a CUDA graph could not hold
+        it across replays)."""
+        with torch.autocast(self.device_type, torch.bfloat16, enabled=self.args.bf16, cache_enabled=False):
+            return net(*inputs).float()
 
     def q_values(self, out: torch.Tensor) -> torch.Tensor:
         """Critic outputs (E, B, bins) -> scalar Q (E, B)."""
         return symexp(torch.softmax(out, -1) @ self.bins) if self.args.distributional else out[..., 0]
 
     def _act(self, obs: torch.Tensor, task: torch.Tensor, explore: bool) -> torch.Tensor:
-        with self.autocast():
-            pre = self.actor(torch.cat([obs, self.task_emb[task]], -1)).float()
-        action = torch.tanh(pre)
+        action = torch.tanh(self.forward_f32(self.actor, torch.cat([obs, self.task_emb[task]], -1)))
         if explore:
             action = (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1.0, 1.0)
         return action * self.action_mask[task]
@@ -424,15 +389,12 @@ class TD3Agent(nn.Module):
         emb, mask = self.task_emb[task], self.action_mask[task]
         with torch.no_grad():
             next_state = torch.cat([batch["next_obs"], emb], -1)
-            with self.autocast():
-                mean_action = torch.tanh(self.actor_target(next_state).float())
+            mean_action = torch.tanh(self.forward_f32(self.actor_target, next_state))
             next_action = smoothed_action(mean_action, mask, a.target_policy_noise, a.noise_clip)
-            with self.autocast():
-                next_out = self.critic_target(torch.cat([next_state, next_action], -1), members).float()
-            next_q = self.q_values(next_out)
+            next_in = torch.cat([next_state, next_action], -1)
+            next_q = self.q_values(self.forward_f32(self.critic_target, next_in, members))
             target = nstep_target(batch["reward"], batch["terminated"], self.discount[task], next_q)
-        with self.autocast():
-            out = self.critic(torch.cat([batch["obs"], emb, batch["action"] * mask], -1)).float()
+        out = self.forward_f32(self.critic, torch.cat([batch["obs"], emb, batch["action"] * mask], -1))
         if a.distributional:
             loss = -(two_hot(target) * F.log_softmax(out, -1)).sum(-1).mean()
         else:
@@ -443,9 +405,8 @@ class TD3Agent(nn.Module):
         """(the two members' mean Q of the policy's actions (B,), the pre-tanh actions, the action masks)."""
         mask = self.action_mask[batch["task"]]
         state = torch.cat([batch["obs"], self.task_emb[batch["task"]]], -1)
-        with self.autocast():
-            pre = self.actor(state).float()
-            out = self.critic(torch.cat([state, torch.tanh(pre) * mask], -1), members).float()
+        pre = self.forward_f32(self.actor, state)
+        out = self.forward_f32(self.critic, torch.cat([state, torch.tanh(pre) * mask], -1), members)
         return self.q_values(out).mean(0), pre, mask
 
     def actor_loss(self, q, pre, mask, q_scale, action_dims) -> torch.Tensor:
@@ -453,12 +414,10 @@ class TD3Agent(nn.Module):
         return -(q / q_scale).mean() + self.args.pre_activ_weight * (pre.pow(2) * mask).sum() / action_dims
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """One critic step; every `policy_delay`-th call also one actor step and the target update.
-
-        Under torchrun `batch` is this rank's equal share of the global batch: gradients are averaged over the
-        ranks before clipping and stepping, and the actor's batch statistics are the global batch's, so every rank
-        takes the single-process step. Under --cudagraphs the metrics are the graph's outputs: read (or copy)
-        them before the next call."""
+        """One critic step; every `policy_delay`-th call also one actor step and the target update. Under torchrun
+        `batch` is this rank's share of the global batch, whose gradients and statistics the step uses, so every
+        rank takes the single-process step. Under --cudagraphs the metrics are the graph's outputs: read (or
+        copy) them before the next call."""
         actor_step = self.num_updates % self.args.policy_delay == 0
         critic_members = two_members(self.critic.num_q, self.member_gen)
         actor_members = two_members(self.critic.num_q, self.member_gen) if actor_step else None
@@ -469,42 +428,42 @@ class TD3Agent(nn.Module):
     def _update(self, batch, critic_members, actor_members, actor_step: bool) -> dict[str, torch.Tensor]:
         """The step update() compiles / captures: the critic's, then (actor_step) the actor's and the targets'."""
         loss, metrics = self.critic_loss(batch, critic_members)
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        world = self.dist.world_size
-        if world > 1:
-            all_reduce_mean(self.critic_params, self.dist)  # before the clip: the global batch's gradient
-        metrics["critic_grad_norm"] = nn.utils.clip_grad_norm_(self.critic_params, self.args.value_grad_clip)
-        self.critic_opt.step()
+        metrics["critic_grad_norm"] = self.step(self.critic_opt, loss, self.args.value_grad_clip)
         metrics["value_loss"] = loss.detach()
         if not actor_step:
             return metrics
         q, pre, mask = self.policy_q(batch, actor_members)
         with torch.no_grad():
             # the statistics of the global batch, in one collective under torchrun: the P5 / P95 of Q over every
-            # rank's share for the running scale, and the number of real action dims for the penalty
-            shares = torch.cat([q, mask.sum()[None]])
+            # rank's share for the running scale (Newt's RunningScale, its own rate 0.01), and the number of real
+            # action dims for the penalty
+            world, shares = self.dist.world_size, torch.cat([q, mask.sum()[None]])
             shares = (all_ranks(shares, self.dist) if world > 1 else shares).view(world, -1)
-            low, high = quantiles(shares[:, :-1].flatten(), Q_SCALE_QUANTILES)
-            q_scale = torch.lerp(self.q_scale, (high - low).clamp(min=1.0), SCALE_TAU)
+            low, high = quantiles(shares[:, :-1].flatten(), (0.05, 0.95))
+            q_scale = torch.lerp(self.q_scale, (high - low).clamp(min=1.0), 0.01)
             action_dims = shares[:, -1].sum() / world  # per rank: the ranks' mean loss is the global batch's
         loss = self.actor_loss(q, pre, mask, q_scale, action_dims)
-        self.actor_opt.zero_grad(set_to_none=True)
-        loss.backward(inputs=self.actor_params)
-        if world > 1:
-            all_reduce_mean(self.actor_params, self.dist)
-        self.actor_opt.step()
+        self.step(self.actor_opt, loss)
         self.q_scale.copy_(q_scale)
         metrics["policy_loss"] = loss.detach()
         soft_update(self.actor_target, self.actor, self.args.tau)
         soft_update(self.critic_target, self.critic, self.args.tau)
         return metrics
 
+    def step(self, opt, loss: torch.Tensor, clip: float | None = None) -> torch.Tensor | None:
+        """Backward, the ranks' mean gradient (the global batch's, before the clip), the clip's norm, the step."""
+        params = opt.param_groups[0]["params"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward(inputs=params)
+        if self.dist.world_size > 1:
+            all_reduce_mean(params, self.dist)
+        norm = None if clip is None else nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+        return norm
+
     @torch.no_grad()
     def probe_metrics(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[dict, dict]:
-        """Representation metrics (METRIC_COLUMNS) and the features on the probe states (eval mode)."""
-        was_training = self.training
-        self.eval()
+        """Representation metrics (METRIC_COLUMNS) and the features on the probe states."""
         inp = torch.cat([obs, self.task_emb[task]], -1)
         critic_in = torch.cat([inp, torch.tanh(self.actor(inp)) * self.action_mask[task]], -1)
         feats = {"input": inp, "critic_hidden": self.critic.hidden(critic_in)[0]}
@@ -514,21 +473,33 @@ class TD3Agent(nn.Module):
         for name, forward in (("actor", lambda: self.actor(inp)), ("critic", lambda: self.critic(critic_in))):
             for tau, frac in dormant_fractions(getattr(self, name), forward).items():
                 metrics[f"dormant_tau{tau:g}_{name}"] = frac
-        self.train(was_training)
         return metrics, feats
 
-    def networks_state(self) -> dict:
-        return {
-            k: getattr(self, k).state_dict() for k in ("actor", "critic", "actor_target", "critic_target")
-        }
+    def state(self) -> dict:
+        """A checkpoint's agent: the networks, optimizers, running scale, update count and member generator."""
+        state = {k: getattr(self, k).state_dict() for k in self.NETWORKS + ("actor_opt", "critic_opt")}
+        rng = self.member_gen.get_state()
+        return state | dict(q_scale=self.q_scale.clone(), num_updates=self.num_updates, member_rng=rng)
 
-    def load_networks(self, state: dict) -> None:
-        for k, v in state.items():
-            getattr(self, k).load_state_dict(v)
+    def load(self, state: dict, networks_only: bool = False) -> None:
+        """Restores state(); with `networks_only` (--finetune, --eval-only) only the four networks."""
+        for k in self.NETWORKS:
+            getattr(self, k).load_state_dict(state[k])
+        if networks_only:
+            return
+        for opt, name in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt")):
+            opt.load_state_dict(state[name])
+            for group in opt.param_groups:  # loading adopts the saved flag: this run's --cudagraphs decides
+                group["capturable"] = self.args.cudagraphs
+        self.q_scale.copy_(state["q_scale"])
+        self.num_updates = state["num_updates"]
+        self.member_gen.set_state(state["member_rng"])
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Representation and training-dynamics metrics (the code of mrq_multitask.py), on a fixed probe set
+# Representation and training-dynamics metrics (mrq_multitask.py's), at every evaluation after seeding: srank /
+# pca95 of `input` = [s, e] and of `critic_hidden` (member 0's last hidden layer on [s, e, pi(s, e)]), dormant
+# fractions of the actor's and critic's hidden units; on `--probe-size` replay states per task, drawn once
 # ----------------------------------------------------------------------------------------------------------
 
 
@@ -563,12 +534,10 @@ def dormant_fractions(net: nn.Module, forward, taus=DORMANT_TAUS) -> dict[float,
         scores.append(a / a.mean(-1, keepdim=True).clamp_min(1e-12))
 
     hooks = [m.register_forward_hook(hook) for m in net.modules() if isinstance(m, nn.Mish)]
-    try:
-        with torch.no_grad():
-            forward()
-    finally:
-        for h in hooks:
-            h.remove()
+    with torch.no_grad():
+        forward()
+    for h in hooks:
+        h.remove()
     total = sum(s.numel() for s in scores)
     return {tau: sum(int((s <= tau).sum()) for s in scores) / max(total, 1) for tau in taus}
 
@@ -601,23 +570,20 @@ class ReplayBuffer:
     padded state, then the image features under --obs rgb); a record keeps the first `obs_dim` state dims (the
     mixture's widest) and the features; actions are kept `action_dim` wide."""
 
-    # (width, dtype) of every per-record tensor; None = one value per record; obs / action widths are per buffer
-    FIELDS = dict(obs=(0, torch.float32), action=(0, torch.float32), reward=(None, torch.float32))
-    FIELDS |= dict(
-        terminated=(None, torch.bool), valid=(None, torch.bool), episode_starts=(None, torch.int32)
-    )
-    SAMPLING_BYTES = 4  # per record: the int32 cumulative sum of a draw
+    # the dtype of every per-record tensor: obs and action are (records, width), the others (records,)
+    FIELDS = dict(obs=torch.float32, action=torch.float32, reward=torch.float32, terminated=torch.bool)
+    FIELDS |= dict(valid=torch.bool, episode_starts=torch.int32)
     HOST = ("pos", "ep_len", "ep_first", "count")  # per-env counters, on the host
 
     def __init__(
         self, num_envs, capacity, horizon, env_tasks, obs_dim, action_dim, sampling, device, feature_dim=0
     ):
         self.num_envs, self.capacity, self.horizon, self.sampling = num_envs, capacity, horizon, sampling
-        self.obs_dim, self.action_dim, self.feature_dim = obs_dim, action_dim, feature_dim
+        self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device)
-        for name, (width, dtype) in self.FIELDS.items():
-            width = {"obs": obs_dim + feature_dim, "action": action_dim}.get(name, width)
-            shape = (num_envs * capacity,) if width is None else (num_envs * capacity, width)
+        widths = dict(obs=(obs_dim + feature_dim,), action=(action_dim,))
+        for name, dtype in self.FIELDS.items():
+            shape = (num_envs * capacity, *widths.get(name, ()))
             setattr(self, name, torch.zeros(shape, dtype=dtype, device=self.device))
         self.env_tasks = torch.as_tensor(np.asarray(env_tasks), dtype=torch.long, device=self.device)
         self.base = np.arange(num_envs) * capacity
@@ -630,31 +596,22 @@ class ReplayBuffer:
     @classmethod
     def nbytes(cls, num_envs: int, capacity: int, obs_dim: int, action_dim: int, feature_dim: int = 0) -> int:
         """Bytes of the buffer's tensors (what __init__ allocates)."""
-        widths = {"obs": obs_dim + feature_dim, "action": action_dim}
-        sizes = [
-            (widths.get(k, w) or 1) * torch.empty((), dtype=d).element_size()
-            for k, (w, d) in cls.FIELDS.items()
-        ]
-        return num_envs * capacity * sum(sizes)
+        widths = dict(obs=obs_dim + feature_dim, action=action_dim)
+        return num_envs * capacity * sum(widths.get(k, 1) * d.itemsize for k, d in cls.FIELDS.items())
 
     def _t(self, x, dtype=torch.float32) -> torch.Tensor:
         x = x if isinstance(x, torch.Tensor) else np.asarray(x)
         return torch.as_tensor(x, dtype=dtype, device=self.device)
 
     def _stored(self, obs, rows: np.ndarray | None = None) -> torch.Tensor:
-        """Network-width observations (an array, or a tensor under --obs rgb) -> the stored columns."""
-        obs = obs if isinstance(obs, torch.Tensor) else np.asarray(obs)
-        if rows is not None:
-            obs = obs[torch.as_tensor(rows) if isinstance(obs, torch.Tensor) else rows]
-        if not self.feature_dim:
-            return self._t(obs[:, : self.obs_dim])
-        obs = self._t(obs)
+        """Network-width observations (an array or a tensor; `rows` of them) -> the stored columns."""
+        obs = self._t(obs) if rows is None else self._t(obs)[self._t(rows, torch.long)]
         return torch.cat([obs[:, : self.obs_dim], obs[:, envs.MAX_OBS_DIM :]], 1)
 
     def _widen(self, obs: torch.Tensor) -> torch.Tensor:
         """Stored observations (..., obs_dim + feature_dim) -> the networks' (..., 128 + feature_dim)."""
         state = F.pad(obs[..., : self.obs_dim], (0, envs.MAX_OBS_DIM - self.obs_dim))
-        return torch.cat([state, obs[..., self.obs_dim :]], -1) if self.feature_dim else state
+        return torch.cat([state, obs[..., self.obs_dim :]], -1)
 
     def _overwrite(self, slot: torch.Tensor) -> None:
         """The records at `slot` (one per env, a ring's oldest) are about to be replaced: their window starts leave.
@@ -760,21 +717,16 @@ class ReplayBuffer:
         """The written part of every env's ring and the host counters."""
         filled = int(self.count.max())
         state = {k: self._rings(k)[:, :filled].cpu().clone() for k in self.FIELDS}
-        return dict(state, capacity=self.capacity, **{k: getattr(self, k).copy() for k in self.HOST})
+        return state | {k: getattr(self, k).copy() for k in self.HOST}
 
     def load_state_dict(self, state: dict) -> None:
-        shape = (self.num_envs, self.capacity, self.obs_dim + self.feature_dim, self.action_dim)
-        saved = (*state["obs"].shape[:1], state["capacity"], state["obs"].shape[2], state["action"].shape[2])
-        if saved != shape:
-            raise ValueError(f"checkpoint buffer: envs x records x obs x action {saved}, this run's {shape}")
+        """A resume's replay (the checkpoint check has matched its shapes). The envs start new episodes, so the
+        open ones just stop with the windows they have."""
         for k in self.FIELDS:
             self._rings(k)[:, : state[k].shape[1]] = state[k].to(self.device)
         for k in self.HOST:
             setattr(self, k, state[k].copy())
         self.marks_csum = None
-
-    def close_episodes(self) -> None:
-        """After a resume the envs start new episodes; the open ones just stop with the windows they have."""
         self.ep_len[:] = 0
         self.ep_first[:] = self.pos
 
@@ -785,9 +737,8 @@ class ReplayBuffer:
 
 
 def run_episodes(agent: TD3Agent, env, episodes: int, seed: int, record: bool = False):
-    """Deterministic episodes until every env has finished `episodes`: one row per task of the env (means over
-    its episodes; under torchrun the env holds this rank's tasks only), `success` NaN for tasks without one;
-    and with `record` the MP4 of each task's first episode ({task: bytes}, envs' recorder)."""
+    """Deterministic episodes until every env has finished `episodes`: one row per task of the env (this rank's
+    tasks), the means over its episodes (`success` NaN without one); and {task: MP4 bytes} with `record`."""
     to_device, task = HostToDevice(agent.bins.device), torch.as_tensor(env.task_ids, device=agent.bins.device)
     if record:
         env.record_videos()
@@ -813,23 +764,36 @@ def run_episodes(agent: TD3Agent, env, episodes: int, seed: int, record: bool = 
 def evaluate(run: Run) -> None:
     """Every rank evaluates its own tasks (and records them with --capture-video, every --video-every-th time);
     rank 0 writes the rows and videos of all, then the representation metrics on the probe states."""
-    args, dist, step = run.args, run.dist, run.counters["global_step"]
-    evaluations = run.counters.get("evaluations", 0)
-    run.counters["evaluations"] = evaluations + 1
-    record = args.capture_video and evaluations % args.video_every == 0
+    args, c, step = run.args, run.counters, run.counters["global_step"]
+    record = args.capture_video and c["evaluations"] % args.video_every == 0
+    c["evaluations"] += 1
     seed = args.seed + EVAL_SEED_OFFSET + step
-    results = gather_to_main(run_episodes(run.agent, run.eval_env, args.eval_episodes, seed, record), dist)
-    if run.probe is None and run.buffer is not None and step >= run.learning_starts:
-        run.probe = draw_probe(run)
+    parts = gather_to_main(run_episodes(run.agent, run.eval_env, args.eval_episodes, seed, record), run.dist)
+    if run.probe is None and run.buffer is not None and step >= args.learning_starts:
+        # the probe states, drawn once from each rank's own tasks' replay; rank 0 keeps every rank's, by task id
+        # as a single process draws them (the other ranks keep theirs, only to know that it is drawn)
+        run.probe = run.buffer.probe(args.probe_size, args.seed + run.dist.rank)
+        probes = gather_to_main({k: v.cpu() for k, v in run.probe.items()}, run.dist)
+        if run.dist.is_main:
+            whole = {k: torch.cat([part[k] for part in probes]) for k in run.probe}
+            order = torch.argsort(whole["task"], stable=True)
+            run.probe = {k: v[order].to(run.device) for k, v in whole.items()}
     run.last_eval_step = step
-    if not dist.is_main:
+    if not run.dist.is_main:
         return
-    rows, videos = results if dist.world_size == 1 else ([], {})
-    for part_rows, part_videos in results if dist.world_size > 1 else ():  # each rank's tasks
-        rows, videos = rows + part_rows, videos | part_videos
-    rows.sort(key=lambda r: run.tasks.index(r["task"]))  # the task list's order, as a single process has them
-    log_videos(run, step, videos)
-    wall = round(run.elapsed0 + time.time() - run.start_time, 2)
+    rows = sorted((r for part, _ in parts for r in part), key=lambda r: run.tasks.index(r["task"]))
+    videos = {task: mp4 for _, part in parts for task, mp4 in part.items()}  # every rank's recorded tasks
+    for name, path in envs.write_videos(run.run_dir / "videos", step, videos).items():
+        if tensorboard_video_support():  # read back: the MP4 is what every rank sent; (N, T, C, H, W)
+            import imageio
+
+            clip = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+            run.writer.add_video(f"videos/{name}", clip.transpose(0, 3, 1, 2)[None], step, fps=envs.VIDEO_FPS)
+        if args.track:
+            import wandb
+
+            wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
+    wall = round(time.time() - run.start_time, 2)
     for row in rows:
         run.eval_log.write(dict(step=step, wallclock_s=wall, **row))
         run.writer.add_scalar(f"eval/score/{row['task']}", row["score"], step)
@@ -841,23 +805,11 @@ def evaluate(run: Run) -> None:
     run.writer.add_scalar("eval/avg_score", run.avg_score, step)
     if run.bar is not None:
         run.bar.set_postfix(score=f"{run.avg_score:.3f}")
-    if run.probe is not None and not args.eval_only:
+    if run.probe is not None:
         metrics, run.features = run.agent.probe_metrics(run.probe["obs"], run.probe["task"])
         run.train_log.write(dict(step=step, wallclock_s=wall, **metrics))
         for k, v in metrics.items():
             run.writer.add_scalar(f"repr/{k}", v, step)
-
-
-def draw_probe(run: Run) -> dict[str, torch.Tensor]:
-    """The probe states, drawn once: each rank's from its own tasks' replay; rank 0 keeps every rank's, by task
-    id as a single process draws them (the other ranks keep theirs, only to know the probe is drawn)."""
-    probe = run.buffer.probe(run.args.probe_size, run.args.seed + run.dist.rank)
-    parts = gather_to_main({k: v.cpu() for k, v in probe.items()}, run.dist)
-    if run.dist.world_size == 1 or not run.dist.is_main:
-        return probe
-    whole = {k: torch.cat([part[k] for part in parts]) for k in probe}
-    order = torch.argsort(whole["task"], stable=True)
-    return {k: v[order].to(run.device) for k, v in whole.items()}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -871,6 +823,35 @@ TRAIN_COLUMNS = LOG_COLUMNS + METRIC_COLUMNS
 EVAL_COLUMNS = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
 
 
+@dataclass
+class Run:
+    """Everything the training loop touches: `setup` builds it, `teardown` closes it."""
+
+    args: Args  # the derived defaults resolved: learning starts, eval / save intervals, buffer size
+    dist: Dist
+    tasks: list[str]
+    device: torch.device
+    sizes: dict  # config.json's and every checkpoint's: tasks, world size, widths, parameters, replay
+    agent: TD3Agent = None
+    train_env: typing.Any = None  # None under --eval-only, as the buffer
+    eval_env: typing.Any = None
+    buffer: ReplayBuffer | None = None
+    counters: dict = None  # global_step, update_tokens (--utd's fractions), elapsed (seconds), evaluations
+    probe: dict | None = None  # the fixed probe states {"obs", "task"}, drawn at the first eval after seeding
+    features: dict | None = None  # their features at the latest evaluation (--save-features)
+    run_dir: Path = None
+    writer: typing.Any = None  # rank 0: TensorBoard (and wandb) and the CSV logs
+    eval_log: CSVLog = None
+    train_log: CSVLog = None
+    bar: typing.Any = None  # the progress bar (shown by rank 0)
+    sums: dict = dataclasses.field(default_factory=dict)  # update metrics since the last train.csv row
+    train_scores: list = dataclasses.field(default_factory=list)  # episode scores since the last row
+    avg_score: float = float("nan")  # of the latest evaluation (rank 0)
+    last_eval_step: int | None = None
+    start_time: float = 0.0  # when step 0 would have been
+    last_log: tuple = (0.0, 0)  # time and step of the last train.csv row
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     run = setup(args)
@@ -878,13 +859,15 @@ def main(argv: list[str] | None = None) -> None:
         evaluate(run)
         return teardown(run)
     agent, buffer, env, c = run.agent, run.buffer, run.train_env, run.counters
-    if c["global_step"] == 0 and run.eval_every > 0:  # --eval-every 0: only at the end, as mrq_multitask.py
+    num_envs = run.sizes["num_envs"]  # over all ranks: every count is of a single process's env steps
+    if c["global_step"] == 0 and args.eval_every > 0:  # --eval-every 0: only at the end, as mrq_multitask.py
         evaluate(run)
     env_tasks, action_masks = torch.as_tensor(env.task_ids, device=run.device), env.action_masks[env.task_ids]
-    obs, _ = env.reset(seed=env_seeds(args.seed + c["global_step"], env.task_ids, args.envs_per_task))
-    obs = run.to_device(obs)  # each step's observations go to the device once, for acting and the replay
+    to_device = HostToDevice(run.device)  # each step's observations go to the device once: acting, replay
+    seeds = env_seeds(args.seed + c["global_step"], env.task_ids, args.envs_per_task)
+    obs = to_device(env.reset(seed=seeds)[0])
     while c["global_step"] < args.total_timesteps:
-        if c["global_step"] < run.learning_starts:
+        if c["global_step"] < args.learning_starts:
             action = np.random.uniform(-1.0, 1.0, (env.num_envs, envs.MAX_ACTION_DIM)).astype(np.float32)
         else:
             action = agent.act(obs, env_tasks, explore=True).cpu().numpy()
@@ -893,17 +876,21 @@ def main(argv: list[str] | None = None) -> None:
             info = infos["final_info"]
             run.train_scores += [float(info["score"][j]) for j in np.flatnonzero(info["_score"])]
         buffer.add(obs, action * action_masks, reward, terminated, truncated, infos.get("final_obs"))
-        obs = run.to_device(next_obs)
-        c["global_step"] += run.num_envs  # every rank counts the steps of all ranks' envs
-        run.bar.update(run.num_envs)
-        for _ in range(updates_due(run)):
-            batch = buffer.sample(args.batch_size // run.dist.world_size)  # this rank's share of the batch
-            accumulate(run.sums, agent.update(batch))
-        if due(run, "log"):
+        obs = to_device(next_obs)
+        c["global_step"] += num_envs
+        run.bar.update(num_envs)
+        if c["global_step"] >= args.learning_starts:  # --utd updates per env step, the fractions carried on
+            c["update_tokens"] += num_envs * args.utd
+        while c["update_tokens"] >= 1.0:
+            c["update_tokens"] -= 1.0
+            metrics = agent.update(buffer.sample(args.batch_size // run.dist.world_size))  # this rank's share
+            for k, v in metrics.items():  # on the device; a copy first: --cudagraphs rewrites its outputs
+                run.sums[k] = (run.sums[k][0] + v, run.sums[k][1] + 1) if k in run.sums else (v.clone(), 1)
+        if due(run, args.log_every):
             log_train(run)
-        if due(run, "eval"):
+        if due(run, args.eval_every):
             evaluate(run)
-        if c["global_step"] < args.total_timesteps and due(run, "save"):
+        if c["global_step"] < args.total_timesteps and due(run, args.save_every):
             save(run)
     if run.last_eval_step != c["global_step"]:
         evaluate(run)
@@ -911,56 +898,30 @@ def main(argv: list[str] | None = None) -> None:
     teardown(run)
 
 
-def updates_due(run: Run) -> int:
-    """The updates this env step brings: --utd per env step of all ranks' envs, fractions carried on."""
-    c, count = run.counters, 0
-    if c["global_step"] >= run.learning_starts:
-        c["update_tokens"] += run.num_envs * run.args.utd
-        while c["update_tokens"] >= 1.0:
-            c["update_tokens"] -= 1.0
-            count += 1
-    return count
-
-
-def accumulate(sums: dict, metrics: dict[str, torch.Tensor]) -> None:
-    """Adds an update's metrics to (sum, count) pairs on the device (read back only when a row is logged); a
-    copy first: under --cudagraphs the metrics are the graph's outputs, rewritten by the next update."""
-    for k, v in metrics.items():
-        sums[k] = (sums[k][0] + v, sums[k][1] + 1) if k in sums else (v.clone(), 1)
-
-
-def due(run: Run, event: str) -> bool:
-    """Whether the step has reached the next log / eval / save step; if so, that moves on."""
-    c, every = run.counters, dict(log=run.args.log_every, eval=run.eval_every, save=run.save_every)[event]
-    if c["global_step"] < c[f"next_{event}"]:
-        return False
-    c[f"next_{event}"] = next_multiple(c["global_step"], every)
-    return True
-
-
-def next_multiple(step: int, every: int) -> float:
-    """The first multiple of `every` after `step` (never, for every = 0)."""
-    return (step // every + 1) * every if every > 0 else math.inf
+def due(run: Run, every: int) -> bool:
+    """Whether this env step crossed a multiple of `every` (an --x-every interval; 0 = never)."""
+    step = run.counters["global_step"]
+    return every > 0 and step // every > (step - run.sizes["num_envs"]) // every
 
 
 def log_train(run: Run) -> None:
     """A train.csv row: the means of the update metrics since the last row (over the ranks, in one collective)."""
-    step = run.counters["global_step"]
-    sps = (step - run.log_step) / max(time.time() - run.log_time, 1e-9)
-    run.log_time, run.log_step = time.time(), step
-    means = torch.stack([total / n for total, n in run.sums.values()]) if run.sums else None
-    if means is not None and run.dist.world_size > 1:
-        tdist.all_reduce(means)
-        means /= run.dist.world_size
-    values = dict(zip(run.sums, means.tolist() if run.sums else [], strict=True))
+    (last_time, last_step), step, now = run.last_log, run.counters["global_step"], time.time()
+    sps, run.last_log = (step - last_step) / max(now - last_time, 1e-9), (now, step)
+    values = {}
+    if run.sums:
+        means = torch.stack([total / n for total, n in run.sums.values()])
+        if run.dist.world_size > 1:
+            tdist.all_reduce(means)
+            means /= run.dist.world_size
+        values = dict(zip(run.sums, means.tolist(), strict=True))
     train_scores, run.sums, run.train_scores = run.train_scores, {}, []
     if not run.dist.is_main:
         return
     score = float(np.mean(train_scores)) if train_scores else float("nan")
-    wall = round(run.elapsed0 + time.time() - run.start_time, 2)
-    row = dict(step=step, wallclock_s=wall, sps=round(sps, 1), avg_score=score, updates=run.agent.num_updates)
-    row["policy_scale"] = run.agent.q_scale.item()
-    row.update({k: values.get(k, float("nan")) for k in LOG_COLUMNS if k not in row})
+    row = dict(step=step, wallclock_s=round(now - run.start_time, 2), sps=round(sps, 1), avg_score=score)
+    row |= dict(updates=run.agent.num_updates, policy_scale=run.agent.q_scale.item())
+    row |= {k: values.get(k, float("nan")) for k in LOG_COLUMNS if k not in row}
     run.train_log.write(row)
     for k in LOG_COLUMNS[2:]:
         if not math.isnan(row[k]):
@@ -989,141 +950,141 @@ class CSVLog:
 # ==============================================================================================================
 
 
-@dataclass
-class Run:
-    """Everything the training loop touches: `setup` builds it, `teardown` closes it."""
-
-    args: Args
-    dist: Dist
-    tasks: list[str]
-    device: torch.device
-    num_envs: int  # over all ranks: what a single process steps
-    info: dict  # config.json's "resolved": the sizes, widths and counts the run derived from its flags
-    vision: typing.Any = None  # --obs rgb: the frozen envs.VisionEncoder
-    config: dict = None  # what a checkpoint must match (CONFIG_KEYS, and RESUME_KEYS to resume)
-    agent: TD3Agent = None
-    train_env: typing.Any = None
-    eval_env: typing.Any = None
-    buffer: ReplayBuffer | None = None
-    counters: dict = None  # global_step, update_tokens, next log / eval / save steps, elapsed, evaluations
-    learning_starts: int = 0
-    eval_every: int = 0
-    save_every: int = 0
-    to_device: HostToDevice = None
-    run_dir: Path = None
-    writer: typing.Any = None  # rank 0: TensorBoard and the CSV logs
-    eval_log: CSVLog = None
-    train_log: CSVLog = None
-    bar: typing.Any = None  # the progress bar (shown by rank 0)
-    probe: dict | None = None  # the fixed probe states {"obs", "task"}, drawn at the first eval after seeding
-    features: dict | None = None  # their features at the latest evaluation (--save-features)
-    sums: dict = dataclasses.field(default_factory=dict)  # update metrics since the last train.csv row
-    train_scores: list = dataclasses.field(default_factory=list)  # episode scores since the last row
-    avg_score: float = float("nan")  # of the latest evaluation (rank 0)
-    last_eval_step: int | None = None
-    start_time: float = 0.0
-    elapsed0: float = 0.0  # seconds the run had taken before a resume
-    log_time: float = 0.0
-    log_step: int = 0
-
-
 def setup(args: Args) -> Run:
-    """Checks every input and builds the run on each rank before it joins torchrun's process group: a bad input
-    stops every rank alike, in one line with exit 2, and no rank waits in a collective for one that failed."""
+    """Checks every input and builds the run on each rank before it joins torchrun's process group (a bad input
+    stops every rank alike, in one line with exit 2, and no rank waits in a collective for one that failed), then
+    opens the outputs."""
     dist = Dist.from_env()
-    try:  # the input checks, envs.NotAvailableError (missing weights or vectors), a checkpoint that does not fit
-        run, ckpt = plan(args, dist)
-        build(run, ckpt)
+    try:  # the input checks, envs.NotAvailableError (weights, vectors, a renderer missing), a bad checkpoint
+        run = build(*plan(args, dist))
     except ValueError as e:
         fail(str(e))
-    join(dist, run.device, args.dist_timeout)
-    open_outputs(run)
+    if dist.world_size > 1:  # NCCL on CUDA (and gloo for the object collectives), gloo on CPU
+        timeout, cuda = timedelta(seconds=args.dist_timeout), run.device.type == "cuda"
+        tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
+        dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
+    # the run dir (rank 0's name on every rank), the clocks, the progress bar; on rank 0 config.json, TensorBoard,
+    # wandb and the CSV logs
+    label = (run.tasks[0] if len(run.tasks) == 1 else f"{len(run.tasks)}tasks") if args.tasks else args.suite
+    name = [f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"]
+    if dist.world_size > 1:  # one run dir for all ranks: rank 0's clock names it
+        tdist.broadcast_object_list(name, src=0, group=dist.group)
+    resuming = bool(args.checkpoint) and not (args.finetune or args.eval_only)
+    default = Path(args.checkpoint).resolve().parent.parent if resuming else Path("runs") / name[0]
+    run.run_dir = Path(args.run_dir) if args.run_dir else default
+    run.start_time = time.time() - run.counters["elapsed"]  # a resume's clock goes on
+    run.last_log = time.time(), run.counters["global_step"]
+    if not args.eval_only:
+        from tqdm import tqdm
+
+        initial = min(run.counters["global_step"], args.total_timesteps)
+        bar = dict(unit="step", dynamic_ncols=True, disable=not dist.is_main)
+        run.bar = tqdm(total=args.total_timesteps, initial=initial, **bar)
+    if not dist.is_main:
+        return run
+    installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in metadata.distributions()}
+    names = ("torch", "numpy", "gymnasium", "mujoco", "dm-control", "metaworld", "tyro")
+    versions = {"python": platform.python_version()} | {name: installed.get(name) for name in names}
+    git = ["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"]
+    try:  # the code's commit, where it is a git checkout and git is installed
+        commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
+    except OSError:
+        commit = None
+    config = dict(args=asdict(args), **run.sizes, versions=versions, git_commit=commit)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    (run.run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
+    if args.track:
+        import wandb
+
+        where = dict(name=run.run_dir.name, dir=str(run.run_dir))
+        wandb.init(project=args.wandb_project, config=config, sync_tensorboard=True, **where)
+    from torch.utils.tensorboard import SummaryWriter  # slow import, after the input checks
+
+    run.writer = SummaryWriter(str(run.run_dir))
+    if args.capture_video and not tensorboard_video_support():
+        print("--capture-video: MP4s under videos/ only; TensorBoard's add_video needs moviepy 1.x (==1.0.3)")
+    run.eval_log = CSVLog(run.run_dir / "eval.csv", EVAL_COLUMNS)
+    run.train_log = None if args.eval_only else CSVLog(run.run_dir / "train.csv", TRAIN_COLUMNS)
     return run
 
 
-def plan(args: Args, dist: Dist) -> tuple[Run, dict | None]:
-    """The tasks, device, checkpoint, vision encoder, replay size and task embeddings of the run, each checked."""
-    tasks = validate(args, dist.world_size)
-    device = torch.device("cpu")
+def plan(args: Args, dist: Dist) -> tuple:
+    """Checks every input and resolves the derived defaults into `args`, before any env is built: the tasks,
+    device, checkpoint, vision encoder (--obs rgb), task embeddings and the replay's size."""
+    tasks, device = validate(args, dist.world_size), torch.device("cpu")
     if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
         device = torch.device("cuda" if dist.world_size == 1 else f"cuda:{dist.local_rank}")
         if dist.world_size > 1:
             torch.cuda.set_device(device)
-    run = Run(args, dist, tasks, device, len(tasks) * args.envs_per_task, {})
-    ckpt = read_checkpoint(args, dist) if args.checkpoint else None
+    ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
     resuming = ckpt is not None and not (args.finetune or args.eval_only)
-    if args.obs == "rgb":  # missing weights: envs.NotAvailableError with its one line
-        dtype = torch.bfloat16 if device.type == "cuda" and args.vision_bf16 else None
-        run.vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype)
-    feature_dim = run.vision.feature_dim * args.frame_stack if run.vision else 0
-    obs_dim = max(envs.TASKS[t].obs_dim for t in tasks)  # the buffer stores the mixture's widest task
-    action_dim = max(envs.TASKS[t].action_dim for t in tasks)
-    run.info = dict(tasks=tasks, num_envs=run.num_envs, world_size=dist.world_size, device=str(device))
-    run.info.update(buffer_size=None, buffer_records_per_env=None, buffer_bytes=0, buffer_obs_dim=obs_dim)
-    run.info.update(buffer_action_dim=action_dim, buffer_feature_dim=feature_dim)
-    run.info.update(buffer_bytes_per_record=ReplayBuffer.nbytes(1, 1, obs_dim, action_dim, feature_dim))
-    if not args.eval_only:  # sized and checked before any env is built or stepped
-        plan_buffer(run, ckpt["config"]["buffer_size"] if resuming else None)
-    run.task_embeddings = envs.task_embeddings(tasks, args.embedding)  # once (CLIP runs a model)
-    task_dim = run.task_embeddings.shape[1]
-    run.config = dict(tasks=tasks, model_size=args.model_size, distributional=args.distributional)
-    run.config.update(obs=args.obs)
-    run.config.update(embedding=args.embedding, task_dim=task_dim, q_horizon=args.q_horizon)
-    run.config.update(envs_per_task=args.envs_per_task, buffer_size=run.info["buffer_size"])
-    run.config.update(frame_stack=args.frame_stack, vision_dim=run.vision.feature_dim if run.vision else 0)
+    if resuming and args.buffer_size is None:
+        args.buffer_size = ckpt["args"]["buffer_size"]  # a resume keeps its replay's size
+    num_envs, longest = len(tasks) * args.envs_per_task, max(envs.TASKS[t].episode_length for t in tasks)
+    if args.learning_starts is None:  # ScaleMRL: 5 rounds of the longest episode
+        args.learning_starts = 5 * num_envs * longest
+    args.learning_starts = max(args.learning_starts, num_envs * (args.q_horizon + 2))  # rings hold a window
+    if args.eval_every is None:
+        args.eval_every = 10_000 * num_envs
+    if args.save_every is None:
+        args.save_every = 5 * (args.eval_every or 10_000 * num_envs)
+    dtype = torch.bfloat16 if device.type == "cuda" and args.vision_bf16 else None
+    # missing weights: envs.NotAvailableError with its one line
+    vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype) if args.obs == "rgb" else None
+    embeddings = envs.task_embeddings(tasks, args.embedding)  # once (CLIP runs a model)
+    feature_dim = vision.feature_dim * args.frame_stack if vision else 0
+    sizes = dict(tasks=tasks, world_size=dist.world_size, num_envs=num_envs, device=str(device))
+    sizes |= dict(task_dim=embeddings.shape[1], feature_dim=feature_dim)
+    run = Run(args, dist, tasks, device, sizes)
+    if not args.eval_only:
+        sizes |= size_replay(run)
     if ckpt is not None:
-        check_checkpoint(ckpt, args.checkpoint, run.config, resuming)
-    if args.track and dist.is_main:
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ValueError("--track needs Weights & Biases: pip install wandb") from None
-    return run, ckpt
+        ckpt = check_checkpoint(ckpt, run, resuming)
+    if args.track and dist.is_main and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs Weights & Biases: pip install wandb")
+    return run, ckpt, vision, embeddings
 
 
-def plan_buffer(run: Run, saved_steps: int | None) -> None:
-    """The replay's capacity (env steps over all envs; a resume keeps its own) and ring size, printed; refused if
-    the device cannot hold it."""
-    args, info, dist = run.args, run.info, run.dist
-    lengths = [envs.TASKS[t].episode_length for t in run.tasks]
-    one_episode_each = run.num_envs * max(lengths)  # a ring never overwrites the episode it is collecting
+def size_replay(run: Run) -> dict:
+    """--buffer-size (env steps over all envs; default min(total timesteps, 10M) as ScaleMRL) as each env's ring,
+    printed; refused if the device cannot hold it."""
+    args, dist, tasks, num_envs = run.args, run.dist, run.tasks, run.sizes["num_envs"]
+    lengths = [envs.TASKS[t].episode_length for t in tasks]
+    one_episode_each = num_envs * max(lengths)  # a ring never overwrites the episode it is collecting
     if args.buffer_size is not None and args.buffer_size < one_episode_each:
         raise ValueError(f"--buffer-size must hold one longest episode per env: >= {one_episode_each:,}")
-    default = max(min(args.total_timesteps, DEFAULT_BUFFER_STEPS), one_episode_each)
-    steps = args.buffer_size or saved_steps or default
-    per_env = -(-steps // run.num_envs)
+    if args.buffer_size is None:
+        args.buffer_size = max(min(args.total_timesteps, 10_000_000), one_episode_each)
+    per_env = -(-args.buffer_size // num_envs)
     records = per_env + -(-per_env // min(lengths)) + 1  # its steps and the final records of their episodes
-    if run.num_envs * records >= 2**31:  # int32 cumulative sums index the records
-        raise ValueError(f"--buffer-size must be below {2**31 - 2 * run.num_envs:,} steps, got {steps:,}")
+    if num_envs * records >= 2**31:  # int32 cumulative sums index the records
+        raise ValueError(f"--buffer-size must be below {2**31 - 2 * num_envs:,} steps")
     # each rank's buffer holds its own envs' rings, of the single-process size
-    local_envs = len(envs.shard_tasks(len(run.tasks), dist.rank, dist.world_size)) * args.envs_per_task
-    widths = info["buffer_obs_dim"], info["buffer_action_dim"], info["buffer_feature_dim"]
-    nbytes = ReplayBuffer.nbytes(local_envs, records, *widths)
-    info.update(buffer_size=steps, buffer_records_per_env=records, buffer_bytes=nbytes)
+    local_envs = len(envs.shard_tasks(len(tasks), dist.rank, dist.world_size)) * args.envs_per_task
+    obs_dim, action_dim = (max(getattr(envs.TASKS[t], k) for t in tasks) for k in ("obs_dim", "action_dim"))
+    nbytes = ReplayBuffer.nbytes(local_envs, records, obs_dim, action_dim, run.sizes["feature_dim"])
+    steps = args.buffer_size * local_envs // num_envs
+    what = f"replay {'buffer' if dist.world_size == 1 else 'per rank'}: {steps:,} steps"
+    layout = f"{local_envs} envs x {records:,} records x {nbytes // (local_envs * records)} bytes"
     if dist.is_main:
-        width = f"obs {widths[0]}" + (f" + features {widths[2]}" if widths[2] else "")
-        print(
-            f"replay {'buffer' if dist.world_size == 1 else 'per rank'}: {steps * local_envs // run.num_envs:,} "
-            f"steps ({local_envs} envs x {records:,} records, {width}, action {widths[1]}) = {nbytes:,} bytes "
-            f"({nbytes / 2**30:.2f} GiB) on {run.device}; {info['buffer_bytes_per_record']:,} bytes per record"
-        )
-    need, free = nbytes + local_envs * records * ReplayBuffer.SAMPLING_BYTES, free_memory(run.device)
-    if free is not None and need > FREE_MEMORY_SHARE * free:
-        raise ValueError(
-            f"the replay buffer needs {need:,} bytes with its sampling workspace, {run.device} has "
-            f"{free:,} free ({FREE_MEMORY_SHARE:.0%} may go to it): lower --buffer-size ({steps:,})"
-        )
+        print(f"{what} = {layout} ({nbytes / 2**30:.2f} GiB) on {run.device}")
+    free = torch.cuda.mem_get_info(run.device)[0] if run.device.type == "cuda" else None
+    if run.device.type == "cpu" and os.path.exists("/proc/meminfo"):  # what the OS can still give
+        with open("/proc/meminfo") as f:
+            free = next((int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")), None)
+    if free is not None and nbytes + 4 * local_envs * records > 0.9 * free:  # + the draws' int32 cumsum
+        raise ValueError(f"the replay buffer does not fit in 90% of {free:,} free bytes: lower --buffer-size")
+    return dict(obs_dim=obs_dim, action_dim=action_dim, replay_records=records, replay_bytes=nbytes)
 
 
-def build(run: Run, ckpt: dict | None) -> None:
+def build(run: Run, ckpt: dict | None, vision, embeddings: np.ndarray) -> Run:
     """The envs, the agent and its replay, and what the checkpoint restores; seeded as a single process is."""
-    args, dist, device, info = run.args, run.dist, run.device, run.info
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    args, dist, sizes = run.args, run.dist, run.sizes
+    for seed in (random.seed, np.random.seed, torch.manual_seed):
+        seed(args.seed)
     # the envs' own embeddings are never read (onehot costs nothing); each rank builds its own tasks' envs
     shard = dict(encoder="onehot", rank=dist.rank, world_size=dist.world_size)
-    shard.update(obs=args.obs, vision=run.vision, frame_stack=args.frame_stack)
+    shard |= dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack)
     if not args.eval_only:
         run.train_env = envs.make_multitask_env(run.tasks, args.seed, args.envs_per_task, **shard)
     run.eval_env = envs.make_multitask_env(run.tasks, args.seed + EVAL_SEED_OFFSET, **shard)
@@ -1133,107 +1094,34 @@ def build(run: Run, ckpt: dict | None) -> None:
     torch.set_float32_matmul_precision(args.matmul_precision)
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    longest = max(envs.TASKS[t].episode_length for t in run.tasks)
-    starts = SEEDING_ROUNDS * run.num_envs * longest if args.learning_starts is None else args.learning_starts
-    run.learning_starts = max(starts, run.num_envs * (args.q_horizon + 2))  # every ring holds a full window
-    run.eval_every = 10_000 * run.num_envs if args.eval_every is None else args.eval_every
-    default_save = 5 * (run.eval_every or 10_000 * run.num_envs)
-    run.save_every = default_save if args.save_every is None else args.save_every
-    tables = run.task_embeddings, run.eval_env.action_masks, run.eval_env.discounts
-    obs_width = envs.MAX_OBS_DIM + info["buffer_feature_dim"]
-    run.agent = TD3Agent(tables, args, MODEL_SIZES[args.model_size], device, dist, obs_width)
-    if dist.rank:  # the same networks on every rank; then each rank a random stream of its own
-        random.seed(args.seed + dist.rank)
-        np.random.seed(args.seed + dist.rank)
-        torch.manual_seed(args.seed + dist.rank)
-    run.counters = dict(global_step=0, update_tokens=0.0, next_log=args.log_every, elapsed=0.0)
-    run.counters.update(
-        next_eval=run.eval_every or math.inf, next_save=run.save_every or math.inf
-    )  # 0: never
+    tables = embeddings, run.eval_env.action_masks, run.eval_env.discounts
+    obs_width = envs.MAX_OBS_DIM + sizes["feature_dim"]
+    run.agent = agent = TD3Agent(tables, args, MODEL_SIZES[args.model_size], run.device, dist, obs_width)
+    for seed in (random.seed, np.random.seed, torch.manual_seed) if dist.rank else ():
+        seed(args.seed + dist.rank)  # the same networks on every rank; then each rank a stream of its own
     if not args.eval_only:
-        env, widths = run.train_env, (info["buffer_obs_dim"], info["buffer_action_dim"])
-        sizes = env.num_envs, info["buffer_records_per_env"], args.q_horizon, env.task_ids, *widths
-        run.buffer = ReplayBuffer(*sizes, args.sampling, device, info["buffer_feature_dim"])
-    if ckpt is not None and not (args.finetune or args.eval_only):  # a resume, from this rank's own file
-        run.counters = resume(ckpt, run.agent, run.buffer)
-        run.probe = None if ckpt["probe"] is None else {k: v.to(device) for k, v in ckpt["probe"].items()}
+        env, widths = run.train_env, (sizes["obs_dim"], sizes["action_dim"])
+        shape = env.num_envs, sizes["replay_records"], args.q_horizon, env.task_ids, *widths, args.sampling
+        run.buffer = ReplayBuffer(*shape, run.device, sizes["feature_dim"])
+    run.counters = dict(global_step=0, update_tokens=0.0, elapsed=0.0, evaluations=0)
+    if ckpt is not None and not (args.finetune or args.eval_only):
+        resume(run, ckpt)
     elif ckpt is not None:  # task embeddings are inputs: new tasks need no new weights
-        run.agent.load_networks(ckpt["networks"])
+        agent.load(ckpt["agent"], networks_only=True)
         run.counters["global_step"] = ckpt["counters"]["global_step"] if args.eval_only else 0
-    describe(run)
-
-
-def describe(run: Run) -> None:
-    """config.json's sizes and counts; rank 0 prints the embedding, the parameter counts and the vision encoder."""
-    args, v, info, size = run.args, run.vision, run.info, MODEL_SIZES[run.args.model_size]
-    actor, critic = (sum(p.numel() for p in m.parameters()) for m in (run.agent.actor, run.agent.critic))
-    task_dim, feature_dim = run.config["task_dim"], info["buffer_feature_dim"]
-    mrq = mrq_param_count(args.model_size, task_dim, feature_dim)
-    info.update(learning_starts=run.learning_starts, eval_every=run.eval_every, save_every=run.save_every)
-    info.update(embedding=args.embedding, task_dim=task_dim, **size, td3_params=actor + critic)
-    info.update(mrq_params=mrq, network_obs_dim=envs.MAX_OBS_DIM + feature_dim, obs=args.obs)
-    info.update(
-        vision_model=v and v.name, vision_params=v and v.num_parameters, frame_stack=v and args.frame_stack
-    )
-    info.update(vision_feature_dim=v and v.feature_dim)
-    if not run.dist.is_main:
-        return
-    print(f"task embedding: {args.embedding} ({task_dim}-d)")
-    features = f", features {feature_dim}" if feature_dim else ""
-    print(
-        f"params ({args.model_size}, task_dim {task_dim}{features}): td3 {actor + critic:,} (actor {actor:,} + "
-        f"{size['num_q']} critics {critic:,}) | mrq {mrq:,}"
-    )
-    if v is not None:
-        print(
-            f"vision encoder: {v.name} ({v.num_parameters:,} params, {v.feature_dim}-d features x "
-            f"{args.frame_stack} frames, frozen, on {run.device}{', bf16 autocast' if v.autocast else ''})"
+    actor, critic = (sum(p.numel() for p in m.parameters()) for m in (agent.actor, agent.critic))
+    sizes |= dict(td3_params=actor + critic, vision_params=vision and vision.num_parameters)
+    sizes["mrq_params"] = mrq_param_count(args.model_size, sizes["task_dim"], sizes["feature_dim"])
+    inputs = f"{args.model_size}, {args.embedding} task embedding {sizes['task_dim']}-d"
+    counts = f"td3 {actor + critic:,} (actor {actor:,} + {agent.critic.num_q} critics {critic:,})"
+    if dist.is_main:  # the first line: parameters; the second: the vision encoder
+        print(f"params ({inputs}, features {sizes['feature_dim']}): {counts} | mrq {sizes['mrq_params']:,}")
+    if dist.is_main and vision is not None:
+        what = (
+            f"{vision.num_parameters:,} params, {vision.feature_dim}-d features x {args.frame_stack} frames"
         )
-
-
-def open_outputs(run: Run) -> None:
-    """The run dir (the same on every rank) and the progress bar; on rank 0 config.json, TensorBoard, wandb and
-    the CSV logs."""
-    args, dist = run.args, run.dist
-    resuming = bool(args.checkpoint) and not (args.finetune or args.eval_only)
-    label = run.tasks[0] if len(run.tasks) == 1 else f"{len(run.tasks)}tasks"
-    label = label if args.tasks else args.suite
-    name = broadcast_object(f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}", dist)
-    run.run_dir = Path("runs") / name
-    if args.run_dir or resuming:
-        run.run_dir = Path(args.run_dir) if args.run_dir else Path(args.checkpoint).resolve().parent.parent
-    run.info.update(run_dir=str(run.run_dir), resumed_from=args.checkpoint if resuming else None)
-    run.to_device = HostToDevice(run.device)
-    run.start_time, run.elapsed0 = time.time(), run.counters["elapsed"]
-    run.log_time, run.log_step = time.time(), run.counters["global_step"]
-    if not args.eval_only:
-        from tqdm import tqdm
-
-        initial = min(run.counters["global_step"], args.total_timesteps)
-        bar = dict(unit="step", dynamic_ncols=True, disable=not dist.is_main)
-        run.bar = tqdm(total=args.total_timesteps, initial=initial, **bar)
-    if not dist.is_main:
-        return
-    meta = dict(args=asdict(args), resolved=run.info, versions=package_versions(), git_commit=git_commit())
-    run.run_dir.mkdir(parents=True, exist_ok=True)
-    (run.run_dir / "config.json").write_text(json.dumps(meta, indent=2, default=str))
-    from torch.utils.tensorboard import SummaryWriter  # slow import, after input checks
-
-    if args.track:
-        import wandb
-
-        folder = str(run.run_dir)
-        wandb.init(
-            project=args.wandb_project, name=run.run_dir.name, config=meta, sync_tensorboard=True, dir=folder
-        )
-    run.writer = SummaryWriter(str(run.run_dir))
-    if args.capture_video and not tensorboard_video_support():
-        print(
-            "--capture-video: MP4s under videos/ only; TensorBoard's add_video needs moviepy 1.x "
-            "(pip install moviepy==1.0.3), so no videos go to TensorBoard"
-        )
-    run.eval_log = CSVLog(run.run_dir / "eval.csv", EVAL_COLUMNS)
-    run.train_log = None if args.eval_only else CSVLog(run.run_dir / "train.csv", TRAIN_COLUMNS)
+        print(f"vision encoder: {vision.name} ({what}{', bf16 autocast' if vision.autocast else ''})")
+    return run
 
 
 def teardown(run: Run) -> None:
@@ -1260,177 +1148,90 @@ def teardown(run: Run) -> None:
         tdist.destroy_process_group()
 
 
-def log_videos(run: Run, step: int, videos: dict[str, bytes]) -> None:
-    """Rank 0 writes videos/<task>/step_N.mp4 of every rank's recorded tasks, and logs them to TensorBoard, wandb."""
-    videos = dict(sorted(videos.items(), key=lambda item: run.tasks.index(item[0])))
-    for name, path in envs.write_videos(run.run_dir / "videos", step, videos).items():
-        if tensorboard_video_support():  # read back: the MP4 is what every rank sent; (N, T, C, H, W)
-            import imageio
-
-            clip = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
-            run.writer.add_video(f"videos/{name}", clip.transpose(0, 3, 1, 2)[None], step, fps=envs.VIDEO_FPS)
-        if run.args.track:
-            import wandb
-
-            wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
-
-
 def tensorboard_video_support() -> bool:
     """SummaryWriter.add_video imports `moviepy.editor`, which only moviepy 1.x has (torch prints and skips)."""
-    import importlib.util
-
     try:
-        return all(importlib.util.find_spec(m) is not None for m in ("moviepy", "moviepy.editor"))
-    except (ImportError, ValueError):
+        return importlib.util.find_spec("moviepy.editor") is not None
+    except ImportError:  # no moviepy at all
         return False
 
 
 # --- checkpoints ------------------------------------------------------------------------------------------
 
-# must match to load networks (the observation keys set the networks' input width); RESUME_KEYS also to resume
-CONFIG_KEYS = ("model_size", "distributional", "embedding", "task_dim", "obs", "frame_stack", "vision_dim")
-CONFIG_DEFAULTS = {"obs": "state", "frame_stack": 1, "vision_dim": 0}  # of checkpoints written before --obs
-RESUME_KEYS = ("tasks", "q_horizon", "envs_per_task", "buffer_size")
-
-
-def rng_state() -> dict:
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    return state | ({"cuda": torch.cuda.get_rng_state_all()} if torch.cuda.is_available() else {})
-
-
-def set_rng_state(state: dict) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def checkpoint_state(config: dict, agent: TD3Agent, counters: dict, probe: dict | None = None) -> dict:
-    """What step_N.pt holds: networks, optimizers, scale, counters, this process's RNG states, the probe."""
-    state = dict(world_size=agent.dist.world_size, config=config, networks=agent.networks_state())
-    state["optimizers"] = {"actor": agent.actor_opt.state_dict(), "critic": agent.critic_opt.state_dict()}
-    state.update(q_scale=agent.q_scale.clone(), num_updates=agent.num_updates)
-    state.update(member_rng=agent.member_gen.get_state())
-    probe = None if probe is None else {k: v.cpu() for k, v in probe.items()}
-    return state | dict(counters=dict(counters), rng=rng_state(), probe=probe)
+# 2: {format, args, sizes, agent, counters, rng, probe} (+ buffer in latest files), since issue 26's second pass
+CHECKPOINT_FORMAT = 2
+# what must match to load the networks (their input widths); RESUME_KEYS also to resume (the replay's shapes)
+NETWORK_KEYS = ("model_size", "distributional", "embedding", "task_dim", "obs", "frame_stack", "feature_dim")
+RESUME_KEYS = ("tasks", "world_size", "q_horizon", "envs_per_task", "buffer_size")
+FLAGS = dict(task_dim="--embedding", feature_dim="--vision-model", world_size="torchrun --nproc-per-node")
 
 
 def save(run: Run) -> None:
     """Rank 0 writes step_N.pt (no replay) and latest.pt (with its replay); rank r > 0 writes latest.rank{r}.pt
     beside it, with its own replay and RNG states and the same agent state (nothing is gathered)."""
-    run.counters["elapsed"] = run.elapsed0 + time.time() - run.start_time
-    state = checkpoint_state(run.config, run.agent, run.counters, run.probe)
+    run.counters["elapsed"] = time.time() - run.start_time
+    rng = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
+    if torch.cuda.is_available():
+        rng["cuda"] = torch.cuda.get_rng_state_all()
+    probe = None if run.probe is None else {k: v.cpu() for k, v in run.probe.items()}
+    state = dict(format=CHECKPOINT_FORMAT, args=asdict(run.args), sizes=run.sizes, agent=run.agent.state())
+    state |= dict(counters=dict(run.counters), rng=rng, probe=probe)
+    files = {f"step_{run.counters['global_step']}.pt": state} if run.dist.is_main else {}
+    latest = "latest.pt" if run.dist.is_main else f"latest.rank{run.dist.rank}.pt"
+    files[latest] = state | {"buffer": run.buffer.state_dict()}
     folder = run.run_dir / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)
-    if run.dist.is_main:
-        atomic_save(state, folder / f"step_{run.counters['global_step']}.pt")
-    latest = "latest.pt" if run.dist.is_main else f"latest.rank{run.dist.rank}.pt"
-    atomic_save({**state, "buffer": run.buffer.state_dict()}, folder / latest)
-
-
-def atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    for name, obj in files.items():  # written aside, then renamed: a killed run keeps the previous file whole
+        torch.save(obj, folder / f".{name}.tmp")
+        os.replace(folder / f".{name}.tmp", folder / name)
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """The checkpoint's contents; a missing, truncated or foreign file is a ValueError."""
+    """The checkpoint's contents; a missing, unreadable or older file is a ValueError."""
     if not Path(path).is_file():
         raise ValueError(f"checkpoint '{path}' does not exist")
     try:  # memory-mapped: evaluating or finetuning never reads latest.pt's replay buffer
         state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
-        state["config"], state["networks"]
     except Exception as e:  # a truncated or foreign file
-        raise ValueError(
-            f"cannot read '{path}' as a td3_multitask.py checkpoint: {type(e).__name__}"
-        ) from None
+        raise ValueError(f"cannot read '{path}' as a checkpoint: {type(e).__name__}") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint '{path}' was written by an older td3_multitask.py; start a new run")
     return state
 
 
-def read_checkpoint(args: Args, dist: Dist) -> dict:
-    """The checkpoint this rank starts from: --checkpoint, or to resume under torchrun on rank r > 0 the
-    latest.rank{r}.pt beside it (its replay and RNG states), which must be of the same run and step."""
-    state = load_checkpoint(args.checkpoint)
-    if args.finetune or args.eval_only:
-        return state
-    world = state.get("world_size", 1)  # checkpoints from before torchrun support: one process
-    if world != dist.world_size:
-        launch = f"torchrun --nproc-per-node {world}" + (" or no torchrun" if world == 1 else "")
-        raise ValueError(
-            f"checkpoint '{args.checkpoint}' was written by {world} process(es), this run has "
-            f"{dist.world_size}: resume with {launch}, or use --finetune / --eval-only"
-        )
-    path = Path(args.checkpoint).with_name(f"{Path(args.checkpoint).stem}.rank{dist.rank}.pt")
-    if dist.rank == 0:
-        return state
-    if not path.is_file():
-        raise ValueError(f"rank {dist.rank} resumes from its own '{path}', which does not exist")
-    own = load_checkpoint(path)
-    if (own.get("world_size"), own["counters"]["global_step"]) != (world, state["counters"]["global_step"]):
-        raise ValueError(
-            f"'{path}' (step {own['counters']['global_step']}, world size {own.get('world_size')}) "
-            f"is not of the run of '{args.checkpoint}' (step {state['counters']['global_step']})"
-        )
-    return own
-
-
-def check_checkpoint(state: dict, path: str, config: dict, resuming: bool) -> None:
-    """The checkpoint must fit this run's networks (and its tasks, envs and buffer, to resume)."""
-    for key in CONFIG_KEYS + (RESUME_KEYS if resuming else ()):
-        theirs, mine = (c.get(key, CONFIG_DEFAULTS.get(key)) for c in (state["config"], config))
-        if theirs != mine:
-            flag = dict(task_dim="--embedding", vision_dim="--vision-model").get(
-                key, f"--{key.replace('_', '-')}"
-            )
-            hint = "resume with the same --tasks, or use --finetune" if key == "tasks" else f"pass its {flag}"
-            raise ValueError(
-                f"checkpoint '{path}' was made with {key}={theirs}; this run has {key}={mine} ({hint})"
-            )
+def check_checkpoint(state: dict, run: Run, resuming: bool) -> dict:
+    """The checkpoint must fit this run's networks (and its tasks, processes, envs and replay, to resume). Returns
+    what this rank starts from: on rank r > 0 of a resume, the latest.rank{r}.pt beside it, of the same step."""
+    theirs, mine, path = state["args"] | state["sizes"], asdict(run.args) | run.sizes, run.args.checkpoint
+    for key in NETWORK_KEYS + (RESUME_KEYS if resuming else ()):
+        if theirs[key] != mine[key]:
+            flag = FLAGS.get(key, f"--{key.replace('_', '-')}")
+            other = ", or --finetune / --eval-only" if key in RESUME_KEYS else ""
+            made = f"checkpoint '{path}' was made with {key}={theirs[key]}, this run has {mine[key]}"
+            raise ValueError(f"{made}: use the same {flag}{other}")
+    if resuming and run.dist.rank:
+        own_path = Path(path).with_name(f"{Path(path).stem}.rank{run.dist.rank}.pt")
+        own = load_checkpoint(own_path)
+        own_step, step = own["counters"]["global_step"], state["counters"]["global_step"]
+        if own_step != step:  # an interrupted save
+            raise ValueError(f"'{own_path}' is of step {own_step}, '{path}' of step {step}")
+        state = own
     if resuming and "buffer" not in state:
-        raise ValueError(
-            f"checkpoint '{path}' holds no replay buffer (only latest.pt does): resume from latest.pt, "
-            "or use --finetune / --eval-only"
-        )
+        raise ValueError(f"checkpoint '{path}' holds no replay (only latest.pt does): resume from latest.pt")
+    return state
 
 
-def resume(state: dict, agent: TD3Agent, buffer: ReplayBuffer) -> dict:
-    """Restores what checkpoint_state saved and the replay of latest.pt (or this rank's latest.rank{r}.pt), so
-    the run continues as if uninterrupted; returns the step counters."""
-    agent.load_networks(state["networks"])
-    for opt, name in ((agent.actor_opt, "actor"), (agent.critic_opt, "critic")):
-        opt.load_state_dict(state["optimizers"][name])
-        for group in opt.param_groups:  # loading adopts the saved flag: this run's --cudagraphs decides
-            group["capturable"] = bool(agent.args.cudagraphs)
-    agent.q_scale.copy_(state["q_scale"])
-    agent.num_updates = state["num_updates"]
-    if "member_rng" in state:  # not in checkpoints written before the members had their own generator
-        agent.member_gen.set_state(state["member_rng"])
-    buffer.load_state_dict(state["buffer"])
-    buffer.close_episodes()  # the envs restart their episodes
-    set_rng_state(state["rng"])
-    return dict(state["counters"])
-
-
-def package_versions() -> dict:
-    def version(name):
-        try:
-            return metadata.version(name)
-        except metadata.PackageNotFoundError:
-            return None
-
-    names = ("torch", "numpy", "gymnasium", "mujoco", "dm-control", "metaworld", "tyro")
-    return {"python": platform.python_version()} | {name: version(name) for name in names}
-
-
-def git_commit() -> str | None:
-    try:
-        cmd, folder = ["git", "rev-parse", "HEAD"], Path(__file__).parent
-        out = subprocess.run(cmd, cwd=folder, capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
+def resume(run: Run, state: dict) -> None:
+    """Restores what save wrote (latest.pt or latest.rank{r}.pt); only the envs start new episodes."""
+    run.agent.load(state["agent"])
+    run.buffer.load_state_dict(state["buffer"])
+    random.setstate(state["rng"]["python"])
+    np.random.set_state(state["rng"]["numpy"])
+    torch.set_rng_state(state["rng"]["torch"])
+    if "cuda" in state["rng"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+    run.counters = dict(state["counters"])
+    run.probe = None if state["probe"] is None else {k: v.to(run.device) for k, v in state["probe"].items()}
 
 
 # --- torchrun ---------------------------------------------------------------------------------------------
@@ -1455,20 +1256,9 @@ class Dist:
         return self.rank == 0
 
 
-def join(dist: Dist, device: torch.device, timeout_s: float) -> None:
-    """Joins the torchrun job: NCCL on CUDA, gloo on CPU; a hung rank fails the job after `timeout_s`."""
-    if dist.world_size > 1:
-        timeout, cuda = timedelta(seconds=timeout_s), device.type == "cuda"
-        tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
-        dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
-
-
 @torch.compiler.disable  # dynamo breaks the compiled update around the collective
 def all_reduce_mean(params: list[torch.Tensor], dist: Dist) -> None:
-    """The ranks' mean gradient in place, in one flat all-reduce (a missing gradient counts as zeros)."""
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
+    """The ranks' mean gradient in place, in one flat all-reduce (every parameter enters its loss: no None)."""
     flat = torch.cat([p.grad.flatten() for p in params])
     tdist.all_reduce(flat)
     flat /= dist.world_size
@@ -1484,21 +1274,13 @@ def all_ranks(x: torch.Tensor, dist: Dist) -> torch.Tensor:
     return out
 
 
-def gather_to_main(obj, dist: Dist):
-    """A list of every rank's `obj` on rank 0 (None elsewhere); `obj` itself in a single process."""
+def gather_to_main(obj, dist: Dist) -> list | None:
+    """Every rank's `obj` in a list on rank 0 (None elsewhere; [obj] in a single process)."""
     if dist.world_size == 1:
-        return obj
+        return [obj]
     out = [None] * dist.world_size if dist.is_main else None
     tdist.gather_object(obj, out, dst=0, group=dist.group)
     return out
-
-
-def broadcast_object(obj, dist: Dist):
-    """Rank 0's `obj` on every rank (the default run dir's name)."""
-    box = [obj]
-    if dist.world_size > 1:
-        tdist.broadcast_object_list(box, src=0, group=dist.group)
-    return box[0]
 
 
 def env_seeds(seed: int, task_ids: np.ndarray, envs_per_task: int) -> list[int]:
@@ -1512,16 +1294,12 @@ def env_seeds(seed: int, task_ids: np.ndarray, envs_per_task: int) -> list[int]:
 
 
 class CudaGraphed:
-    """`fn(*args)` replayed as one CUDA graph per key: the non-tensor arguments and the tensors' shapes and dtypes
-    (a dict argument, the replay batch, gives its values).
-
-    The first `warmup` calls of a key run eagerly on a side stream (they create the optimizers' lazy state and the
-    cuBLAS workspaces, and compile under --compile); the next call captures fn on static copies of its tensor
-    arguments and replays the graph, so it updates as any call; later calls copy their tensors into those static
-    inputs and replay. The outputs are the graph's own tensors, overwritten by the next call of the same key. fn
-    must update its state in place (a rebound attribute would stay frozen in the graph) and never sync with the
-    host. Each graph has a memory pool of its own: graphs that share one could hand one graph's buffers (a
-    gradient another capture dropped) to another's outputs; private pools cost memory, not correctness."""
+    """`fn(*args)` as one CUDA graph per key (the non-tensor arguments, the tensors' shapes and dtypes; a dict
+    argument gives its values): `warmup` eager calls on a side stream (lazy optimizer state, cuBLAS workspaces,
+    compilation), then a capture on static copies of the tensors, then replays on them. The outputs are the
+    graph's own, rewritten by the next replay; fn updates its state in place and never syncs with the host. Each
+    graph has a memory pool of its own: graphs that share one could hand one graph's buffers (a gradient another
+    capture dropped) to another's outputs; private pools cost memory, not correctness."""
 
     def __init__(self, fn, warmup: int = 3):
         self.fn, self.warmup = fn, warmup
@@ -1589,15 +1367,12 @@ class HostToDevice:
 
 def validate(args: Args, world_size: int = 1) -> list[str]:
     """The value checks: a ValueError with a one-line message for a bad input; returns the resolved task list."""
-    for name in "total_timesteps learning_starts utd eval_every save_every seed".split():
-        if (getattr(args, name) or 0) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    positive = (
-        "batch_size buffer_size q_horizon eval_episodes log_every policy_delay probe_size envs_per_task"
-    )
-    for name in positive.split() + ["frame_stack", "video_every"]:
-        if getattr(args, name) is not None and getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    minimums = dict.fromkeys("total_timesteps learning_starts utd eval_every save_every seed".split(), 0)
+    minimums |= dict.fromkeys("batch_size buffer_size q_horizon eval_episodes log_every".split(), 1)
+    minimums |= dict.fromkeys("policy_delay probe_size envs_per_task frame_stack video_every".split(), 1)
+    for name, low in minimums.items():
+        if getattr(args, name) is not None and getattr(args, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     if not args.dist_timeout > 0:
         raise ValueError(f"--dist-timeout must be > 0, got {args.dist_timeout}")
     if not 0.0 < args.tau <= 1.0:
@@ -1620,17 +1395,6 @@ def validate(args: Args, world_size: int = 1) -> list[str]:
         raise ValueError(f"--batch-size must divide among the {world_size} processes, got {args.batch_size}")
     envs.shard_tasks(len(tasks), 0, world_size)  # more processes than tasks is a ValueError with its line
     return tasks
-
-
-def free_memory(device: torch.device) -> int | None:
-    """Bytes the device can still allocate (CUDA: free device memory; CPU: MemAvailable); None if unknown."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        with open("/proc/meminfo") as f:
-            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration):
-        return None
 
 
 def fail(message: str):

@@ -50,8 +50,7 @@ def main():
     args, rest = p.parse_known_args()
     # the rest are mrq_multitask flags (--preset, --batch-size, --model-size, --compile, ...)
     margs = mrq.parse_args(["--tasks", args.task, *rest])
-    margs.num_q = mrq.network_dims(margs)["num_q"]
-    mrq.resolve_shapes(margs, [args.task])  # --preset original on one task: MR.Q's own network shapes
+    mrq.resolve_defaults(margs, [args.task])  # --preset original on one task: MR.Q's own network shapes
     torch.set_num_threads(args.threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
     torch.set_float32_matmul_precision(margs.matmul_precision)
     device = torch.device(args.device)

@@ -1,6 +1,7 @@
 """Every script answers a bad choice, an unknown task or flag, or an unparsable value with one line on stderr
-and exit status 2."""
+and exit status 2, whatever the terminal's width and box style (the flags are checked before tyro parses them)."""
 
+import importlib
 import os
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import pytest
 from conftest import ROOT
 
 SCRIPTS = ["mrq_multitask.py", "td3_multitask.py", "newt_multitask.py", "ppo_mbrep.py"]
+NARROW = {"PYTHON_TYRO_UTF8_BOXES": "False", "COLUMNS": "40"}
 
 
 def _run(*argv, **env_vars):
@@ -19,50 +21,56 @@ def _run(*argv, **env_vars):
     )
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_bad_model_size_is_one_line(script):
-    out = _run(script, "--model-size", "huge")
-    assert out.returncode == 2
-    assert out.stderr.strip().count("\n") == 0 and "huge" in out.stderr and "small" in out.stderr
-
-
-@pytest.mark.parametrize("script", SCRIPTS[:3])
-def test_unknown_task_is_one_line(script):
-    out = _run(script, "--tasks", "walker-wlak", "--total-timesteps", "10")
-    assert out.returncode == 2
-    assert out.stderr.strip().count("\n") == 0 and "walker-walk" in out.stderr
+def _main_error(script: str, argv: list[str], capsys, monkeypatch) -> str:
+    """The script's main(argv) in this process: it must exit 2 and print exactly one line on stderr."""
+    for key, value in NARROW.items():
+        monkeypatch.setenv(key, value)
+    module = importlib.import_module(script.removesuffix(".py"))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        module.main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert "╭" not in err and "+--" not in err  # no tyro box, in either style
+    return err
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 @pytest.mark.parametrize(
-    "argv, needle",
-    [(["--bogus-flag", "3"], "--bogus-flag"), (["--seed", "abc"], "abc")],
-    ids=["unknown-flag", "bad-value"],
+    "argv, needles",
+    [
+        (["--model-size", "huge"], ["huge", "small"]),
+        (["--bogus-flag", "3"], ["--bogus-flag"]),
+        (["--total-timestep", "5"], ["did you mean --total-timesteps?"]),
+        (["--no-such-switch"], ["--no-such-switch"]),
+        (["--seed", "abc"], ["--seed", "abc"]),
+        (["--seed", "1.5"], ["--seed", "1.5"]),
+    ],
+    ids=[
+        "bad-choice",
+        "unknown-flag",
+        "misspelled-flag",
+        "unknown-switch",
+        "bad-integer",
+        "float-for-integer",
+    ],
 )
-def test_parse_errors_are_one_line(script, argv, needle):
-    out = _run(script, *argv)
-    assert out.returncode == 2
-    assert out.stderr.strip().count("\n") == 0 and needle in out.stderr and "Traceback" not in out.stderr
-    assert "╭" not in out.stderr  # tyro's box squeezed to its message
+def test_parse_errors_are_one_line(script, argv, needles, capsys, monkeypatch):
+    err = _main_error(script, argv, capsys, monkeypatch)
+    assert all(needle in err for needle in needles), err
+
+
+@pytest.mark.parametrize("script", SCRIPTS[:3])
+def test_unknown_task_is_one_line(script, capsys, monkeypatch):
+    err = _main_error(script, ["--tasks", "walker-wlak", "--total-timesteps", "10"], capsys, monkeypatch)
+    assert "walker-walk" in err
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_errors_stay_one_line_in_a_narrow_ascii_terminal(script):
-    """No tyro box reaches the screen, whatever its width and box style: the flags are checked before tyro."""
-    narrow = dict(PYTHON_TYRO_UTF8_BOXES="False", COLUMNS="40")
-    out = _run(script, "--total-timestep", "5", **narrow)
+def test_a_real_process_in_a_narrow_ascii_terminal(script):
+    out = _run(script, "--total-timestep", "5", **NARROW)
     assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
-    assert "did you mean --total-timesteps?" in out.stderr
-    for argv, needle in [
-        (["--model-size", "huge"], "small"),
-        (["--seed", "1.5"], "1.5"),
-        (["--no-such"], "--no-such"),
-    ]:
-        out = _run(script, *argv, **narrow)
-        assert out.returncode == 2 and out.stderr.count("\n") == 1 and needle in out.stderr, (
-            argv,
-            out.stderr,
-        )
+    assert out.stderr.startswith("error: ") and "did you mean --total-timesteps?" in out.stderr
 
 
 def test_help_still_prints():

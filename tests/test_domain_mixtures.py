@@ -28,7 +28,13 @@ EVERY_DOMAIN = FAST + ["rd-open-slide"]
 # Newt acts from its policy prior here: planning is exercised by its own smoke tests, and planned evaluation
 # steps of every env until the 1000-step Atari episode ends would dominate this test
 SCRIPTS = {"mrq_multitask.py": [], "newt_multitask.py": ["--no-mpc"], "td3_multitask.py": []}
-RUNS = [pytest.param(script, FAST, id=f"{script}-fast") for script in SCRIPTS] + [
+# Newt's fast mixture is `slow` too: it is the dearest (~1 min here) and exercises no env path that MR.Q's and
+# TD3's do not; Newt's own replay and loop are covered by tests/test_newt.py's smoke runs
+SLOW_FAST = {"newt_multitask.py"}
+RUNS = [
+    pytest.param(script, FAST, id=f"{script}-fast", marks=[pytest.mark.slow] if script in SLOW_FAST else [])
+    for script in SCRIPTS
+] + [
     pytest.param(script, EVERY_DOMAIN, id=f"{script}-every-domain", marks=pytest.mark.slow)
     for script in SCRIPTS
 ]

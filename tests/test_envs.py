@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -326,6 +327,61 @@ def test_gymnasium_env_checker(task):
         pytest.skip(str(exc))
 
 
+# one task of each domain (ManiSkill's first offline one: the others download assets)
+RENDERED = [envs.SUITES[suite][0] for suite in envs.SOUP_DOMAINS if suite != "maniskill"] + ["ms-push-cube"]
+
+
+@pytest.mark.parametrize("task", RENDERED)
+def test_gymnasium_namespace_renders_and_records(task, tmp_path):
+    """`gymnasium.make("mmbench/<task>-v0")` passes the checker with rendering on and works under RecordVideo."""
+    from gymnasium.wrappers import RecordVideo
+
+    envs.check_task(task, render=True)
+    env = gym.make(f"mmbench/{task}-v0", render_mode="rgb_array", max_episode_steps=3)
+    env = RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda episode: True)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (envs.get_spec(task).obs_dim,) and env.render().shape == (envs.RENDER_SIZE,) * 2 + (
+        3,
+    )
+    np.testing.assert_array_equal(info["task_embedding"], envs.task_embeddings([task])[0])
+    truncated = False
+    while not truncated:
+        *_, truncated, _ = env.step(env.action_space.sample())
+    env.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def test_human_rendering_wrapper_shows_the_frames(monkeypatch):
+    from gymnasium.wrappers import HumanRendering
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")  # pygame's window without a display
+    env = HumanRendering(gym.make("mmbench/pygame-cowboy-v0", render_mode="rgb_array"))
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    assert env.window is not None and env.window.get_size() == (envs.RENDER_SIZE, envs.RENDER_SIZE)
+    env.close()
+
+
+@pytest.mark.filterwarnings("ignore:.*render_mode=.ansi.")  # gymnasium warns before the env refuses it
+def test_gymnasium_ids_carry_episode_length_and_vectorise():
+    assert sorted(
+        k.removeprefix("mmbench/").removesuffix("-v0") for k in gym.registry if k.startswith("mmbench/")
+    ) == sorted(envs.TASKS)
+    assert (
+        gym.spec("mmbench/mw-reach-v0").max_episode_steps == envs.get_spec("mw-reach").episode_length == 100
+    )
+    env = gym.make("mmbench/cartpole-balance-v0", embedding="onehot")
+    env.reset(seed=0)
+    assert env.unwrapped.task_embedding.argmax() == envs.TASK_INDEX["cartpole-balance"]
+    assert env.render() is None  # no render_mode: gymnasium's convention
+    vec = gym.make_vec("mmbench/cartpole-balance-v0", num_envs=2)
+    obs, info = vec.reset(seed=0)
+    assert obs.shape == (2, 5) and info["task_embedding"].shape == (2, 512)
+    with pytest.raises(ValueError, match="valid: rgb_array"):
+        gym.make("mmbench/cartpole-balance-v0", render_mode="ansi")
+
+
 def test_missing_package_names_pip_package(monkeypatch):
     monkeypatch.setitem(sys.modules, "metaworld", None)
     with pytest.raises(envs.NotAvailableError, match="pip install metaworld"):
@@ -344,6 +400,11 @@ def test_cli_list_check_and_errors():
     assert out.returncode == 0 and "mujoco: 6 ok, 0 failed" in out.stdout
     out = subprocess.run(run + ["check", "--suite", "dmcontorl"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "dmcontrol" in out.stderr
+    # a reader that stops early (`| head`) ends the listing quietly
+    listing = subprocess.Popen(run + ["list"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert listing.stdout.readline().startswith(b"task")
+    listing.stdout.close()
+    assert listing.wait(timeout=60) == 0 and b"Error" not in listing.stderr.read()
 
 
 def test_bench_skips_tasks_that_cannot_build(monkeypatch, capsys):

@@ -27,8 +27,7 @@ CPU = torch.device("cpu")
 
 def make_args(*flags: str, num_tasks: int = 2) -> mrq.Args:
     args = mrq.parse_args(["--model-size", "small", "--batch-size", "32", *flags])
-    args.num_q = mrq.network_dims(args)["num_q"]
-    mrq.resolve_shapes(args, ["task"] * num_tasks)
+    mrq.resolve_defaults(args, list(envs.TASKS)[:num_tasks])  # any tasks: their count decides
     return args
 
 
@@ -50,6 +49,12 @@ def two_task_agent(*flags: str, device: torch.device = CPU):
         trunc = np.array([t % 100 == 99, t % 50 == 49])
         buf.add(obs, act, rng.random(2), np.zeros(2, bool), trunc, obs)
     return agent, buf
+
+
+def state_tensors(agent) -> list[torch.Tensor]:
+    """Every tensor an update reads besides the optimiser states: the networks, their targets, the scales."""
+    modules = [t for n in agent.nets + agent.targets for t in (*n.parameters(), *n.buffers())]
+    return modules + [agent.reward_scale, agent.target_reward_scale, agent.policy_scale]
 
 
 def snapshot(obj):
@@ -286,17 +291,26 @@ def test_buffer_bytes_match_the_sizing_function():
 
 def test_replay_capacity_from_buffer_size_and_budget():
     args = make_args("--total-timesteps", "10000000", "--buffer-size", "10000000")
+    dmc, mixed = (
+        [envs.TASKS["walker-walk"]] * 21,
+        [envs.TASKS["pygame-landing"]] + [envs.TASKS["walker-walk"]] * 20,
+    )
+
+    def capacity(specs, saved=None):  # the rings of one env (its memory always fits)
+        return mrq.replay_capacity(args, specs, 1, 200, CPU, saved)
+
     per_env = 10_000_000 // 21  # dmcontrol: 21 envs, 500-step episodes; + each episode's last observation
-    assert mrq.replay_capacity(args, 21, [500], 5) == per_env + per_env // 500 + 2
+    assert capacity(dmc) == per_env + per_env // 500 + 2
     args.total_timesteps = 21 * 3000  # capped at what the run fills
-    assert mrq.replay_capacity(args, 21, [500], 5) == 3000 + 6 + 2
-    # the shortest episodes end most often: a record for each of their last observations
-    assert mrq.replay_capacity(args, 21, [100, 500], 5) == 3000 + 30 + 2
+    assert capacity(dmc) == 3000 + 6 + 2
+    # the shortest episodes (pygame-landing's 200 steps) end most often: a record for each last observation
+    assert capacity(mixed) == 3000 + 15 + 2
     args.total_timesteps = 21 * 100  # but at least one whole episode (an episode never overwrites itself)
-    assert mrq.replay_capacity(args, 21, [500], 5) == 502
+    assert capacity(dmc) == 502
+    assert capacity(dmc, saved=777) == 777  # a resume keeps its checkpoint's rings
     args.buffer_size = 21 * 499
     with pytest.raises(ValueError, match="--buffer-size"):
-        mrq.replay_capacity(args, 21, [500], 5)
+        capacity(dmc)
 
 
 def test_buffer_that_does_not_fit_fails_before_any_env_is_built(monkeypatch, capsys):
@@ -504,7 +518,7 @@ def test_single_task_original_preset_has_mrq_own_networks():
     multi = make_args("--preset", "original", "--model-size", "base", num_tasks=2)
     assert not multi.native_shapes
     with pytest.raises(ValueError, match="one task"):
-        mrq.resolve_shapes(make_args("--native-shapes", "True"), ["a", "b"])
+        make_args("--native-shapes", "True", num_tasks=2)
 
 
 def test_embedding_choices_are_the_envs_encoders():
@@ -658,10 +672,12 @@ def test_smoke_multitask_run_and_resume(tmp_path, capsys):
     assert (run / "checkpoints" / "latest.pt").exists() and (run / "checkpoints" / "step_2400.pt").exists()
     config = json.loads((run / "config.json").read_text())
     assert config["args"]["preset"] == "mmbench" and config["args"]["target_update"] == "ema"
-    assert config["args"]["num_q"] == 3 and config["resolved_tasks"] == SMOKE_TASKS
-    assert config["task_embedding"] == {"encoder": "mmbench", "dim": 512}
+    assert config["args"]["num_q"] == 3 and config["tasks"] == SMOKE_TASKS
+    assert config["args"]["embedding"] == "mmbench" and not config["args"]["native_shapes"]
     assert config["network_io"] == {"obs": 128, "action": 16, "task": 512}
-    assert config["replay"]["sampling"] == "episodes" and config["replay"]["device"] == "cpu"
+    assert config["args"]["sampling"] == "episodes" and config["args"]["device"] == "cpu"  # auto, resolved
+    record = 4 * (39 + 6 + 1) + 3  # the widest obs and action, the reward, 3 flags
+    assert config["replay_bytes"] == 3 * config["records_per_env"] * record
     # the replay buffer is in latest.pt only; step_N.pt has everything else
     latest, step = (
         torch.load(run / "checkpoints" / f, weights_only=False) for f in ("latest.pt", "step_2400.pt")
@@ -682,7 +698,7 @@ def test_smoke_multitask_run_and_resume(tmp_path, capsys):
     assert p.stdout.strip().splitlines()[-1].startswith("final: step=3000")
     assert [r["step"] for r in read_csv(run / "eval.csv")][-4:] == ["2400"] + ["3000"] * 3
     ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
-    assert ckpt["global_step"] == 3000 and 88 <= ckpt["agent"]["updates"] <= 91  # 0.05 x (3000 - 1200)
+    assert ckpt["counters"]["global_step"] == 3000 and 88 <= ckpt["agent"]["updates"] <= 91  # 0.05 x 1800
     first_probe = torch.load(run / "checkpoints" / "step_2400.pt", weights_only=False)["probe"]
     assert torch.equal(ckpt["probe"]["obs"], first_probe["obs"])  # the resumed run kept its probe set
     assert [r["step"] for r in read_csv(run / "train.csv") if r["srank_zs"] != ""] == ["1200", "2400", "3000"]
@@ -706,10 +722,6 @@ def test_original_preset_values_in_config(tmp_path):
     assert "task embedding: none (0-d)" in p.stdout
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["network_io"] == {"obs": 5, "action": 1, "task": 0}
-    assert (
-        config["task_embedding"] == {"encoder": "none", "dim": 0}
-        and config["replay"]["sampling"] == "windows"
-    )
     a = config["args"]
     expected = dict(mrq.PRESETS["original"], batch_size=16, learning_starts=300, target_update_freq=10,
                     total_timesteps=400)  # fmt: skip
@@ -813,25 +825,24 @@ def test_bad_input_in_a_real_process_has_no_traceback():
 def test_mismatched_checkpoint_exits_2(tmp_path, capsys):
     ckpt = tmp_path / "fake.pt"
     args = vars(make_args("--tasks", "cartpole-balance", num_tasks=1))
-    ok = dict(format=mrq.CHECKPOINT_FORMAT, args=args, tasks=["cartpole-balance"], buffer={"capacity": 600})
-    padded_512 = dict(obs=128, action=16, task=512)
+    agent = dict(io=dict(obs=128, action=16, task=512))
+    ok = dict(format=mrq.CHECKPOINT_FORMAT, args=args, tasks=["cartpole-balance"], world_size=1, agent=agent)
+    ok |= dict(buffer={"capacity": 600})
     cases = [
-        (dict(ok, args=args | {"model_size": "large"}), "model-size"),
+        (dict(ok, args=args | {"model_size": "large"}), "--model-size large"),
         (dict(ok, tasks=["walker-walk"]), "walker-walk"),
         (
             dict(ok, args=args | {"embedding": "minilm"}),
             "--embedding minilm",
         ),  # made before mmbench was the default
-        (dict(ok, network_io=dict(padded_512, task=384)), "'task': 384"),  # an encoder of another width
-        ({k: v for k, v in ok.items() if k != "format"}, "older mrq_multitask.py"),
+        (dict(ok, args=args | {"envs_per_task": 2}), "--envs-per-task 2"),
+        (dict(ok, agent=dict(io=dict(agent["io"], task=384))), "'task': 384"),  # an encoder of another width
+        (dict(ok, format=2), "no checkpoint of this version"),  # written by an older mrq_multitask.py
         ({k: v for k, v in ok.items() if k != "buffer"}, "latest.pt"),  # a step_N.pt cannot resume
-        (
-            dict(ok, buffer=[ok["buffer"]]),
-            "every rank's replay",
-        ),  # torchrun's latest.pt before the rank files
+        (dict(ok, world_size=2), "torchrun --nproc-per-node 2"),
     ]
     for saved, needle in cases:
-        torch.save(dict({"network_io": padded_512}, **saved), ckpt)
+        torch.save(saved, ckpt)
         with pytest.raises(SystemExit) as e:
             mrq.main(["--tasks", "cartpole-balance", "--model-size", "small", "--checkpoint", str(ckpt)])
         lines = capsys.readouterr().err.strip().splitlines()
@@ -959,7 +970,8 @@ def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, ca
         lines = capsys.readouterr().err.strip().splitlines()
         assert e.value.code == 2 and len(lines) == 1 and needle in lines[0], lines
         # then a rank file of another step than latest.pt's 600
-        torch.save(dict(torch.load(moved, weights_only=False), global_step=400), rank1_file)
+        rank1 = torch.load(moved, weights_only=False)
+        torch.save(dict(rank1, counters=dict(rank1["counters"], global_step=400)), rank1_file)
     monkeypatch.delenv("RANK")
     monkeypatch.delenv("LOCAL_RANK")
     monkeypatch.delenv("WORLD_SIZE")
@@ -972,7 +984,7 @@ def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, ca
 
 def test_batch_size_must_divide_among_the_processes():
     args = make_args("--tasks", *DDP_TASKS, "--batch-size", "33")
-    with pytest.raises(ValueError, match="--batch-size must be divisible by the 2 processes"):
+    with pytest.raises(ValueError, match="--batch-size 33 does not divide among 2 processes"):
         mrq.validate(args, mrq.Dist(world_size=2))
 
 
@@ -1028,7 +1040,7 @@ def equivalence_update(flags: tuple[str, ...], rank: int | None) -> dict:
     agent, buf, starts = equivalence_setup(flags, rank)
     buf.sample_starts = lambda batch_size, n=1: starts.expand(n, -1)
     agent.update(buf)
-    return dict(tensors=[t.detach().clone() for t in agent.state_tensors()], max_priority=buf.max_priority)
+    return dict(tensors=[t.detach().clone() for t in state_tensors(agent)], max_priority=buf.max_priority)
 
 
 EQUIVALENCE_CASES = {
@@ -1057,7 +1069,7 @@ def test_distributed_update_equals_single_process_update(tmp_path):
     for name, flags in EQUIVALENCE_CASES.items():
         single = equivalence_update(flags, None)
         ranks = [torch.load(tmp_path / f"{name}_{r}.pt") for r in range(2)]
-        before = equivalence_setup(flags, None)[0].state_tensors()
+        before = state_tensors(equivalence_setup(flags, None)[0])
         assert any(
             not torch.equal(x, y) for x, y in zip(single["tensors"], before, strict=True)
         )  # it updated
@@ -1176,10 +1188,9 @@ def test_rgb_run_video_replay_width_and_frozen_encoder(tiny_dinov2, tmp_path, mo
     assert [(r["step"], r["task"]) for r in rows] == [("420", t) for t in RGB_TASKS]
     config = json.loads((run / "config.json").read_text())
     encoder = loaded[0]
-    assert config["vision"] == dict(model=str(tiny_dinov2), parameters=encoder.num_parameters, feature_dim=32,
-                                    frame_stack=1, input_dim=32, dtype="float32")  # fmt: skip
+    assert config["args"]["vision_model"] == str(tiny_dinov2) and encoder.feature_dim == 32
     assert config["network_io"] == {"obs": 128, "action": 16, "task": 512, "rgb": 32}
-    assert config["replay"]["obs_width"] == width and config["replay"]["record_bytes"] == record
+    assert config["replay_bytes"] == 2 * config["records_per_env"] * record
     # the replay stores features, not pixels: [state, features] per record, the first one the reset frame's
     buffer = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)["buffer"]
     assert buffer["obs"].shape[0] == 2 and buffer["obs"].shape[-1] == width
@@ -1229,9 +1240,8 @@ def test_state_run_capture_video_every_second_evaluation(tmp_path):
     assert sorted(os.listdir(tmp_path / "videos" / "pygame-landing")) == ["step_0.mp4", "step_200.mp4"]
     assert [r["step"] for r in read_csv(tmp_path / "eval.csv")] == ["0", "100", "200"]
     config = json.loads((tmp_path / "config.json").read_text())
-    assert (
-        config["vision"] is None and "rgb" not in config["network_io"] and config["replay"]["obs_width"] == 7
-    )
+    record = 4 * (7 + 2 + 1) + 3  # pygame-landing's obs and action, the reward, 3 flags
+    assert "rgb" not in config["network_io"] and config["replay_bytes"] == config["records_per_env"] * record
     import imageio
 
     frames = imageio.v2.mimread(tmp_path / "videos" / "pygame-landing" / "step_0.mp4", format="FFMPEG")
@@ -1296,7 +1306,7 @@ def assert_same_trace(expected, got, rtol):
 
 def state_pointers(agent) -> dict[str, int]:
     """Addresses of every tensor the update changes: weights and targets, scales, optimiser states, metrics."""
-    ptrs = {f"state {i}": t.data_ptr() for i, t in enumerate(agent.state_tensors())}
+    ptrs = {f"state {i}": t.data_ptr() for i, t in enumerate(state_tensors(agent))}
     for name in ("encoder_opt", "value_opt", "policy_opt"):
         for i, state in enumerate(getattr(agent, name).state.values()):
             ptrs |= {f"{name} {i} {k}": v.data_ptr() for k, v in state.items() if isinstance(v, torch.Tensor)}
@@ -1309,11 +1319,11 @@ def test_update_changes_its_state_in_place(preset):
     `self.policy_scale = new`, would stay frozen in the captured graph)."""
     agent, buf = two_task_agent("--preset", preset, "--target-update-freq", "2")
     agent.update(buf)  # the optimisers create their state
-    before, values = state_pointers(agent), [t.clone() for t in agent.state_tensors()]
+    before, values = state_pointers(agent), [t.clone() for t in state_tensors(agent)]
     for _ in range(3):  # under original: a period start with its hard copy and encoder burst
         agent.update(buf)
     assert state_pointers(agent) == before
-    changed = [not torch.equal(a, b) for a, b in zip(values, agent.state_tensors(), strict=True)]
+    changed = [not torch.equal(a, b) for a, b in zip(values, state_tensors(agent), strict=True)]
     assert sum(changed) > len(changed) // 2  # the updates did change them
     # the target updates ran outside autograd: the targets stay leaves with no history
     assert all(t.is_leaf and t.grad_fn is None and not t.requires_grad for t in agent.target_params)
@@ -1363,7 +1373,7 @@ def test_compiled_update_matches_eager_on_fixed_batches(backend, preset, monkeyp
     assert_same_trace(expected, got, rtol=1e-4)
     # Adam divides by the root of tiny second moments: a last-bit difference of a near-zero gradient moves its
     # weight by up to lr per step, so weights compare at lr-sized tolerance
-    for a, b in zip(eager.state_tensors(), compiled.state_tensors(), strict=True):
+    for a, b in zip(state_tensors(eager), state_tensors(compiled), strict=True):
         assert torch.allclose(a, b, atol=3 * eager.args.lr, rtol=1e-4)
     obs, task = torch.randn(4, 128), torch.tensor([0, 1, 0, 1])
     assert torch.allclose(eager.act(obs, task, False), compiled.act(obs, task, False), atol=1e-5)
@@ -1376,7 +1386,7 @@ def test_bf16_autocast_trains_in_float32_weights():
     assert all(np.isfinite(v) for row in b for v in row.values())
     assert a[0]["encoder_loss"] != b[0]["encoder_loss"]  # the forward passes did run in bf16
     assert b[0]["encoder_loss"] == pytest.approx(a[0]["encoder_loss"], rel=0.05)
-    assert all(p.dtype == torch.float32 for p in bf16.state_tensors())
+    assert all(p.dtype == torch.float32 for p in state_tensors(bf16))
     assert bf16.act(torch.randn(2, 128), torch.tensor([0, 1]), True).dtype == torch.float32
 
 
@@ -1398,7 +1408,7 @@ def test_cuda_compiled_and_captured_updates_match_eager(preset, mode, monkeypatc
     fast, buf_f = two_task_agent(*flags, *GPU_MODES[mode], device=CUDA)
     with torch._inductor.config.patch(fallback_random=True):
         assert_same_trace(update_trace(eager, buf, 10), update_trace(fast, buf_f, 10), rtol=1e-3)
-    for a, b in zip(eager.state_tensors(), fast.state_tensors(), strict=True):
+    for a, b in zip(state_tensors(eager), state_tensors(fast), strict=True):
         assert torch.allclose(a, b, atol=3 * eager.args.lr, rtol=1e-3)
     obs, task = torch.randn(4, 128, device=CUDA), torch.tensor([0, 1, 0, 1], device=CUDA)
     for _ in range(5):  # warm-up, capture, replays

@@ -10,6 +10,7 @@ import re
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -515,13 +516,12 @@ def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
         global_step=8, num_updates=1, utd_tokens=0.0, wallclock=lambda: 0.0, train_scores=[], probe=None
     )
     run = SimpleNamespace(
-        dist=nm.SINGLE_PROCESS, agent=agent, buffer=buf, run_dir=tmp_path, config={}, **counters
+        args=small_args(), tasks=["t"] * 21, dist=nm.SINGLE_PROCESS, agent=agent, buffer=buf, run_dir=tmp_path
     )
-    run.capacity = 500_000
-    nm.save(run)  # what the training loop writes, here without the loop
+    nm.save(SimpleNamespace(**vars(run), **counters))  # what the training loop writes, here without the loop
     step_state, latest_state = (torch.load(tmp_path / "checkpoints" / f, weights_only=False) for f in FILES)
     step_bytes, latest_bytes = (os.path.getsize(tmp_path / "checkpoints" / f) for f in FILES)
-    assert "buffer" not in step_state and "train_scores" not in step_state
+    assert "buffer" not in step_state and "buffer" in latest_state
     assert latest_bytes - step_bytes >= buf.nbytes
     assert step_bytes < 0.2 * latest_bytes, (step_bytes, latest_bytes)
 
@@ -735,28 +735,32 @@ def test_smoke_two_tasks_with_planning(smoke_run):
     assert list(features["task_names"]) == tasks
     assert torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)["probe"][0].shape[0] == 128
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["mpc"] and config["num_samples"] == 16 and config["horizon"] == 3 and "versions" in config
+    flags = config["args"]  # every flag, the defaults that depend on the tasks resolved
+    assert flags["mpc"] and flags["num_samples"] == 16 and flags["horizon"] == 3 and "versions" in config
+    assert flags["learning_starts"] == 1000 and flags["save_every"] == 5000 and config["tasks"] == tasks
     # MMBench's own task vectors by default, announced at start and recorded
-    assert "task embedding: mmbench (512-d)" in res.stdout
-    assert config["embedding"] == "mmbench" and config["embedding_dim"] == 512
+    assert "mmbench task embedding (512-d)" in res.stdout
+    assert flags["embedding"] == "mmbench" and config["embedding_dim"] == 512
     # the replay's size and device are printed; observations stored at the mixture's native size (cartpole 5,
     # pendulum 3), and episode-uniform sampling is the default
     buffer_bytes = nm.replay_bytes(2000, np.array([500, 500]), 5, 1)
     assert f"replay: 2,000 transitions, {buffer_bytes:,} bytes" in res.stdout and "on cpu" in res.stdout
-    assert config["buffer_bytes"] == buffer_bytes and config["sampling"] == "episodes"
-    # step_N.pt: networks, optimizers, scale and counters; latest.pt adds the replay and the resume state
+    assert config["replay_bytes"] == buffer_bytes and flags["sampling"] == "episodes"
+    # step_N.pt: networks, optimizers, scale, counters, RNG states and probe; latest.pt adds the replay
     latest, step = run_dir / "checkpoints" / "latest.pt", run_dir / "checkpoints" / "step_2000.pt"
     assert latest.exists() and step.exists()
     step_state, latest_state = (torch.load(f, weights_only=False) for f in (step, latest))
-    assert {"buffer", "rng", "probe"}.isdisjoint(step_state) and {"agent", "global_step"} <= set(step_state)
+    assert "buffer" not in step_state and set(step_state) == set(latest_state) - {"buffer"}
+    assert {"format", "args", "tasks", "world_size", "agent", "counters", "rng", "probe"} == set(step_state)
     print(f"checkpoint sizes: step_2000.pt {step.stat().st_size:,} B, latest.pt {latest.stat().st_size:,} B")
     # a tiny run's replay is small next to the networks (2,000 records of 7 floats), so the sizes are checked by
-    # what each file holds: step_N.pt is the agent's state and a few counters, latest.pt adds the whole replay
+    # what each file holds: step_N.pt is the agent's state, probe and a few counters, latest.pt adds the replay
     agent_bytes = io.BytesIO()
-    torch.save(step_state["agent"], agent_bytes)
+    torch.save((step_state["agent"], step_state["probe"]), agent_bytes)
     assert step.stat().st_size < agent_bytes.tell() + 50_000
     replay_bytes = sum(x.nbytes for x in latest_state["buffer"].values() if isinstance(x, torch.Tensor))
-    assert replay_bytes >= 4 * 7 * 2 * 1002 and latest.stat().st_size - step.stat().st_size >= replay_bytes
+    stored = [sum(r.file_size for r in zipfile.ZipFile(f).infolist()) for f in (latest, step)]  # no padding
+    assert replay_bytes >= 4 * 7 * 2 * 1002 and stored[0] - stored[1] >= replay_bytes
     assert list(run_dir.glob("events.out.tfevents*"))
 
 
@@ -804,22 +808,25 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
 
     junk = tmp_path / "junk.pt"
     junk.write_text("not a checkpoint")
-    untagged = tmp_path / "untagged.pt"  # as written before the [x, a, e] first-layer layout
+    older = tmp_path / "older.pt"  # as written by an earlier layout of the checkpoints
     state = torch.load(ckpt, weights_only=False)
-    del state["layout"]
-    torch.save(state, untagged)
-    other_dim = tmp_path / "other_dim.pt"  # same encoder name, vectors of another size
+    del state["format"]
+    torch.save(state, older)
+    other_dim = tmp_path / "other_dim.pt"  # same encoder name, vectors of another size (384 instead of 512)
     state = torch.load(ckpt, weights_only=False)
-    state["config"]["embedding_dim"] = 384
+    state["agent"]["model"]["encoder.0.0.weight"] = state["agent"]["model"]["encoder.0.0.weight"][:, :-128]
     torch.save(state, other_dim)
     bad_resumes = [
-        (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--embedding", "onehot"], "embedding='mmbench'"),
-        (["--tasks", *tasks, "--checkpoint", str(other_dim), *TINY], "embedding_dim=384"),
+        (
+            ["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--embedding", "onehot"],
+            "checkpoint was made with --embedding mmbench, this run has onehot; pass --embedding mmbench",
+        ),
+        (["--tasks", *tasks, "--checkpoint", str(other_dim), *TINY], "size mismatch for encoder.0.0.weight"),
         (["--tasks", *tasks, "--checkpoint", step_ckpt, *TINY], "latest.pt"),  # resume needs the replay
         (["--tasks", "walker-walk", "--checkpoint", ckpt, *TINY], "tasks"),  # other tasks
-        (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--model-size", "base"], "model_size"),
+        (["--tasks", *tasks, "--checkpoint", ckpt, *TINY, "--model-size", "base"], "--model-size small"),
         (["--tasks", *tasks, "--checkpoint", str(junk), *TINY], "not a newt_multitask checkpoint"),
-        (["--tasks", *tasks, "--checkpoint", str(untagged), *TINY], "older newt_multitask.py"),
+        (["--tasks", *tasks, "--checkpoint", str(older), *TINY], "older newt_multitask.py; start a new run"),
     ]
     for argv, needle in bad_resumes:
         res = run_script(*argv)
@@ -881,11 +888,12 @@ def test_torchrun_two_processes(torchrun_run):
     lines = res.stdout.strip().splitlines()
     assert lines[-1].startswith("final: step=1000 avg_score=")
     assert sum(line.startswith("newt: ") for line in lines) == 1  # the other rank prints nothing
-    assert "replay per rank: 500 of 1,000 transitions on rank 0 (1 of 2 envs)" in res.stdout
+    assert "newt: 2 tasks, 2 envs in 2 processes" in res.stdout
+    assert "replay: 500 of 1,000 transitions on rank 0" in res.stdout
     rows = read_csv(run_dir / "eval.csv")
     assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in (0, 1000) for t in tasks]
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["world_size"] == 2 and config["learning_starts"] == 200
+    assert config["world_size"] == 2 and config["args"]["learning_starts"] == 200
     train = read_csv(run_dir / "train.csv")
     assert any(r["value_loss"] for r in train) and [int(r["step"]) for r in train if r["srank_z"]] == [1000]
     files = sorted(f.name for f in run_dir.iterdir() if not f.name.startswith("events.out"))
@@ -900,7 +908,7 @@ def test_torchrun_two_processes(torchrun_run):
         for f in ("latest.pt", "latest.rank1.pt", "step_1000.pt")
     )
     assert latest["world_size"] == latest1["world_size"] == step["world_size"] == 2 and "buffer" not in step
-    assert latest["global_step"] == latest1["global_step"] == 1000
+    assert latest["counters"]["global_step"] == latest1["counters"]["global_step"] == 1000
     assert [f["buffer"]["layout"]["T"] for f in (latest, latest1)] == [[500], [500]]  # one env per rank
     assert latest["probe"][0].shape[0] == 64 and latest1["probe"][0].shape[0] == 32  # gathered / its own
     assert "update_rng" in latest["agent"]
@@ -930,7 +938,7 @@ def test_torchrun_resume_and_single_process_use(torchrun_run, tmp_path, capsys, 
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=1100")
     assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [0, 0, 1000, 1000, 1100, 1100]
-    assert torch.load(ckpt, weights_only=False)["global_step"] == 1100
+    assert torch.load(ckpt, weights_only=False)["counters"]["global_step"] == 1100
 
     def resume_from(path):
         flags = ["--checkpoint", str(path), "--total-timesteps", "2000", "--device", "cpu"]
@@ -946,7 +954,7 @@ def test_torchrun_resume_and_single_process_use(torchrun_run, tmp_path, capsys, 
         mp.setattr(nm.envs, "make_multitask_env", lambda *a, **k: pytest.fail("an env was built"))
         assert "latest.rank1.pt' does not exist" in main_error(resume_from(lone / "latest.pt"), capsys)
         other = torch.load(ckpt.with_name("latest.rank1.pt"), weights_only=False)
-        other["global_step"] = 500  # as if left from an earlier save
+        other["counters"]["global_step"] = 500  # as if left from an earlier save
         torch.save(other, lone / "latest.rank1.pt")
         assert "is of step 500" in main_error(resume_from(lone / "latest.pt"), capsys)
 
@@ -1158,22 +1166,20 @@ def rgb_run(tiny_dinov2, tmp_path_factory):
 def test_rgb_smoke_run(rgb_run, tiny_dinov2, capsys):
     run_dir, stdout, encoder = rgb_run
     assert stdout.strip().splitlines()[-1].startswith("final: step=200 avg_score=")
-    assert "observations: rgb: state (11 of 128 dims) + 1 x 32-d CLS features" in stdout
+    assert f"observations: state + 1 x 32-d CLS features of {tiny_dinov2}" in stdout
     # reacher: 11 state floats + 32 feature floats, 2 action dims, 1 reward -> 46 floats per transition
-    assert "184 bytes per transition (43 observation floats, 32 of them image features)" in stdout
+    assert "43 floats per observation (32 of them image features)" in stdout
     rows = read_csv(run_dir / "eval.csv")
     assert [int(r["step"]) for r in rows] == [0, 100, 200] and all(0 <= float(r["score"]) <= 1 for r in rows)
     assert any(r["value_loss"] for r in read_csv(run_dir / "train.csv"))  # updates happened
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["obs"] == "rgb" and config["vision_model_name"] == str(tiny_dinov2)
-    assert (
-        config["vision_feature_dim"] == 32 and config["vision_num_parameters"] == encoder.num_parameters > 0
-    )
-    assert config["bytes_per_transition"] == 184
+    assert config["args"]["obs"] == "rgb" and config["vision"]["name"] == str(tiny_dinov2)
+    assert config["vision"]["feature_dim"] == 32 and config["vision"]["params"] == encoder.num_parameters > 0
+    assert config["replay_bytes"] == nm.replay_bytes(200, np.array([50]), 43, 2)  # 184 bytes per transition
     # the replay stores features, not pixels
     latest = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
     assert latest["buffer"]["obs"].shape[1] == 43 and latest["buffer"]["layout"]["dims"] == [11, 2, 32]
-    assert latest["config"]["vision_feature_dim"] == 32
+    assert latest["agent"]["model"]["encoder.0.0.weight"].shape[1] == 128 + 32 + 512  # [s, f, e]
     # the frozen encoder's weights are those of the folder after the updates
     fresh = nm.envs.VisionEncoder(str(tiny_dinov2), device="cpu")
     for a, b in zip(encoder.model.parameters(), fresh.model.parameters(), strict=True):
@@ -1189,7 +1195,9 @@ def test_rgb_smoke_run(rgb_run, tiny_dinov2, capsys):
     assert frames.shape == (50, 224, 224, 3) and frames.std() > 0
     # a checkpoint of an rgb run refuses a state run (one line, before any env)
     argv = ["--tasks", "mujoco-reacher", "--checkpoint", str(run_dir / "checkpoints" / "latest.pt"), *TINY]
-    assert "checkpoint has obs='rgb', this run 'state'; pass --obs rgb" in main_error(argv, capsys)
+    assert "checkpoint was made with --obs rgb, this run has state; pass --obs rgb" in main_error(
+        argv, capsys
+    )
 
 
 def test_capture_video_of_a_state_run(tmp_path, capsys):
@@ -1204,12 +1212,12 @@ def test_capture_video_of_a_state_run(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.strip().splitlines()[-1].startswith("final: step=0")
     assert ("TensorBoard's add_video needs moviepy" in out) != nm.tensorboard_video_available()
-    assert "image features" not in out and "observations: rgb" not in out
+    assert "image features" not in out and "observations:" not in out
     for task, length in [("mujoco-reacher", 50), ("pygame-landing", 200)]:
         assert [p.name for p in (run_dir / "videos" / task).iterdir()] == ["step_0.mp4"]
         frames = np.stack(imageio.mimread(str(run_dir / "videos" / task / "step_0.mp4"), format="FFMPEG"))
         assert frames.shape == (length, 224, 224, 3)
-    assert json.loads((run_dir / "config.json").read_text())["vision_model_name"] is None
+    assert json.loads((run_dir / "config.json").read_text())["vision"] is None
     if nm.tensorboard_video_available():  # the same episode as a TensorBoard video (a GIF image summary)
         from tensorboard.backend.event_processing import event_accumulator
 
@@ -1372,8 +1380,8 @@ def test_bf16_smoke_run(tmp_path):
     assert res.stdout.strip().splitlines()[-1].startswith("final: step=400 avg_score=")
     rows = [r for r in read_csv(run_dir / "train.csv") if r["value_loss"]]
     assert rows and all(np.isfinite(float(rows[-1][k])) for k in nm.TRAIN_METRICS)
-    config = json.loads((run_dir / "config.json").read_text())
-    assert config["bf16"] and config["matmul_precision"] == "medium" and not config["cudagraphs"]
+    flags = json.loads((run_dir / "config.json").read_text())["args"]
+    assert flags["bf16"] and flags["matmul_precision"] == "medium" and not flags["cudagraphs"]
 
 
 @pytest.mark.gpu

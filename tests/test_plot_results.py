@@ -87,6 +87,32 @@ def test_seeds_of_one_setting_are_pooled(tmp_path):
     assert sorted(len(m) for m in groups.values()) == [1, 1, 2]
 
 
+def test_score_vs_data_pools_seeds_per_budget(tmp_path):
+    """Data scaling: runs that differ only in --total-timesteps, one point per budget, seeds pooled into a CI."""
+    finals = {
+        ("mrq_multitask", 1000, 0): 0.4,
+        ("mrq_multitask", 1000, 1): 0.6,
+        ("mrq_multitask", 4000, 0): 0.8,
+        ("mrq_multitask", 4000, 1): 0.9,
+        ("newt_multitask", 1000, 0): 0.3,
+        ("newt_multitask", 4000, 0): 0.5,
+    }
+    for (algo, budget, seed), final in finals.items():
+        config = {"exp_name": algo, "suite": "dmcontrol", "total_timesteps": budget, "seed": seed}
+        _write_run(tmp_path / "runs" / f"{algo}__{budget}__{seed}", config, [0.0, 0.1, final])
+    runs = plot_results.find_runs([tmp_path / "runs"])
+    points = {algo: p for (algo, _), p in plot_results.scaling_points(runs, "total_timesteps").items()}
+    values, mean, low, high = points["mrq_multitask"]
+    assert values == [1000, 4000]
+    np.testing.assert_allclose(mean, [0.5, 0.85])
+    assert low[0] < 0.5 < high[0] and 0.4 <= low[0] and high[0] <= 0.6
+    np.testing.assert_allclose(points["newt_multitask"][1:], [[0.3, 0.5]] * 3)  # one seed: no interval
+    written = []
+    (tmp_path / "figures").mkdir()
+    plot_results.plot_scaling(runs, "total_timesteps", tmp_path / "figures", written)
+    assert [p.name for p in written] == ["score_vs_data.png", "score_vs_data.pdf"]
+
+
 def test_bootstrap_band_brackets_the_mean():
     samples = np.array([[0.0, 1.0], [1.0, 1.0], [2.0, 1.0]])
     mean, lo, hi = plot_results.bootstrap_band(samples)

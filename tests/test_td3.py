@@ -125,7 +125,7 @@ def test_two_members_are_distinct_or_both_for_a_twin_critic():
 
 def test_critic_members_are_the_full_ensembles_rows():
     torch.manual_seed(0)
-    critic = td3.CriticEnsemble(8, 32, 2, 5, td3.NUM_BINS)
+    critic = td3.CriticEnsemble(128 + 8 + 16, 32, 2, 5, td3.NUM_BINS)
     critic.apply(td3.init_weights)
     x = torch.randn(16, 128 + 8 + 16)
     members = torch.tensor([3, 1])
@@ -242,8 +242,10 @@ def test_parameter_counts_match_mrq_within_two_percent():
     assert td3.mrq_param_count("base", 384, feature_dim=64) == 5_149_295
     for size, cfg in td3.MODEL_SIZES.items():
         with torch.device("meta"):
-            actor = td3.Actor(512, cfg["hidden_dim"], cfg["num_layers"])
-            critic = td3.CriticEnsemble(512, cfg["hidden_dim"], cfg["num_layers"], cfg["num_q"], td3.NUM_BINS)
+            actor = td3.mlp(128 + 512, cfg["hidden_dim"], cfg["num_layers"], 16)
+            critic = td3.CriticEnsemble(
+                128 + 512 + 16, cfg["hidden_dim"], cfg["num_layers"], cfg["num_q"], 101
+            )
         ours = sum(p.numel() for m in (actor, critic) for p in m.parameters())
         assert abs(ours / td3.mrq_param_count(size, 512) - 1) < 0.02, size
 
@@ -257,10 +259,8 @@ def test_quantiles_equal_torch_quantile():
     g = torch.Generator().manual_seed(0)
     for n in (1, 2, 3, 20, 64, 101, 1000, 1024, 4096):
         x = torch.randn(n, generator=g) * 10
-        low, high = td3.quantiles(x, td3.Q_SCALE_QUANTILES)
-        assert torch.equal(
-            torch.stack([low, high]), torch.quantile(x, torch.tensor(td3.Q_SCALE_QUANTILES))
-        ), n
+        low, high = td3.quantiles(x, (0.05, 0.95))  # the running scale's P5 / P95
+        assert torch.equal(torch.stack([low, high]), torch.quantile(x, torch.tensor([0.05, 0.95]))), n
     x = torch.randn(333, generator=g)
     for q in (0.0, 0.3, 0.5, 0.99, 1.0):
         assert torch.equal(td3.quantiles(x, (q,))[0], torch.quantile(x, q)), q
@@ -292,9 +292,8 @@ def test_update_changes_every_state_tensor_in_place():
     batch = make_batch()
     agent.update(batch)  # an actor step: both optimizers now hold their state
     before, scale = state_pointers(agent), agent.q_scale.clone()
-    assert sum(k.startswith("actor_opt.") for k in before) == 3 * len(
-        agent.actor_params
-    )  # step, exp_avg(_sq)
+    num_actor_params = len(list(agent.actor.parameters()))
+    assert sum(k.startswith("actor_opt.") for k in before) == 3 * num_actor_params  # step, exp_avg(_sq)
     for i in range(4):  # critic-only and actor steps
         agent.update(make_batch(seed=i))
         agent.act(batch["obs"][:4], batch["task"][:4], explore=True)
@@ -346,7 +345,10 @@ def test_bf16_autocast_keeps_weights_gradients_and_optimizer_state_float32():
     metrics = agent.update(batch)
     assert all(torch.isfinite(v) for v in metrics.values()) and "policy_loss" in metrics
     assert not same(before, params(agent.actor) + params(agent.critic))
-    tensors = [*agent.parameters(), *(p.grad for p in agent.actor_params + agent.critic_params)]
+    tensors = [
+        *agent.parameters(),
+        *(p.grad for p in [*agent.actor.parameters(), *agent.critic.parameters()]),
+    ]
     tensors += [
         v for opt in (agent.actor_opt, agent.critic_opt) for st in opt.state.values() for v in st.values()
     ]
@@ -534,11 +536,23 @@ def test_resumed_optimizers_take_this_runs_capturable_flag(tmp_path):
     agent = make_agent(hidden=8, batch_size=32)
     buf = make_buffer([10, 50], horizon=3, capacity=200, obs_dim=128, steps=150)
     agent.update(buf.sample(32))
-    counters = dict(global_step=8, update_tokens=0.0, next_eval=10, next_save=10, next_log=9, elapsed=1.0)
-    state = td3.checkpoint_state({}, agent, counters) | {"buffer": buf.state_dict()}
     graphed = make_agent(hidden=8, batch_size=32, cudagraphs=True)  # on the CPU: nothing is captured here
-    td3.resume(state, graphed, td3.ReplayBuffer(2, 200, 3, np.arange(2), 128, 2, "episodes", "cpu"))
+    graphed.load(agent.state())
     assert all(g["capturable"] for o in (graphed.actor_opt, graphed.critic_opt) for g in o.param_groups)
+
+
+def checkpoint_run(agent: td3.TD3Agent, buf: td3.ReplayBuffer, tmp_path: Path, **changes) -> td3.Run:
+    """A Run with what save / check_checkpoint / resume read, `changes` applied to its args and sizes."""
+    sizes = dict(tasks=["a", "b"], world_size=1, num_envs=2, device="cpu", task_dim=8, feature_dim=0)
+    args = td3.Args(**dict(q_horizon=3, buffer_size=9000, checkpoint="latest.pt", seed=agent.args.seed))
+    for key, value in changes.items():
+        if key in sizes:
+            sizes[key] = value
+        else:
+            setattr(args, key, value)
+    run = td3.Run(args, td3.Dist(), sizes["tasks"], torch.device("cpu"), sizes, agent, buffer=buf)
+    run.run_dir, run.start_time = tmp_path, time.time()
+    return run
 
 
 def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
@@ -547,12 +561,9 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     buf = make_buffer([10, 50], horizon=3, capacity=4500, obs_dim=128, steps=5000)  # wraps: 5,000 > 4,500
     for _ in range(3):
         agent.update(buf.sample(32))
-    config = {"tasks": ["a", "b"], "model_size": "base", "distributional": True, "embedding": "mmbench"}
-    config |= {"task_dim": 8, "q_horizon": 3, "envs_per_task": 1, "buffer_size": 9000}
-    counters = dict(global_step=80, update_tokens=0.5, next_eval=100, next_save=100, next_log=90, elapsed=1.0)
-    cpu = torch.device("cpu")
-    run = td3.Run(agent.args, td3.Dist(), ["a", "b"], cpu, 2, {}, config=config, agent=agent, buffer=buf)
-    run.counters, run.run_dir, run.start_time = counters, tmp_path, time.time()
+    counters = dict(global_step=80, update_tokens=0.5, elapsed=1.0, evaluations=1)
+    run = checkpoint_run(agent, buf, tmp_path)
+    run.counters = counters
     td3.save(run)  # what the run writes at step 80
     path, latest = tmp_path / "checkpoints" / "step_80.pt", tmp_path / "checkpoints" / "latest.pt"
     assert sorted(p.name for p in path.parent.iterdir()) == ["latest.pt", "step_80.pt"]  # no temporary left
@@ -562,30 +573,38 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     agent.update(buf.sample(32))  # the original run goes on from the saved RNG state
     expected = params(agent.actor) + params(agent.critic) + params(agent.critic_target)
 
-    td3.check_checkpoint(state, "latest.pt", config, resuming=True)
+    assert td3.check_checkpoint(state, run, resuming=True) is state
     torch.manual_seed(123)  # scrambled RNG, fresh weights and buffer: everything must come from the file
-    fresh = make_agent(hidden=8, batch_size=32)
-    fresh_buf = td3.ReplayBuffer(2, 4500, 3, np.arange(2), 128, 2, "episodes", "cpu")
-    assert td3.resume(state, fresh, fresh_buf) == counters
-    assert fresh.num_updates == 3 and np.array_equal(fresh_buf.pos, buf.pos)
+    fresh = checkpoint_run(make_agent(hidden=8, batch_size=32), None, tmp_path)
+    fresh.buffer = td3.ReplayBuffer(2, 4500, 3, np.arange(2), 128, 2, "episodes", "cpu")
+    td3.resume(fresh, state)
+    assert fresh.counters == counters
+    assert fresh.agent.num_updates == 3 and np.array_equal(fresh.buffer.pos, buf.pos)
     for k in td3.ReplayBuffer.FIELDS:
-        assert torch.equal(getattr(fresh_buf, k), getattr(buf, k)), k
-    fresh.update(fresh_buf.sample(32))
-    assert same(expected, params(fresh.actor) + params(fresh.critic) + params(fresh.critic_target))
+        assert torch.equal(getattr(fresh.buffer, k), getattr(buf, k)), k
+    fresh.agent.update(fresh.buffer.sample(32))
+    got = params(fresh.agent.actor) + params(fresh.agent.critic) + params(fresh.agent.critic_target)
+    assert same(expected, got)
 
-    td3.check_checkpoint(step_state, "step_80.pt", config, resuming=False)  # finetune / eval-only: fine
-    with pytest.raises(ValueError, match="no replay buffer.*latest.pt"):
-        td3.check_checkpoint(step_state, "step_80.pt", config, resuming=True)
+    td3.check_checkpoint(step_state, run, resuming=False)  # finetune / eval-only: fine
+    with pytest.raises(ValueError, match="no replay.*latest.pt"):
+        td3.check_checkpoint(step_state, run, resuming=True)
     mismatches = [("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384), ("obs", "rgb")]
-    for key, value in mismatches + [("frame_stack", 2), ("vision_dim", 768)]:
-        with pytest.raises(ValueError, match=key):
-            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resuming=False)
-    for key, value in (("tasks", ["a"]), ("envs_per_task", 2), ("buffer_size", 1000)):
-        with pytest.raises(ValueError, match=key):
-            td3.check_checkpoint(state, "latest.pt", {**config, key: value}, resuming=True)
+    for key, value in mismatches + [("frame_stack", 2), ("feature_dim", 768), ("distributional", False)]:
+        with pytest.raises(ValueError, match=f"made with {key}="):
+            td3.check_checkpoint(state, checkpoint_run(agent, buf, tmp_path, **{key: value}), resuming=False)
+    resume_keys = [("tasks", ["a"]), ("world_size", 2), ("envs_per_task", 2), ("buffer_size", 1000)]
+    for key, value in resume_keys + [("q_horizon", 2)]:
+        changed = checkpoint_run(agent, buf, tmp_path, **{key: value})
+        td3.check_checkpoint(state, changed, resuming=False)  # finetune / eval-only: any tasks, envs, replay
+        with pytest.raises(ValueError, match=f"made with {key}=.*or --finetune"):
+            td3.check_checkpoint(state, changed, resuming=True)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
         td3.load_checkpoint(str(tmp_path / "junk.pt"))
+    torch.save({"config": {}, "networks": {}}, tmp_path / "old.pt")  # the layout before format 2
+    with pytest.raises(ValueError, match="older td3_multitask.py; start a new run"):
+        td3.load_checkpoint(str(tmp_path / "old.pt"))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -636,7 +655,7 @@ def test_dormant_fraction_counts_planted_dead_units(network):
         net = td3.mlp(10, 32, 2, 4)
         x = torch.randn(256, 10)
     else:
-        net = td3.CriticEnsemble(8, 32, 2, 3, 4)  # in 128 + 8 + 16
+        net = td3.CriticEnsemble(128 + 8 + 16, 32, 2, 3, 4)
         x = torch.randn(256, 152)
     net.apply(td3.init_weights)
     fracs = td3.dormant_fractions(net, lambda: net(x))
@@ -715,16 +734,15 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     run_dir, proc = smoke_run
     step, score = final_line(proc)
     assert step == 3000 and 0.0 <= score <= 1.0
-    assert "task embedding: mmbench (512-d)" in proc.stdout
-    assert re.search(r"params \(small, task_dim 512\): td3 1,534,687 .*\| mrq 1,528,229", proc.stdout)
+    params = r"params \(small, mmbench task embedding 512-d, features 0\): td3 1,534,687 .*\| mrq 1,528,229"
+    assert re.search(params, proc.stdout)
     # cartpole 5 / reacher 6 / mujoco-reacher 11 obs dims, 1 / 2 / 2 action dims; 10,000 steps per env
     records = 10_000 + 10_000 // 50 + 1  # mujoco-reacher's 50-step episodes are the shortest
-    nbytes = td3.ReplayBuffer.nbytes(3, records, 11, 2)
-    assert (
-        f"replay buffer: 30,000 steps (3 envs x {records:,} records, obs 11, action 2) = {nbytes:,} bytes"
-        in proc.stdout
+    nbytes, per_record = td3.ReplayBuffer.nbytes(3, records, 11, 2), td3.ReplayBuffer.nbytes(1, 1, 11, 2)
+    replay = (
+        f"replay buffer: 30,000 steps = 3 envs x {records:,} records x {per_record} bytes (0.00 GiB) on cpu"
     )
-    assert f"on cpu; {td3.ReplayBuffer.nbytes(1, 1, 11, 2)} bytes per record" in proc.stdout
+    assert replay in proc.stdout.splitlines()
     assert "vision encoder" not in proc.stdout and not (run_dir / "videos").exists()
     rows = read_csv(run_dir / "eval.csv")
     assert list(rows[0]) == td3.EVAL_COLUMNS
@@ -764,15 +782,14 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     assert trained and all(math.isfinite(float(r["value_loss"])) and r["policy_loss"] for r in trained)
     assert int(train[-1]["updates"]) == int((3000 - 900) * 0.075)
     config = json.loads((run_dir / "config.json").read_text())
-    resolved = config["resolved"]
-    assert resolved["tasks"] == SMOKE_TASKS and config["args"]["model_size"] == "small"
-    assert config["versions"]["torch"] and resolved["learning_starts"] == 900
-    assert (resolved["embedding"], resolved["task_dim"]) == ("mmbench", 512)
-    assert resolved["buffer_size"] == 30_000 and resolved["buffer_bytes"] == nbytes
-    assert resolved["td3_params"] == 1_534_687 and resolved["mrq_params"] == 1_528_229
-    assert (
-        resolved["obs"] == "state" and resolved["network_obs_dim"] == 128 and resolved["vision_model"] is None
-    )
+    args = config["args"]  # every flag, the derived defaults resolved
+    assert config["tasks"] == SMOKE_TASKS and args["model_size"] == "small" and config["versions"]["torch"]
+    resolved = [args[k] for k in ("learning_starts", "eval_every", "save_every", "buffer_size")]
+    assert resolved == [900, 1500, 1500, 30_000]
+    assert (args["embedding"], config["task_dim"], config["feature_dim"]) == ("mmbench", 512, 0)
+    assert config["replay_records"] == records and config["replay_bytes"] == nbytes
+    assert config["td3_params"] == 1_534_687 and config["mrq_params"] == 1_528_229
+    assert config["vision_params"] is None and config["world_size"] == 1 and config["device"] == "cpu"
     files = {p.name: p.stat().st_size for p in (run_dir / "checkpoints").iterdir()}
     assert set(files) == {"step_1500.pt", "step_3000.pt", "latest.pt"}
     step_ckpt = torch.load(run_dir / "checkpoints" / "step_3000.pt", map_location="cpu", weights_only=False)
@@ -833,10 +850,8 @@ def test_smoke_windows_sampling_envs_per_task_and_matmul_precision(tmp_path):
     assert final_line(proc)[0] == 400
     config = json.loads((run_dir / "config.json").read_text())
     assert config["args"]["sampling"] == "windows" and config["args"]["matmul_precision"] == "high"
-    assert config["resolved"]["num_envs"] == 4 and config["resolved"]["embedding"] == "onehot"
-    assert (
-        config["resolved"]["buffer_size"] == 400
-    )  # the default capacity: the run's budget (>= 4 x 100 steps)
+    assert config["num_envs"] == 4 and config["args"]["embedding"] == "onehot"
+    assert config["args"]["buffer_size"] == 400  # the default capacity: the run's budget (>= 4 x 100 steps)
     train = [r for r in read_csv(run_dir / "train.csv") if r["sps"]]
     assert int(train[-1]["updates"]) == int((400 - 200) * 0.075)
     rows = read_csv(run_dir / "eval.csv")
@@ -914,9 +929,7 @@ def test_buffer_that_does_not_fit_fails_before_any_env_is_stepped(tmp_path, caps
         td3.main(argv)
     out, err = capsys.readouterr()
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "--buffer-size" in err
-    assert "free" in err and re.search(
-        r"replay buffer: 2,000,000,000 steps .* = [\d,]+ bytes \([\d.]+ GiB\) on cpu", out
-    )
+    assert "free" in err and re.search(r"replay buffer: 2,000,000,000 steps = .* \([\d.]+ GiB\) on cpu", out)
     assert not (tmp_path / "run").exists()
 
 
@@ -926,7 +939,7 @@ def test_foreign_checkpoints_exit_2(smoke_run, capsys):
     flags = ["--embedding", "minilm", "--checkpoint", str(ckpt / "latest.pt")]
     in_process_error(["--tasks", *SMOKE_TASKS, *TINY, *flags], capsys, "embedding=mmbench", "--embedding")
     flags = ["--checkpoint", str(ckpt / "step_1500.pt")]
-    in_process_error(["--tasks", *SMOKE_TASKS, *TINY, *flags], capsys, "no replay buffer", "latest.pt")
+    in_process_error(["--tasks", *SMOKE_TASKS, *TINY, *flags], capsys, "no replay", "latest.pt")
 
 
 @pytest.mark.gpu
@@ -943,7 +956,7 @@ def test_smoke_cuda(tmp_path, compile_flag):
     assert final_line(proc)[0] == 2000
     assert re.search(r"replay buffer: .* on cuda", proc.stdout)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["resolved"]["device"].startswith("cuda")
+    assert config["device"].startswith("cuda")
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -1035,12 +1048,12 @@ def test_torchrun_two_processes_train_evaluate_and_save_one_set_of_files(ddp_run
     assert final_line(proc)[0] == DDP_STEPS
     lines = proc.stdout.strip().splitlines()
     assert sum(line.startswith("params (") for line in lines) == 1  # rank 0 alone prints
-    assert re.search(r"replay per rank: 1,000 steps \(1 envs x ", proc.stdout)
+    assert re.search(r"replay per rank: 1,000 steps = 1 envs x ", proc.stdout)
     evals = range(0, DDP_STEPS + 1, DDP_EVERY)
     rows = read_csv(run_dir / "eval.csv")
     assert [(int(r["step"]), r["task"]) for r in rows] == [(s, t) for s in evals for t in DDP_TASKS]
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["resolved"]["world_size"] == 2 and config["resolved"]["num_envs"] == 2
+    assert config["world_size"] == 2 and config["num_envs"] == 2
     files = {p.name for p in run_dir.iterdir() if not p.name.startswith("events.")}
     assert files == {"checkpoints", "config.json", "eval.csv", "train.csv", "features.npz"}
     assert len(list(run_dir.glob("events.out.tfevents.*"))) == 1
@@ -1058,10 +1071,12 @@ def test_torchrun_two_processes_train_evaluate_and_save_one_set_of_files(ddp_run
 
 def agent_tensors(state: dict) -> dict[str, torch.Tensor]:
     """Every tensor of a checkpoint's agent state: networks, optimizer states, running scale, member generator."""
-    out = {f"{net}.{k}": v for net, sd in state["networks"].items() for k, v in sd.items()}
-    for name, opt in state["optimizers"].items():
-        out |= {f"{name}_opt.{i}.{k}": v for i, st in opt["state"].items() for k, v in st.items()}
-    return out | {"q_scale": state["q_scale"], "member_rng": state["member_rng"]}
+    agent, out = state["agent"], {}
+    for net in td3.TD3Agent.NETWORKS:
+        out |= {f"{net}.{k}": v for k, v in agent[net].items()}
+    for name in ("actor_opt", "critic_opt"):
+        out |= {f"{name}.{i}.{k}": v for i, st in agent[name]["state"].items() for k, v in st.items()}
+    return out | {"q_scale": agent["q_scale"], "member_rng": agent["member_rng"]}
 
 
 def test_torchrun_ranks_write_their_own_replay_and_the_same_agent(ddp_run):
@@ -1069,11 +1084,9 @@ def test_torchrun_ranks_write_their_own_replay_and_the_same_agent(ddp_run):
     agent states bit for bit equal: the ranks started from the same seed and took the same averaged steps."""
     folder = ddp_run[0] / "checkpoints"
     ranks = [torch.load(folder / name, map_location="cpu", weights_only=False) for name in LATEST_FILES]
-    assert [r["world_size"] for r in ranks] == [2, 2] and [r["buffer"]["obs"].shape[0] for r in ranks] == [
-        1,
-        1,
-    ]
-    assert ranks[0]["num_updates"] == ranks[1]["num_updates"] > 0
+    assert [r["sizes"]["world_size"] for r in ranks] == [2, 2]
+    assert [r["buffer"]["obs"].shape[0] for r in ranks] == [1, 1]
+    assert ranks[0]["agent"]["num_updates"] == ranks[1]["agent"]["num_updates"] > 0
     assert ranks[0]["counters"]["global_step"] == ranks[1]["counters"]["global_step"] == DDP_STEPS
     mine, theirs = agent_tensors(ranks[0]), agent_tensors(ranks[1])
     assert mine.keys() == theirs.keys() and len(mine) > 20
@@ -1117,13 +1130,13 @@ def test_resume_refuses_another_world_size_and_a_missing_or_mismatched_rank_file
     folder = tmp_path / "checkpoints"
     subprocess.run(["cp", "-r", str(ddp_run[0] / "checkpoints"), str(folder)], check=True)
     argv = [*DDP_ARGS, "--total-timesteps", str(DDP_RESUMED), "--checkpoint", str(folder / "latest.pt")]
-    in_process_error(argv, capsys, "written by 2 process", "--nproc-per-node 2")  # a single process
+    in_process_error(argv, capsys, "world_size=2", "--nproc-per-node")  # a single process
     monkeypatch.setenv("RANK", "1")
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("LOCAL_RANK", "1")
     rank1 = torch.load(folder / "latest.rank1.pt", map_location="cpu", weights_only=False)
     (folder / "latest.rank1.pt").unlink()
-    in_process_error(argv, capsys, "rank 1", "latest.rank1.pt", "does not exist")
+    in_process_error(argv, capsys, "latest.rank1.pt", "does not exist")
     rank1["counters"]["global_step"] = DDP_EVERY  # a rank file of another step (an interrupted save)
     torch.save(rank1, folder / "latest.rank1.pt")
     in_process_error(argv, capsys, "latest.rank1.pt", f"step {DDP_EVERY}", f"step {DDP_STEPS}")
@@ -1199,16 +1212,12 @@ def test_rgb_smoke_run_trains_on_features_and_records_them(rgb_run, tiny_dinov2)
         in proc.stdout
     )
     per_record = td3.ReplayBuffer.nbytes(1, 1, 11, 2, 64)  # 11 state dims + 2 frames of 32-d features
-    assert (
-        "obs 11 + features 64, action 2) = " in proc.stdout
-        and f"{per_record} bytes per record" in proc.stdout
-    )
-    assert re.search(r"params \(small, task_dim 512, features 64\): td3 ", proc.stdout)
-    resolved = json.loads((run_dir / "config.json").read_text())["resolved"]
-    assert resolved["obs"] == "rgb" and resolved["vision_model"] == str(tiny_dinov2)
-    assert resolved["vision_params"] == encoder.num_parameters and resolved["vision_feature_dim"] == 32
-    assert resolved["frame_stack"] == 2 and resolved["network_obs_dim"] == 128 + 64
-    assert resolved["buffer_feature_dim"] == 64 and resolved["buffer_bytes_per_record"] == per_record
+    assert re.search(f"replay buffer: .* records x {per_record} bytes", proc.stdout)
+    assert re.search(r"params \(small, mmbench task embedding 512-d, features 64\): td3 ", proc.stdout)
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["args"]["obs"] == "rgb" and config["args"]["vision_model"] == str(tiny_dinov2)
+    assert config["vision_params"] == encoder.num_parameters and config["feature_dim"] == 2 * 32
+    assert (config["obs_dim"], config["action_dim"]) == (11, 2)  # the mixture's widest native widths
     train = [r for r in read_csv(run_dir / "train.csv") if r["sps"]]
     assert int(train[-1]["updates"]) == int(40 * 0.075) and math.isfinite(float(train[-1]["value_loss"]))
     latest = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
@@ -1216,7 +1225,7 @@ def test_rgb_smoke_run_trains_on_features_and_records_them(rgb_run, tiny_dinov2)
     assert stored.shape[::2] == (2, 11 + 64)  # the replay stores features, not pixels
     assert list(count) == [50 + 1, 50 + 1]  # per env: one 50-step episode and its last observation
     assert stored[:, :51, 11:].abs().sum(-1).min() > 0  # every record has its features, the final one too
-    assert latest["config"]["obs"] == "rgb" and latest["config"]["vision_dim"] == 32
+    assert latest["args"]["obs"] == "rgb" and latest["sizes"]["feature_dim"] == 64
     # one file per task; frames: the reset frame to the one before the last step = the episode's length
     assert read_video(run_dir / "videos" / "mujoco-reacher" / "step_100.mp4").shape == (50, 224, 224, 3)
 

@@ -60,13 +60,20 @@ def test_render_default_size_and_state_unchanged():
         np.testing.assert_array_equal(obs_a, obs_b)
 
 
-def test_maniskill_render_is_not_available():
+def test_maniskill_renders_only_when_built_with_its_camera():
     try:
         env = envs.make_env("ms-push-cube", 0)
     except envs.NotAvailableError as exc:
         pytest.skip(f"ManiSkill does not build here: {exc}")
-    with pytest.raises(envs.NotAvailableError, match="state-only"):
-        env.render_rgb(SIZE)
+    with pytest.raises(envs.NotAvailableError, match="only when built with their camera"):
+        env.render_rgb(envs.RENDER_SIZE)  # state envs allocate no render target
+    env.close()
+    env = envs.make_env("ms-push-cube", 0, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render_rgb(envs.RENDER_SIZE)
+    assert frame.shape == (envs.RENDER_SIZE, envs.RENDER_SIZE, 3) and frame.std() > 0  # a scene, not a blank
+    with pytest.raises(envs.NotAvailableError, match="asked for 64 x 64"):
+        env.render_rgb(64)
     env.close()
 
 

@@ -35,10 +35,11 @@ picks for the CPU, and the reference CPU took another one than an AVX-512 Intel 
 joint velocities differ by up to 3e-3 for a step, joint positions by 1.2e-4, rewards by 1e-5).
 
 Beyond pip: SAPIEN needs a Vulkan driver even for state observations (on a CPU-only machine lavapipe, from
-`mesa-vulkan-drivers`); nothing is rendered (`render_backend="none"`). 16 of the 36 tasks and all 11 held-out
-tasks need files that ManiSkill downloads on first use (the YCB objects of the `ms-pick-<object>` and
-`ms-push-<object>` tasks, the xArm6 and ANYmal-C robots); a missing pack stops the task before anything is
-built, naming the download command. The held-out tasks of MMBench's tasks.json form the suite
+`mesa-vulkan-drivers`); state envs render nothing (`render_backend="none"`), pixel envs and
+`render_mode="rgb_array"` build MMBench's 224 x 224 human-view camera (`RENDERS_ON_REQUEST`). 16 of the 36
+tasks and all 11 held-out tasks need files that ManiSkill downloads on first use (the YCB objects of the
+`ms-pick-<object>` and `ms-push-<object>` tasks, the xArm6 and ANYmal-C robots); a missing pack stops the task
+before anything is built, naming the download command. The held-out tasks of MMBench's tasks.json form the suite
 `maniskill-heldout` (`ms-pick-wood-block`, in MMBench's wrapper table but not in tasks.json, is left out).
 """
 
@@ -261,10 +262,14 @@ def _require_vulkan() -> None:
         ) from None
 
 
+# the env builds its camera only when `render_size` asks for one (envs.MMBenchEnv with a render_mode)
+RENDERS_ON_REQUEST = True
+
+
 class Backend:
     """One ManiSkill task on the CPU simulator behind CPUGymWrapper, stepped with MMBench's action repeat."""
 
-    def __init__(self, spec: TaskSpec, seed: int):
+    def __init__(self, spec: TaskSpec, seed: int, render_size: int | None = None):
         task = TASK_TABLE[spec.name]
         require("mani_skill", PIP)
         _require_assets(task)  # before anything is built: ManiSkill would otherwise prompt on stdin or crash
@@ -278,6 +283,14 @@ class Backend:
 
         logging_utils.logger.setLevel("ERROR")  # its build-time notes ("no initial pose set for ...") per env
         kwargs = {"model_id": task.model_id} if task.env_id == "MMBench-PushYCB-v1" else {}
+        if render_size is None:  # state only: no cameras or render targets (results are identical)
+            kwargs.update(render_mode=None, render_backend="none")
+        else:  # MMBench's view (nicklashansen/newt `tdmpc2/envs/maniskill.py`), on SAPIEN's default renderer
+            kwargs.update(
+                render_mode="rgb_array",
+                human_render_camera_configs=dict(width=render_size, height=render_size),
+            )
+        self.render_size = render_size
         with warnings.catch_warnings():  # the cartpole's float64 action bounds, cast to float32 by gymnasium
             warnings.filterwarnings("ignore", message=".*precision lowered by casting to float32")
             env = gym.make(
@@ -285,8 +298,6 @@ class Backend:
                 obs_mode="state",
                 control_mode=task.control_mode,
                 num_envs=1,
-                render_mode=None,
-                render_backend="none",  # state only: no cameras or render targets (results are identical)
                 reconfiguration_freq=None,
                 sim_backend="physx_cpu",
                 **kwargs,
@@ -321,14 +332,13 @@ class Backend:
         return np.asarray(obs, dtype=np.float32), float(reward), float(info.get("success", False))
 
     def render(self, size: int = 224) -> np.ndarray:
-        """Not available: the env is built state-only (`render_backend="none"`, no cameras), which keeps SAPIEN
-        from allocating render targets in state runs. MMBench renders ManiSkill's human-view camera at 224 x 224
-        (nicklashansen/newt `tdmpc2/envs/maniskill.py`: `render_mode="rgb_array"`,
-        `human_render_camera_configs=dict(width=224, height=224)`)."""
-        raise NotAvailableError(
-            "ManiSkill tasks are built state-only here (render_backend='none'), so they cannot render frames; "
-            "pixel observations are not wired for the maniskill suite yet"
-        )
+        """The human-view camera's frame, where the env was built with one of `size` x `size` (see __init__)."""
+        if self.render_size != size:
+            raise NotAvailableError(
+                "ManiSkill tasks render only when built with their camera, at 224 x 224 (obs='rgb', or "
+                f"gymnasium.make(..., render_mode='rgb_array')); asked for {size} x {size}"
+            )
+        return np.asarray(self.env.render(), dtype=np.uint8).reshape(size, size, 3)
 
     def close(self) -> None:
         self.env.close()
