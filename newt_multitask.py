@@ -107,6 +107,8 @@ class Args:
     """--obs rgb: the frozen image encoder, a model in the local Hugging Face cache or a folder (no fetch)"""
     frame_stack: int = 1
     """--obs rgb: feature vectors stacked per env, oldest first (Newt stacks DINOv2 features, not frames; 1 as Newt)"""
+    vision_bf16: bool = False
+    """--obs rgb: run the frozen encoder under bf16 autocast (CUDA only; Newt runs it in float32)"""
     capture_video: bool = False
     """record one evaluation episode per task as runs/<run>/videos/<task>/step_N.mp4 (and to TensorBoard / wandb)"""
     video_every: int = 1
@@ -1091,8 +1093,8 @@ def main(argv: list[str] | None = None):
         fail(str(err))
     if args.eval_only:
         return teardown(run)  # which evaluates the checkpoint
-    if not args.checkpoint or args.finetune:
-        log_eval(run)  # the untrained agent
+    if args.eval_every > 0 and run.global_step == 0:  # the untrained agent (--eval-every 0: only at the end)
+        log_eval(run)
     n, device, upload = run.vec.num_envs, run.device, HostToDevice(run.device)
     obs = upload(run.vec.reset(seed=run.env_seeds(args.seed + run.global_step))[0])
     run.buffer.start(obs)
@@ -1268,7 +1270,8 @@ def setup(args: Args) -> Run:
         raise ValueError("--track needs Weights & Biases: pip install wandb")
     envs.task_embeddings(tasks, args.embedding)  # a missing model or vector fails here, before any env
     # DINOv2 in float32 on the training device, as Newt's PretrainedEncoder; missing weights: one line
-    vision = envs.VisionEncoder(args.vision_model, device=device) if args.obs == "rgb" else None
+    dtype = torch.bfloat16 if args.vision_bf16 else None  # refused off CUDA, in one line
+    vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype) if args.obs == "rgb" else None
     ckpt = read_checkpoint(args, dist, tasks) if args.checkpoint else None
     resumed = ckpt is not None and not (args.finetune or args.eval_only)
     run = build(args, dist, device, tasks, vision, ckpt["args"] if resumed else None)

@@ -1028,7 +1028,9 @@ def plan(args: Args, dist: Dist) -> tuple:
         args.eval_every = 10_000 * num_envs
     if args.save_every is None:
         args.save_every = 5 * (args.eval_every or 10_000 * num_envs)
-    dtype = torch.bfloat16 if device.type == "cuda" and args.vision_bf16 else None
+    dtype = (
+        torch.bfloat16 if args.vision_bf16 else None
+    )  # refused off CUDA, in one line (as in the other two)
     # missing weights: envs.NotAvailableError with its one line
     vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype) if args.obs == "rgb" else None
     embeddings = envs.task_embeddings(tasks, args.embedding)  # once (CLIP runs a model)

@@ -66,6 +66,12 @@ def test_unknown_task_is_one_line(script, capsys, monkeypatch):
     assert "walker-walk" in err
 
 
+@pytest.mark.parametrize("script", SCRIPTS[:3])
+def test_vision_bf16_is_refused_off_cuda_alike(script, capsys, monkeypatch):
+    argv = ["--tasks", "cartpole-balance", "--obs", "rgb", "--vision-bf16", "--device", "cpu"]
+    assert "for CUDA only" in _main_error(script, argv, capsys, monkeypatch)
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_real_process_in_a_narrow_ascii_terminal(script):
     out = _run(script, "--total-timestep", "5", **NARROW)

@@ -28,13 +28,7 @@ EVERY_DOMAIN = FAST + ["rd-open-slide"]
 # Newt acts from its policy prior here: planning is exercised by its own smoke tests, and planned evaluation
 # steps of every env until the 1000-step Atari episode ends would dominate this test
 SCRIPTS = {"mrq_multitask.py": [], "newt_multitask.py": ["--no-mpc"], "td3_multitask.py": []}
-# Newt's fast mixture is `slow` too: it is the dearest (~1 min here) and exercises no env path that MR.Q's and
-# TD3's do not; Newt's own replay and loop are covered by tests/test_newt.py's smoke runs
-SLOW_FAST = {"newt_multitask.py"}
-RUNS = [
-    pytest.param(script, FAST, id=f"{script}-fast", marks=[pytest.mark.slow] if script in SLOW_FAST else [])
-    for script in SCRIPTS
-] + [
+RUNS = [pytest.param(script, FAST, id=f"{script}-fast") for script in SCRIPTS] + [
     pytest.param(script, EVERY_DOMAIN, id=f"{script}-every-domain", marks=pytest.mark.slow)
     for script in SCRIPTS
 ]
@@ -56,7 +50,10 @@ def test_agent_trains_on_every_domain_at_once(script, tasks, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().splitlines()[-1].startswith(f"final: step={steps} avg_score=")
     with open(run_dir / "eval.csv") as f:
-        final = [r for r in csv.DictReader(f) if r["step"] == str(steps)]
+        final = list(csv.DictReader(f))
+    assert {r["step"] for r in final} == {
+        str(steps)
+    }  # --eval-every 0: one evaluation, at the end, in every script
     assert [r["task"] for r in final] == tasks
     assert [r["suite"] for r in final] == [envs.TASKS[t].suite for t in tasks]
     for r in final:

@@ -499,8 +499,7 @@ def test_cli_errors_are_one_line_in_a_narrow_ascii_terminal(flags, needle):
 
 @pytest.mark.parametrize(
     "env_id, mb_rep",
-    # an MMBench task without the representation loss, a plain gymnasium id with it (each path once)
-    [("HalfCheetah-v4", "--no-mb-rep"), ("Humanoid-v4", "--mb-rep")],
+    [("HalfCheetah-v4", "--no-mb-rep"), ("Humanoid-v4", "--no-mb-rep"), ("Humanoid-v4", "--mb-rep")],
 )
 def test_smoke_runs(tmp_path, env_id, mb_rep):
     flags = ("--total-timesteps", "2048", "--eval-episodes", "1", "--run-dir", str(tmp_path))
