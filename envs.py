@@ -199,12 +199,12 @@ class MMBenchEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode '{render_mode}'; valid: rgb_array (or None)")
         self.spec_ = get_spec(task)
-        self.render_mode, self.instruction = render_mode, self.spec_.instruction
+        self.render_mode = render_mode
+        self.instruction = self.spec_.instruction
         self.task_embedding = None if embedding is None else task_embeddings([task], embedding)[0]
         module = _BACKEND_MODULES[self.spec_.suite]
-        if render_mode is not None and getattr(
-            module, "RENDERS_ON_REQUEST", False
-        ):  # builds a camera only then
+        # a backend that renders only when built to (ManiSkill's camera) is asked to only when frames are wanted
+        if render_mode is not None and getattr(module, "RENDERS_ON_REQUEST", False):
             self.backend = module.Backend(self.spec_, seed, render_size=RENDER_SIZE)
         else:
             self.backend = module.Backend(self.spec_, seed)
