@@ -1410,7 +1410,14 @@ def open_outputs(run: Run):
         args.run_dir = box[0]
     os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
     hide = dist.rank > 0 or args.eval_only
-    run.bar = tqdm(total=args.total_timesteps, initial=run.global_step, unit="step", disable=hide)
+    # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
+    run.bar = tqdm(
+        total=args.total_timesteps,
+        initial=run.global_step,
+        unit="step",
+        disable=hide,
+        mininterval=0.1 if sys.stderr.isatty() else 30,
+    )
     run.last_log = (run.global_step, time.time())
     if dist.rank > 0:
         return

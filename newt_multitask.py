@@ -1378,8 +1378,14 @@ def open_outputs(run: Run, vision):
     if args.capture_video and not tensorboard_video_available():
         run.print("--capture-video: MP4 files only (TensorBoard's add_video needs moviepy 1.x)")
     hide = not dist.is_main or args.eval_only
+    # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
     run.bar = tqdm(
-        total=args.total_timesteps, initial=run.global_step, unit="step", dynamic_ncols=True, disable=hide
+        total=args.total_timesteps,
+        initial=run.global_step,
+        unit="step",
+        dynamic_ncols=True,
+        disable=hide,
+        mininterval=0.1 if sys.stderr.isatty() else 30,
     )
     run.last_log = (run.global_step, time.time())
     if not dist.is_main:

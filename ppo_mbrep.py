@@ -697,7 +697,10 @@ def main(argv: list[str] | None = None) -> None:
     # steps/s leaves out the step-0 evaluation but counts later ones, as CleanRL's SPS does
     run.sps_start = (run.global_step, time.time())
     total = run.num_iterations * run.batch_size
-    run.progress = tqdm(total=total, initial=run.global_step, unit="step", mininterval=1.0)
+    # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
+    run.progress = tqdm(
+        total=total, initial=run.global_step, unit="step", mininterval=0.1 if sys.stderr.isatty() else 30
+    )
     while run.iteration < run.num_iterations:
         run.iteration += 1
         frac = 1.0 - (run.iteration - 1.0) / run.num_iterations if args.anneal_lr else 1.0

@@ -978,7 +978,13 @@ def setup(args: Args) -> Run:
         from tqdm import tqdm
 
         initial = min(run.counters["global_step"], args.total_timesteps)
-        bar = dict(unit="step", dynamic_ncols=True, disable=not dist.is_main)
+        # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
+        bar = dict(
+            unit="step",
+            dynamic_ncols=True,
+            disable=not dist.is_main,
+            mininterval=0.1 if sys.stderr.isatty() else 30,
+        )
         run.bar = tqdm(total=args.total_timesteps, initial=initial, **bar)
     if not dist.is_main:
         return run

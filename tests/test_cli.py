@@ -79,6 +79,32 @@ def test_a_real_process_in_a_narrow_ascii_terminal(script):
     assert out.stderr.startswith("error: ") and "did you mean --total-timesteps?" in out.stderr
 
 
+TINY_RUN = {
+    "mrq_multitask.py": "--tasks cartpole-balance --batch-size 32 --learning-starts 300 --utd 0.05",
+    "newt_multitask.py": "--tasks cartpole-balance --batch-size 32 --learning-starts 300 --utd 0.05 --no-mpc",
+    "td3_multitask.py": "--tasks cartpole-balance --batch-size 32 --learning-starts 300 --utd 0.05",
+    "ppo_mbrep.py": "--env-id InvertedPendulum-v4 --num-envs 1 --num-steps 200 --num-minibatches 2",
+}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_progress_bar_is_quiet_in_a_log_file(script, tmp_path):
+    """stderr is a pipe here, as in a cluster's log file: the bar draws a handful of frames (start, the logged
+    postfixes, the end), not tqdm's ten a second over the run."""
+    flags = TINY_RUN[script].split() + [
+        "--total-timesteps",
+        "1200",
+        "--eval-every",
+        "0",
+        "--eval-episodes",
+        "1",
+    ]
+    out = _run(script, *flags, "--model-size", "small", "--device", "cpu", "--run-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    frames = out.stderr.count("%|")  # each frame draws its bar once (text mode turns \r into \n)
+    assert 1 <= frames <= 8, (frames, out.stderr[-500:])
+
+
 def test_help_still_prints():
     out = _run("td3_multitask.py", "--help")
     assert out.returncode == 0 and "--total-timesteps" in out.stdout
