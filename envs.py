@@ -143,6 +143,7 @@ TASKS, SUITES, _BACKEND_MODULES = _build_registry()
 TASK_INDEX = {name: i for i, name in enumerate(TASKS)}  # registry-wide index, used by the onehot encoder
 # mixtures of whole domains: `--suite soup` (MMBench's 200 training tasks) and `--suite heldout`
 MIXTURES = {"soup": SOUP_DOMAINS, "heldout": HELDOUT_DOMAINS}
+SUITE_NAMES = (*SUITES, *MIXTURES)  # what --suite takes, in the scripts' Literal: their --help lists them all
 
 
 def _unknown(kind: str, name: str, valid: list[str]) -> ValueError:

@@ -73,13 +73,14 @@ import importlib.util
 import json
 import os
 import random
+import signal
 import subprocess
 import sys
 import time
 import typing
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -96,8 +97,8 @@ import envs
 class Args:
     exp_name: str = "mrq_multitask"
     """name of the experiment (first part of the default run dir)"""
-    suite: str = "dmcontrol"
-    """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld)"""
+    suite: Literal[envs.SUITE_NAMES] = "dmcontrol"
+    """MMBench suite, or mixture of suites (soup: the 200 training tasks), to train on"""
     tasks: list[str] | None = None
     """explicit task list; overrides --suite; one task = a single-task run"""
     preset: Literal["mmbench", "original"] = "mmbench"
@@ -130,6 +131,8 @@ class Args:
     """env steps between train.csv rows (metrics are read from the device only then)"""
     save_every: int | None = None
     """env steps between checkpoints (None: every 5 evaluations); the last one is always written"""
+    keep_checkpoints: int = 0
+    """checkpoints/step_N.pt files kept, the newest (0: all); latest.pt is always kept"""
     run_dir: str | None = None
     """output directory (default runs/{exp_name}__{suite or task}__{seed}__{unix time})"""
     checkpoint: str | None = None
@@ -140,8 +143,12 @@ class Args:
     """with --checkpoint: evaluate and exit"""
     track: bool = False
     """log to Weights & Biases"""
-    wandb_project: str = "mmbench"
-    """W&B project"""
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=("--wandb-project",))] = "mmbench"
+    """Weights & Biases project"""
+    wandb_entity: str | None = None
+    """Weights & Biases entity (team); None: your default"""
+    torch_deterministic: bool = True
+    """torch.backends.cudnn.deterministic (CUDA convolutions, e.g. the vision encoder's patch embedding)"""
     compile: bool = False
     """torch.compile the whole update (losses, backward, clips, optimiser steps, target EMA) and acting"""
     cudagraphs: bool = False
@@ -196,13 +203,13 @@ class Args:
     """replay capacity in transitions over all envs, capped at what the run can fill (+ a record per episode end)"""
     sampling: Literal["episodes", "windows"] = "episodes"
     """replay: episodes = an episode uniformly, then a window in it (Newt/ScaleMRL); windows = uniform windows (MR.Q)"""
-    discount: float | None = None
+    discount: Annotated[float | None, tyro.conf.arg(aliases=("--gamma",))] = None
     """discount for every task (None: each task's own, from envs.py)"""
     enc_horizon: int = 5
     """steps of the latent-model unroll in the encoder loss"""
     q_horizon: int = 5
     """steps of the multi-step TD target"""
-    lr: float = 3e-4
+    lr: Annotated[float, tyro.conf.arg(aliases=("--learning-rate",))] = 3e-4
     """learning rate of the value and policy (AdamW)"""
     enc_lr_scale: float = 0.3
     """encoder learning rate = lr x this"""
@@ -1190,6 +1197,9 @@ class Run:
     last_log: tuple = (0, 0.0)  # (step, time) of the last train.csv row
     logs: Logs | None = None  # rank 0's CSVs, TensorBoard, W&B and videos
     bar: typing.Any = None
+    resumed: bool = False
+    wandb_id: str | None = None  # --track: the W&B run a resume continues
+    stop_signal: int = 0  # SIGTERM / SIGUSR1 received: save and exit at the end of this step
 
 
 def evaluate(run: Run, step: int):
@@ -1222,7 +1232,7 @@ def evaluate(run: Run, step: int):
     if run.probe is not None and not args.eval_only:
         metrics, _ = probe_metrics(run.agent, run.probe)
         repr_scalars = {f"repr/{k}": v for k, v in metrics.items()}
-        run.logs.write("train", [dict(metrics, step=step, wallclock_s=wall)], repr_scalars, step)
+        run.logs.write("repr", [dict(metrics, step=step, wallclock_s=wall)], repr_scalars, step)
 
 
 def log_train(run: Run):
@@ -1280,6 +1290,8 @@ def main(argv: list[str] | None = None):
             log_train(run)
         if crossed(before, run.global_step, args.save_every) and run.global_step < args.total_timesteps:
             save(run)
+        if signum := preempted(run):
+            return stop(run, signum)
     teardown(run)
 
 
@@ -1317,6 +1329,9 @@ def setup(args: Args) -> Run:
         tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
         dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
     open_outputs(run)
+    # a scheduler's notice (SIGTERM, SIGUSR1): the loop saves and exits at its step's end
+    for sig in (signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(sig, lambda signum, _frame: setattr(run, "stop_signal", signum))
     return run
 
 
@@ -1343,6 +1358,7 @@ def build(args: Args, dist: Dist, tasks: list[str], ckpt: dict | None, resume: b
     """The device, then in the order they draw random numbers the vision encoder, the task embeddings, the envs and
     the agent (the same networks on every rank), its replay, and the checkpoint's state."""
     torch.set_float32_matmul_precision(args.matmul_precision)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device(f"cuda:{dist.local_rank}" if args.device == "cuda" else "cpu")
     if args.device == "cuda":
         torch.cuda.set_device(device)
@@ -1387,6 +1403,7 @@ def build(args: Args, dist: Dist, tasks: list[str], ckpt: dict | None, resume: b
         buffer.load_state_dict(ckpt["buffer"])
         run.global_step, run.tokens = ckpt["counters"]["global_step"], ckpt["counters"]["tokens"]
         run.start_time = time.time() - ckpt["counters"]["wallclock"]
+        run.resumed, run.wandb_id = True, ckpt["counters"].get("wandb_id")
         set_rng_states(ckpt["rng"], agent)
         run.probe = None if ckpt["probe"] is None else {k: v.to(device) for k, v in ckpt["probe"].items()}
     return run
@@ -1449,26 +1466,39 @@ def open_outputs(run: Run):
     config |= dict(versions=dict(python=sys.version.split()[0], **versions), git_commit=commit)
     with open(os.path.join(args.run_dir, "config.json"), "w") as f:
         json.dump(config, f, indent=2)
-    run.logs = Logs(args)
+    run.logs = Logs(args, run.global_step if run.resumed else None, run.wandb_id)
+    run.wandb_id = run.logs.wandb_id
 
 
 class Logs:
-    """Rank 0's outputs: eval.csv, train.csv (a resume appends to both), TensorBoard (W&B with --track), videos."""
+    """Rank 0's outputs: eval.csv, train.csv, TensorBoard (W&B with --track), videos. A resume goes on in them from
+    its checkpoint's step: the rows and events a killed run wrote after it are dropped (the run writes them again)."""
 
     FIELDS = dict(eval=["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])
-    FIELDS["train"] = ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS, *REPR_METRICS]
+    FIELDS["train"] = ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS]
+    FIELDS["repr"] = ["step", "wallclock_s", *REPR_METRICS]
 
-    def __init__(self, args: Args):
+    def __init__(self, args: Args, resumed_at: int | None, wandb_id: str | None):
         from torch.utils.tensorboard import SummaryWriter
 
+        for name in self.FIELDS if resumed_at is not None else ():
+            drop_rows_after(os.path.join(args.run_dir, f"{name}.csv"), resumed_at)
+        self.wandb_id = wandb_id
         if args.track:
             import wandb
 
+            self.wandb_id = wandb_id or wandb.util.generate_id()
             name, config = os.path.basename(args.run_dir), dataclasses.asdict(args)
+            where = dict(name=name, id=self.wandb_id, resume="allow")
             wandb.init(
-                project=args.wandb_project, config=config, name=name, sync_tensorboard=True, resume="allow"
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                config=config,
+                sync_tensorboard=True,
+                **where,
             )
-        self.args, self.writer = args, SummaryWriter(args.run_dir)
+        purge = None if resumed_at is None else resumed_at + 1  # TensorBoard hides the later events
+        self.args, self.writer = args, SummaryWriter(args.run_dir, purge_step=purge)
         self.tb_video = args.capture_video and tensorboard_video_ok()
         if args.capture_video and not self.tb_video:
             print(
@@ -1501,6 +1531,18 @@ class Logs:
                 import wandb
 
                 wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
+
+
+def drop_rows_after(path: str, step: int):
+    """The CSV's rows up to `step`, written aside and renamed: a killed run may have logged past its checkpoint."""
+    if not os.path.exists(path) or os.path.getsize(path) == 0:
+        return
+    with open(path, newline="") as f:
+        header, *rows = f.readlines()
+    kept = [r for r in rows if r.split(",", 1)[0].isdigit() and int(r.split(",", 1)[0]) <= step]
+    with open(path + ".tmp", "w", newline="") as f:
+        f.writelines([header, *kept])
+    os.replace(path + ".tmp", path)
 
 
 def tensorboard_video_ok() -> bool:
@@ -1549,6 +1591,7 @@ def save(run: Run):
     latest.rank{r}.pt), the file a resume reads. Each is written to a temporary file first, then renamed."""
     folder, rank = os.path.join(run.args.run_dir, "checkpoints"), run.dist.rank
     counters = dict(global_step=run.global_step, tokens=run.tokens, wallclock=time.time() - run.start_time)
+    counters["wandb_id"] = run.wandb_id
     probe = None if run.probe is None else {k: v.cpu() for k, v in run.probe.items()}
     state = dict(format=CHECKPOINT_FORMAT, args=dataclasses.asdict(run.args), tasks=run.tasks)
     state |= dict(world_size=run.dist.world_size, agent=run.agent.state_dict(), counters=counters)
@@ -1558,6 +1601,36 @@ def save(run: Run):
     for name, obj in files.items():
         torch.save(obj, os.path.join(folder, name + ".tmp"))
         os.replace(os.path.join(folder, name + ".tmp"), os.path.join(folder, name))
+    if rank == 0 and run.args.keep_checkpoints:  # the newest N step_N.pt files
+        steps = sorted(
+            int(f[5:-3]) for f in os.listdir(folder) if f.startswith("step_") and f.endswith(".pt")
+        )
+        for step in steps[: -run.args.keep_checkpoints]:
+            os.remove(os.path.join(folder, f"step_{step}.pt"))
+
+
+def preempted(run: Run) -> int:
+    """The signal a rank got (0: none); under torchrun asked of every rank each step, so that all stop at one step."""
+    if run.dist.world_size == 1:
+        return run.stop_signal
+    return int(all_reduce(torch.tensor([run.stop_signal], device=run.device), run.dist, "max").item())
+
+
+def stop(run: Run, signum: int):
+    """Preempted: latest.pt of this step, the logs closed, one line; exit 128 + signal (the run has not finished)."""
+    save(run)
+    run.bar.close()
+    run.vec.close()
+    run.eval_vec.close()
+    latest = os.path.join(run.args.run_dir, "checkpoints", "latest.pt")
+    if run.dist.rank == 0:
+        run.logs.writer.close()
+        print(
+            f"{signal.Signals(signum).name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
+        )
+    if run.dist.world_size > 1:
+        tdist.destroy_process_group()
+    sys.exit(128 + signum)
 
 
 def read_checkpoint(path: str, mmap: bool = False) -> dict:
@@ -1797,6 +1870,11 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
+    for name, hint in typing.get_type_hints(
+        Args, include_extras=True
+    ).items():  # tyro's aliases: CleanRL's names
+        for meta in getattr(hint, "__metadata__", ()):
+            kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
     switches |= {"--no-" + flag[2:] for flag in switches}
     for i, token in enumerate(argv):
@@ -1846,7 +1924,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 MINIMUMS = dict.fromkeys(("total_timesteps", "utd", "learning_starts", "eval_every", "save_every"), 0)
 MINIMUMS |= dict.fromkeys(("eval_episodes", "batch_size", "buffer_size", "envs_per_task", "log_every"), 1)
 MINIMUMS |= dict.fromkeys(("target_update_freq", "enc_horizon", "q_horizon", "probe_size", "frame_stack"), 1)
-MINIMUMS |= dict(video_every=1)
+MINIMUMS |= dict(video_every=1, keep_checkpoints=0)
 
 
 def validate(args: Args, dist: Dist) -> list[str]:

@@ -72,6 +72,7 @@ import json
 import math
 import os
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -80,7 +81,7 @@ from collections import deque
 from dataclasses import asdict, dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -96,8 +97,8 @@ import envs
 class Args:
     exp_name: str = "newt_multitask"
     """name of the experiment (prefix of the default run dir)"""
-    suite: str = "dmcontrol"
-    """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld, ...)"""
+    suite: Literal[envs.SUITE_NAMES] = "dmcontrol"
+    """MMBench suite, or mixture of suites (soup: the 200 training tasks), to train on"""
     tasks: list[str] | None = None
     """explicit task list; overrides --suite; one task = a single-task run"""
     obs: Literal["state", "rgb"] = "state"
@@ -144,12 +145,18 @@ class Args:
     """with --checkpoint: evaluate and exit"""
     save_every: int | None = None
     """env steps between checkpoints (the last one is always written); default 5 x eval_every"""
+    keep_checkpoints: int = 0
+    """checkpoints/step_N.pt files kept, the newest (0: all); latest.pt is always kept"""
     log_every: int = 5000
     """env steps between train.csv / TensorBoard training rows"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
-    wandb_project: str = "scalable-mtrl"
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=("--wandb-project",))] = "scalable-mtrl"
     """Weights & Biases project"""
+    wandb_entity: str | None = None
+    """Weights & Biases entity (team); None: your default"""
+    torch_deterministic: bool = True
+    """torch.backends.cudnn.deterministic (CUDA convolutions, e.g. the vision encoder's patch embedding)"""
     compile: bool = False
     """torch.compile the whole update (graph breaks at the backward passes) and acting"""
     cudagraphs: bool = False
@@ -193,7 +200,7 @@ class Args:
     sampling: Literal["episodes", "windows"] = "episodes"
     """replay sampling: episodes = one stored episode uniformly, then a window inside it (Newt's SliceSampler: a
     task's share of a batch is proportional to 1 / its episode length); windows = uniform over all windows"""
-    lr: float = 3e-4
+    lr: Annotated[float, tyro.conf.arg(aliases=("--learning-rate",))] = 3e-4
     """Adam learning rate of the world model and of the policy prior"""
     enc_lr_scale: float = 0.3
     """encoder learning rate = lr x enc_lr_scale"""
@@ -1058,6 +1065,7 @@ class Run:
     writer: object = None  # rank 0 alone writes files
     eval_log: object = None  # csv writers
     train_log: object = None
+    repr_log: object = None
     bar: object = None
     global_step: int = 0
     num_updates: int = 0
@@ -1071,6 +1079,9 @@ class Run:
     evaluations: int = 0
     last_avg: float = float("nan")
     last_eval_step: int = -1
+    resumed: bool = False
+    wandb_id: str | None = None  # --track: the W&B run a resume continues
+    stop_signal: int = 0  # SIGTERM / SIGUSR1 received: save and exit at the end of this step
 
     def wallclock(self) -> float:
         return time.time() - self.start_time
@@ -1132,6 +1143,8 @@ def main(argv: list[str] | None = None):
         if next_save <= run.global_step < args.total_timesteps:
             next_save += args.save_every
             save(run)
+        if signum := preempted(run):
+            return stop(run, signum)
     teardown(run)
 
 
@@ -1172,7 +1185,7 @@ def log_train(run: Run):
         run.writer.add_scalar(f"losses/{k}" if k in LOSSES or "grad" in k else f"charts/{k}", v, step)
     metrics = [fmt(values.get(k)) for k in TRAIN_METRICS]
     row = [step, f"{run.wallclock():.1f}", f"{sps:.1f}", fmt(avg_score), *metrics]
-    run.train_log.writerow([*row, *[""] * len(REPR_METRICS)])
+    run.train_log.writerow(row)
     run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.last_avg:.3f}")
 
 
@@ -1209,7 +1222,7 @@ def log_eval(run: Run):
 
 
 def log_probe(run: Run):
-    """The probe's representation metrics (rank 0, a train.csv row of their own). The probe is drawn once, at the
+    """The probe's representation metrics (rank 0, a repr.csv row). The probe is drawn once, at the
     first evaluation past seeding with a finished episode of every task: each rank draws its own tasks' states and
     rank 0 gathers them in task order."""
     args, dist = run.args, run.dist
@@ -1227,8 +1240,8 @@ def log_probe(run: Run):
     values, _ = probe_metrics(run.agent.model, *run.probe)
     for k, v in values.items():
         run.writer.add_scalar(f"repr/{k}", v, run.global_step)
-    cells = [*[""] * (2 + len(TRAIN_METRICS)), *[fmt(values[k]) for k in REPR_METRICS]]
-    run.train_log.writerow([run.global_step, f"{run.wallclock():.1f}", *cells])
+    cells = [run.global_step, f"{run.wallclock():.1f}", *[fmt(values[k]) for k in REPR_METRICS]]
+    run.repr_log.writerow(cells)
 
 
 def teardown(run: Run):
@@ -1264,6 +1277,7 @@ def setup(args: Args) -> Run:
     validate(args, dist)
     device = pick_device(args, dist)
     torch.set_float32_matmul_precision(args.matmul_precision)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
     tasks = envs.resolve_tasks(args.suite, args.tasks)
     envs.shard_tasks(len(tasks), dist.rank, dist.world_size)  # more processes than tasks: one line
     if args.track and importlib.util.find_spec("wandb") is None:
@@ -1290,6 +1304,9 @@ def setup(args: Args) -> Run:
         torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
         dist.group = torch_dist.new_group(backend="gloo", timeout=timeout) if cuda else torch_dist.group.WORLD
     open_outputs(run, vision)
+    # a scheduler's notice (SIGTERM, SIGUSR1): the loop saves and exits at its step's end
+    for sig in (signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(sig, lambda signum, _frame: setattr(run, "stop_signal", signum))
     if resumed:  # last, so that nothing draws from them before the loop
         set_rng_state(ckpt["rng"])
     return run
@@ -1340,7 +1357,6 @@ def build(args: Args, dist: Dist, device, tasks: list[str], vision, resumed_args
 
 def open_outputs(run: Run, vision):
     """The run dir, the start-up lines and rank 0's files: config.json, TensorBoard (W&B), eval.csv, train.csv."""
-    from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     args, dist, tasks, buf, world = run.args, run.dist, run.tasks, run.buffer, run.dist.world_size
@@ -1400,16 +1416,30 @@ def open_outputs(run: Run, vision):
         )
     if not args.eval_only:
         (run.run_dir / "config.json").write_text(json.dumps(config, indent=2))
+    open_logs(run, config)
+
+
+def open_logs(run: Run, config: dict):
+    """Rank 0's TensorBoard (and W&B) and CSVs; a resume first drops what a killed run logged past its checkpoint."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    args = run.args
+    for name in ("eval.csv", "train.csv", "repr.csv") if run.resumed else ():
+        drop_rows_after(run.run_dir / name, run.global_step)
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project, config=config, name=run.run_dir.name, sync_tensorboard=True)
-    run.writer = SummaryWriter(str(run.run_dir))
+        run.wandb_id = run.wandb_id or wandb.util.generate_id()
+        where = dict(name=run.run_dir.name, entity=args.wandb_entity, id=run.wandb_id, resume="allow")
+        wandb.init(project=args.wandb_project_name, config=config, sync_tensorboard=True, **where)
+    purge = run.global_step + 1 if run.resumed else None  # TensorBoard hides a killed run's later events
+    run.writer = SummaryWriter(str(run.run_dir), purge_step=purge)
     columns = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
     run.eval_log = open_csv(run.run_dir / "eval.csv", columns)
     if not args.eval_only:
-        columns = ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS, *REPR_METRICS]
+        columns = ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS]
         run.train_log = open_csv(run.run_dir / "train.csv", columns)
+        run.repr_log = open_csv(run.run_dir / "repr.csv", ["step", "wallclock_s", *REPR_METRICS])
 
 
 def run_versions() -> dict:
@@ -1431,6 +1461,18 @@ def open_csv(path: Path, header: list[str]):
     if new:
         writer.writerow(header)
     return writer
+
+
+def drop_rows_after(path: Path, step: int):
+    """The CSV's rows up to `step`, written aside and renamed (the resumed run writes the later ones again)."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with open(path, newline="") as f:  # csv's own line ends, kept
+        header, *rows = f.readlines()
+    kept = [r for r in rows if r.split(",", 1)[0].isdigit() and int(r.split(",", 1)[0]) <= step]
+    with open(path.with_suffix(".tmp"), "w", newline="") as f:
+        f.writelines([header, *kept])
+    os.replace(path.with_suffix(".tmp"), path)
 
 
 def fmt(x: float) -> str:
@@ -1473,6 +1515,7 @@ def save(run: Run):
     adds this rank's replay (GBs at the references' 10M transitions: only a resume needs it). No gather."""
     counters = dict(global_step=run.global_step, num_updates=run.num_updates, utd_tokens=run.utd_tokens)
     counters.update(wallclock_s=run.wallclock(), train_scores=list(run.train_scores))
+    counters.update(evaluations=run.evaluations, wandb_id=run.wandb_id)
     probe = None if run.probe is None else tuple(x.cpu() for x in run.probe)
     state = dict(
         format=CHECKPOINT_FORMAT, args=asdict(run.args), tasks=run.tasks, world_size=run.dist.world_size
@@ -1483,6 +1526,37 @@ def save(run: Run):
         save_checkpoint(folder / f"step_{run.global_step}.pt", state)
     latest = rank_file(folder / "latest.pt", run.dist.rank)
     save_checkpoint(latest, {**state, "buffer": run.buffer.state_dict()})
+    if run.dist.is_main and run.args.keep_checkpoints:  # the newest N step_N.pt files
+        for old in sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))[
+            : -run.args.keep_checkpoints
+        ]:
+            old.unlink()
+
+
+def preempted(run: Run) -> int:
+    """The signal a rank got (0: none); under torchrun asked of every rank each step, so that all stop at one step."""
+    if run.dist.world_size == 1:
+        return run.stop_signal
+    flag = torch.tensor([run.stop_signal], device=run.device)
+    torch_dist.all_reduce(flag, op=torch_dist.ReduceOp.MAX)
+    return int(flag.item())
+
+
+def stop(run: Run, signum: int):
+    """Preempted: latest.pt of this step, the logs closed, one line; exit 128 + signal (the run has not finished)."""
+    save(run)
+    run.bar.close()
+    run.vec.close()
+    run.eval_vec.close()
+    if run.writer is not None:
+        run.writer.close()
+    latest = run.run_dir / "checkpoints" / "latest.pt"
+    run.print(
+        f"{signal.Signals(signum).name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
+    )
+    if run.dist.world_size > 1:
+        torch_dist.destroy_process_group()
+    sys.exit(128 + signum)
 
 
 def save_checkpoint(path: Path, state: dict):
@@ -1551,6 +1625,11 @@ def resume(run: Run, ckpt: dict):
     run.global_step, run.num_updates = counters["global_step"], counters["num_updates"]
     run.utd_tokens, run.start_time = counters["utd_tokens"], run.start_time - counters["wallclock_s"]
     run.train_scores.extend(counters["train_scores"])
+    run.resumed, run.wandb_id, run.evaluations = (
+        True,
+        counters.get("wandb_id"),
+        counters.get("evaluations", 0),
+    )
     run.buffer.load_state_dict(ckpt["buffer"])
     if ckpt["probe"] is not None:
         run.probe = tuple(x.to(run.device) for x in ckpt["probe"])
@@ -1739,6 +1818,7 @@ def validate(args: Args, dist: Dist):
     """Every range and combination of flags, before anything is built (a one-line ValueError)."""
     a = args
     at_least = [(0, "total_timesteps utd learning_starts eval_every constrained_start constrained_final")]
+    at_least += [(0, "keep_checkpoints")]
     at_least += [(1, "save_every eval_episodes envs_per_task batch_size buffer_size log_every horizon")]
     at_least += [(1, "iterations frame_stack video_every"), (2, "num_bins")]
     for minimum, names in at_least:
@@ -1802,6 +1882,11 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
+    for name, hint in typing.get_type_hints(
+        Args, include_extras=True
+    ).items():  # tyro's aliases: CleanRL's names
+        for meta in getattr(hint, "__metadata__", ()):
+            kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
     switches |= {"--no-" + flag[2:] for flag in switches}
     for i, token in enumerate(argv):

@@ -62,6 +62,7 @@ class Run:
     # (step, wallclock_s, task, suite, episode_return, score)
     evals: list[tuple[int, float, str, str, float, float]]
     train: dict[str, np.ndarray] = field(default_factory=dict)
+    repr: dict[str, np.ndarray] = field(default_factory=dict)  # repr.csv (train.csv's own rows in older runs)
 
     @property
     def algo(self) -> str:
@@ -100,16 +101,23 @@ def load_run(path: Path) -> Run | None:
     if not rows:
         warnings.warn(f"skipping {path}: no finished evaluation", stacklevel=2)
         return None
-    train: dict[str, np.ndarray] = {}
-    if (path / "train.csv").exists():
-        with open(path / "train.csv", newline="") as f:
-            table = list(csv.DictReader(f))
-        for key in table[0].keys() if table else ():
-            try:
-                train[key] = np.array([_float(r[key]) for r in table])
-            except ValueError:
-                continue
-    return Run(path, config, rows, train)
+    train = read_table(path / "train.csv")
+    return Run(path, config, rows, train, read_table(path / "repr.csv") or train)
+
+
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    """column -> values of a CSV's numeric columns (an empty cell: NaN); {} for a missing file."""
+    if not path.exists():
+        return {}
+    with open(path, newline="") as f:
+        table = list(csv.DictReader(f))
+    columns = {}
+    for key in table[0].keys() if table else ():
+        try:
+            columns[key] = np.array([_float(r[key]) for r in table])
+        except ValueError:
+            continue
+    return columns
 
 
 def find_runs(roots: list[Path]) -> list[Run]:
@@ -159,6 +167,9 @@ def _draw_band(ax, runs: list[Run], tasks: set[str] | None, x_hours: bool, label
     mean, lo, hi = bootstrap_band(scores)
     (line,) = ax.plot(x, mean, style, label=f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})")
     ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2)
+    for c in curves if len(runs) > 1 else ():  # each seed, thin, on its own clock
+        xs = [c[s][1] / 3600 if x_hours else s for s in c]
+        ax.plot(xs, [score for score, _ in c.values()], color=line.get_color(), alpha=0.4, linewidth=0.7)
 
 
 def plot_learning_curves(runs: list[Run], out: Path, written: list[Path]) -> None:
@@ -209,7 +220,7 @@ def plot_representation_metrics(runs: list[Run], out: Path, written: list[Path])
     """One figure per metric family, one panel per measured feature or network, one line per run."""
     for prefix, title in METRIC_PREFIXES.items():
         keys = sorted(
-            {k for r in runs for k in r.train if k.startswith(prefix) and np.isfinite(r.train[k]).any()}
+            {k for r in runs for k in r.repr if k.startswith(prefix) and np.isfinite(r.repr[k]).any()}
         )
         if not keys:
             continue
@@ -218,11 +229,11 @@ def plot_representation_metrics(runs: list[Run], out: Path, written: list[Path])
         fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.4 * rows), squeeze=False)
         for ax, key in zip(axes.flat, keys, strict=False):  # spare panels are switched off below
             for run in runs:
-                values = run.train.get(key)
+                values = run.repr.get(key)
                 if values is None or not np.isfinite(values).any():
                     continue
                 finite = np.isfinite(values)
-                ax.plot(run.train["step"][finite], values[finite], STYLES.get(run.algo, "-"),
+                ax.plot(run.repr["step"][finite], values[finite], STYLES.get(run.algo, "-"),
                         label=f"{_label([run])} (seed {run.config.get('seed')})")  # fmt: skip
             ax.set_title(key[len(prefix) :], fontsize=9)
             ax.set_xlabel("environment steps")

@@ -88,7 +88,7 @@ import typing
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -128,11 +128,11 @@ class Args:
     """parallel environments in the vector env"""
     num_steps: int = 2048
     """steps per environment per rollout"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, tyro.conf.arg(aliases=("--lr",))] = 3e-4
     """Adam learning rate of the PPO optimiser"""
     anneal_lr: bool = True
     """anneal every learning rate linearly to 0 over the run"""
-    gamma: float = 0.99
+    gamma: Annotated[float, tyro.conf.arg(aliases=("--discount",))] = 0.99
     """discount factor"""
     gae_lambda: float = 0.95
     """lambda of GAE"""
@@ -181,8 +181,12 @@ class Args:
     """with --checkpoint: evaluate and exit"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
-    wandb_project: str = "ppo_mbrep"
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=("--wandb-project",))] = "ppo_mbrep"
     """Weights & Biases project"""
+    wandb_entity: str | None = None
+    """Weights & Biases entity (team); None: your default"""
+    torch_deterministic: bool = True
+    """torch.backends.cudnn.deterministic, as CleanRL sets it"""
 
 
 # --- sizes and tables ---------------------------------------------------------------------------------------
@@ -561,7 +565,7 @@ def setup(args: Args) -> Run:
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.deterministic = args.torch_deterministic
     cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
     device = torch.device("cuda" if cuda else "cpu")
     envs = make_train_envs(args.env_id, args.num_envs, args.gamma)
@@ -743,28 +747,20 @@ def open_outputs(run: Run) -> None:
     if args.track:
         import wandb
 
-        wandb.init(
-            project=args.wandb_project, config=asdict(args), name=run.run_dir.name, sync_tensorboard=True
-        )
+        where = dict(entity=args.wandb_entity, name=run.run_dir.name)
+        wandb.init(project=args.wandb_project_name, config=asdict(args), sync_tensorboard=True, **where)
     run.writer = SummaryWriter(str(run.run_dir))
     if not args.eval_only:
         versions = {m.__name__: m.__version__ for m in (torch, np, gym)} | {"python": sys.version.split()[0]}
         versions["mujoco"] = importlib.metadata.version("mujoco")
-        config = asdict(args) | {
-            "batch_size": run.batch_size,
-            "minibatch_size": run.batch_size // args.num_minibatches,
-            "num_iterations": run.num_iterations,
-            "model": MODEL_SIZES[args.model_size],
-            "parameter_counts": counts,
-            "device": str(run.device),
-            "git_commit": git_commit(),
-            "versions": versions,
-        }
+        sizes = dict(batch_size=run.batch_size, minibatch_size=run.batch_size // args.num_minibatches)
+        sizes |= dict(num_iterations=run.num_iterations, model=MODEL_SIZES[args.model_size])
+        config = asdict(args) | sizes | dict(parameter_counts=counts, device=str(run.device))
+        config |= dict(git_commit=git_commit(), versions=versions)
         (run.run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
         metric_names = ["policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac"]
-        metric_names += (
-            ["rep_loss", "rep_dynamics_loss", "rep_reward_loss", "rep_done_loss"] if args.mb_rep else []
-        )
+        rep_names = ["rep_loss", "rep_dynamics_loss", "rep_reward_loss", "rep_done_loss"]
+        metric_names += rep_names if args.mb_rep else []
         fields = ["step", "wallclock_s", *metric_names, "explained_variance", "learning_rate", "sps"]
         run.train_log = CsvLog(run.run_dir / "train.csv", fields + ["avg_return", "avg_score"])
     fields = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
@@ -908,6 +904,11 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
+    for name, hint in typing.get_type_hints(
+        Args, include_extras=True
+    ).items():  # tyro's aliases: CleanRL's names
+        for meta in getattr(hint, "__metadata__", ()):
+            kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
     switches |= {"--no-" + flag[2:] for flag in switches}
     for i, token in enumerate(argv):

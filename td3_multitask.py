@@ -65,6 +65,7 @@ import math
 import os
 import platform
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -73,7 +74,7 @@ from dataclasses import asdict, dataclass
 from datetime import timedelta
 from importlib import metadata
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -89,8 +90,8 @@ import envs
 class Args:
     exp_name: str = Path(__file__).stem
     """name of the experiment (first part of the default run dir)"""
-    suite: str = "dmcontrol"
-    """MMBench suite to train on (dmcontrol, dmcontrol-ext, mujoco, metaworld)"""
+    suite: Literal[envs.SUITE_NAMES] = "dmcontrol"
+    """MMBench suite, or mixture of suites (soup: the 200 training tasks), to train on"""
     tasks: list[str] | None = None
     """explicit task list; overrides --suite (one task = a single-task run)"""
     embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
@@ -111,7 +112,7 @@ class Args:
     """replay capacity in env steps (default min(total timesteps, 10M)); at least one longest episode per env"""
     sampling: Literal["episodes", "windows"] = "episodes"
     """replay windows: an episode uniformly, then a start in it (Newt / ScaleMRL); or all windows alike"""
-    lr: float = 3e-4
+    lr: Annotated[float, tyro.conf.arg(aliases=("--learning-rate",))] = 3e-4
     """AdamW learning rate of actor and critic"""
     weight_decay: float = 1e-4
     """AdamW weight decay of actor and critic"""
@@ -147,6 +148,8 @@ class Args:
     """env steps between train.csv rows (metrics are read from the device only then)"""
     save_every: int | None = None
     """env steps between checkpoints (default 5 x eval interval); the last one is always written"""
+    keep_checkpoints: int = 0
+    """checkpoints/step_N.pt files kept, the newest (0: all); latest.pt is always kept"""
     run_dir: str | None = None
     """output folder (default runs/{exp_name}__{suite or task}__{seed}__{unix time})"""
     checkpoint: str | None = None
@@ -157,8 +160,12 @@ class Args:
     """with --checkpoint: evaluate and exit"""
     track: bool = False
     """log to Weights & Biases"""
-    wandb_project: str = "mmbench"
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=("--wandb-project",))] = "mmbench"
     """Weights & Biases project"""
+    wandb_entity: str | None = None
+    """Weights & Biases entity (team); None: your default"""
+    torch_deterministic: bool = True
+    """torch.backends.cudnn.deterministic (CUDA convolutions, e.g. the vision encoder's patch embedding)"""
     compile: bool = False
     """torch.compile the whole update (losses, backward, clip, optimizer steps, target and scale updates), acting"""
     cudagraphs: bool = False
@@ -807,7 +814,7 @@ def evaluate(run: Run) -> None:
         run.bar.set_postfix(score=f"{run.avg_score:.3f}")
     if run.probe is not None:
         metrics, run.features = run.agent.probe_metrics(run.probe["obs"], run.probe["task"])
-        run.train_log.write(dict(step=step, wallclock_s=wall, **metrics))
+        run.repr_log.write(dict(step=step, wallclock_s=wall, **metrics))
         for k, v in metrics.items():
             run.writer.add_scalar(f"repr/{k}", v, step)
 
@@ -816,10 +823,10 @@ def evaluate(run: Run) -> None:
 # Training
 # ----------------------------------------------------------------------------------------------------------
 
-# the first eight as in mrq_multitask.py's train.csv; the metric columns fill the one row per evaluation
+# the first eight as in mrq_multitask.py's train.csv; repr.csv: a row of representation metrics per evaluation
 LOG_COLUMNS = ["step", "wallclock_s", "sps", "avg_score", "updates", "value_loss", "policy_loss", "q_mean"]
 LOG_COLUMNS += ["policy_scale", "target_mean", "critic_grad_norm"]
-TRAIN_COLUMNS = LOG_COLUMNS + METRIC_COLUMNS
+REPR_COLUMNS = ["step", "wallclock_s", *METRIC_COLUMNS]
 EVAL_COLUMNS = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
 
 
@@ -843,6 +850,7 @@ class Run:
     writer: typing.Any = None  # rank 0: TensorBoard (and wandb) and the CSV logs
     eval_log: CSVLog = None
     train_log: CSVLog = None
+    repr_log: CSVLog = None
     bar: typing.Any = None  # the progress bar (shown by rank 0)
     sums: dict = dataclasses.field(default_factory=dict)  # update metrics since the last train.csv row
     train_scores: list = dataclasses.field(default_factory=list)  # episode scores since the last row
@@ -850,6 +858,7 @@ class Run:
     last_eval_step: int | None = None
     start_time: float = 0.0  # when step 0 would have been
     last_log: tuple = (0.0, 0)  # time and step of the last train.csv row
+    stop_signal: int = 0  # SIGTERM / SIGUSR1 received: save and exit at the end of this step
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -892,6 +901,8 @@ def main(argv: list[str] | None = None) -> None:
             evaluate(run)
         if c["global_step"] < args.total_timesteps and due(run, args.save_every):
             save(run)
+        if signum := preempted(run):
+            return stop(run, signum)
     if run.last_eval_step != c["global_step"]:
         evaluate(run)
     save(run)
@@ -928,6 +939,18 @@ def log_train(run: Run) -> None:
             group = "losses" if k.endswith(("loss", "norm")) else "charts"
             run.writer.add_scalar(f"{group}/{k}", row[k], step)
     run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.avg_score:.3f}")
+
+
+def drop_rows_after(path: Path, step: int) -> None:
+    """The CSV's rows up to `step`, written aside and renamed (the resumed run writes the later ones again)."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with open(path, newline="") as f:  # csv's own line ends, kept
+        header, *rows = f.readlines()
+    kept = [r for r in rows if r.split(",", 1)[0].isdigit() and int(r.split(",", 1)[0]) <= step]
+    with open(path.with_suffix(".tmp"), "w", newline="") as f:
+        f.writelines([header, *kept])
+    os.replace(path.with_suffix(".tmp"), path)
 
 
 class CSVLog:
@@ -986,8 +1009,18 @@ def setup(args: Args) -> Run:
             mininterval=0.1 if sys.stderr.isatty() else 30,
         )
         run.bar = tqdm(total=args.total_timesteps, initial=initial, **bar)
-    if not dist.is_main:
-        return run
+    # a scheduler's notice (SIGTERM, SIGUSR1): the loop saves and exits at its step's end
+    for sig in (signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(sig, lambda signum, _frame: setattr(run, "stop_signal", signum))
+    if dist.is_main:
+        open_outputs(run, resuming)
+    return run
+
+
+def open_outputs(run: Run, resuming: bool) -> None:
+    """Rank 0's config.json, TensorBoard (and W&B) and CSVs; a resume first drops what a killed run logged past
+    its checkpoint."""
+    args = run.args
     installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in metadata.distributions()}
     names = ("torch", "numpy", "gymnasium", "mujoco", "dm-control", "metaworld", "tyro")
     versions = {"python": platform.python_version()} | {name: installed.get(name) for name in names}
@@ -999,19 +1032,27 @@ def setup(args: Args) -> Run:
     config = dict(args=asdict(args), **run.sizes, versions=versions, git_commit=commit)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     (run.run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
-    if args.track:
+    step = run.counters["global_step"]
+    for name in ("eval.csv", "train.csv", "repr.csv") if resuming else ():  # rows logged past the checkpoint
+        drop_rows_after(run.run_dir / name, step)
+    if args.track:  # a resume goes on in the checkpoint's W&B run
         import wandb
 
-        where = dict(name=run.run_dir.name, dir=str(run.run_dir))
-        wandb.init(project=args.wandb_project, config=config, sync_tensorboard=True, **where)
+        run.counters["wandb_id"] = run_id = run.counters.get("wandb_id") or wandb.util.generate_id()
+        where = dict(
+            name=run.run_dir.name, dir=str(run.run_dir), id=run_id, resume="allow", sync_tensorboard=True
+        )
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=config, **where)
     from torch.utils.tensorboard import SummaryWriter  # slow import, after the input checks
 
-    run.writer = SummaryWriter(str(run.run_dir))
+    purge = step + 1 if resuming else None  # TensorBoard hides a killed run's events past the checkpoint
+    run.writer = SummaryWriter(str(run.run_dir), purge_step=purge)
     if args.capture_video and not tensorboard_video_support():
         print("--capture-video: MP4s under videos/ only; TensorBoard's add_video needs moviepy 1.x (==1.0.3)")
     run.eval_log = CSVLog(run.run_dir / "eval.csv", EVAL_COLUMNS)
-    run.train_log = None if args.eval_only else CSVLog(run.run_dir / "train.csv", TRAIN_COLUMNS)
-    return run
+    if not args.eval_only:
+        run.train_log = CSVLog(run.run_dir / "train.csv", LOG_COLUMNS)
+        run.repr_log = CSVLog(run.run_dir / "repr.csv", REPR_COLUMNS)
 
 
 def plan(args: Args, dist: Dist) -> tuple:
@@ -1100,6 +1141,7 @@ def build(run: Run, ckpt: dict | None, vision, embeddings: np.ndarray) -> Run:
         run.eval_env.reset(seed=args.seed)
         run.eval_env.render_rgb(envs.RENDER_SIZE)
     torch.set_float32_matmul_precision(args.matmul_precision)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
     tables = embeddings, run.eval_env.action_masks, run.eval_env.discounts
@@ -1192,6 +1234,35 @@ def save(run: Run) -> None:
     for name, obj in files.items():  # written aside, then renamed: a killed run keeps the previous file whole
         torch.save(obj, folder / f".{name}.tmp")
         os.replace(folder / f".{name}.tmp", folder / name)
+    if run.dist.is_main and run.args.keep_checkpoints:  # the newest N step_N.pt files
+        for old in sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))[
+            : -run.args.keep_checkpoints
+        ]:
+            old.unlink()
+
+
+def preempted(run: Run) -> int:
+    """The signal a rank got (0: none); under torchrun asked of every rank each step, so that all stop at one step."""
+    if run.dist.world_size == 1:
+        return run.stop_signal
+    flag = torch.tensor([run.stop_signal], device=run.device)
+    tdist.all_reduce(flag, op=tdist.ReduceOp.MAX)
+    return int(flag.item())
+
+
+def stop(run: Run, signum: int) -> None:
+    """Preempted: latest.pt of this step, the logs closed, one line; exit 128 + signal (the run has not finished)."""
+    save(run)
+    for item in (run.train_env, run.eval_env, run.bar):
+        item.close()
+    latest = run.run_dir / "checkpoints" / "latest.pt"
+    if run.dist.is_main:
+        run.writer.close()
+        step = run.counters["global_step"]
+        print(f"{signal.Signals(signum).name}: saved {latest} at step {step}; resume: --checkpoint {latest}")
+    if run.dist.world_size > 1:
+        tdist.destroy_process_group()
+    sys.exit(128 + signum)
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -1375,7 +1446,9 @@ class HostToDevice:
 
 def validate(args: Args, world_size: int = 1) -> list[str]:
     """The value checks: a ValueError with a one-line message for a bad input; returns the resolved task list."""
-    minimums = dict.fromkeys("total_timesteps learning_starts utd eval_every save_every seed".split(), 0)
+    minimums = dict.fromkeys(
+        "total_timesteps learning_starts utd eval_every save_every keep_checkpoints seed".split(), 0
+    )
     minimums |= dict.fromkeys("batch_size buffer_size q_horizon eval_episodes log_every".split(), 1)
     minimums |= dict.fromkeys("policy_delay probe_size envs_per_task frame_stack video_every".split(), 1)
     for name, low in minimums.items():
@@ -1414,6 +1487,11 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
+    for name, hint in typing.get_type_hints(
+        Args, include_extras=True
+    ).items():  # tyro's aliases: CleanRL's names
+        for meta in getattr(hint, "__metadata__", ()):
+            kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
     switches |= {"--no-" + flag[2:] for flag in switches}
     for i, token in enumerate(argv):

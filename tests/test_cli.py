@@ -108,3 +108,34 @@ def test_progress_bar_is_quiet_in_a_log_file(script, tmp_path):
 def test_help_still_prints():
     out = _run("td3_multitask.py", "--help")
     assert out.returncode == 0 and "--total-timesteps" in out.stdout
+
+
+@pytest.mark.parametrize("script", SCRIPTS[:3])
+def test_suite_choices_are_the_registry(script, capsys, monkeypatch):
+    """--suite takes exactly the registry's suites and mixtures, so its --help and its error never go stale."""
+    import envs
+
+    err = _main_error(script, ["--suite", "nosuch"], capsys, monkeypatch)
+    assert err.split("valid: ")[1].strip().split(", ") == [*envs.SUITES, *envs.MIXTURES]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_cleanrl_flag_names(script):
+    """CleanRL's names work in every script beside its own (tyro aliases; check_flags takes them too)."""
+    module = importlib.import_module(script.removesuffix(".py"))
+    lr = "learning_rate" if script == "ppo_mbrep.py" else "lr"
+    args = module.parse_args(["--learning-rate", "1e-3", "--wandb-project", "p", "--wandb-entity", "e",
+                              "--no-torch-deterministic"])  # fmt: skip
+    assert (getattr(args, lr), args.wandb_project_name, args.wandb_entity, args.torch_deterministic) == (
+        1e-3,
+        "p",
+        "e",
+        False,
+    )
+    assert getattr(module.parse_args(["--lr=2e-3", "--wandb-project-name", "q"]), lr) == 2e-3
+    discount = {"mrq_multitask.py": "discount", "ppo_mbrep.py": "gamma"}.get(
+        script
+    )  # Newt, TD3: per task only
+    if discount is not None:
+        assert getattr(module.parse_args(["--gamma", "0.9"]), discount) == 0.9
+        assert getattr(module.parse_args(["--discount", "0.8"]), discount) == 0.8

@@ -654,13 +654,13 @@ def test_smoke_multitask_run_and_resume(tmp_path, capsys):
     assert rows[0]["success"] == "" and rows[2]["success"] in ("0.0", "1.0")
     assert abs(np.mean([float(r["score"]) for r in rows[-3:]]) - float(last.split("avg_score=")[1])) < 1e-3
     train = read_csv(run / "train.csv")
-    log_rows = [r for r in train if r["updates"] != ""]
-    assert float(log_rows[-1]["updates"]) > 0 and np.isfinite(float(log_rows[-1]["value_loss"]))
-    # representation metrics: one extra row per evaluation once the probe exists (not at step 0, before seeding)
-    repr_rows = [r for r in train if r["srank_zs"] != ""]
-    assert [r["step"] for r in repr_rows] == ["1200", "2400"]
-    assert all(r["updates"] == "" and r["value_loss"] == "" for r in repr_rows)
-    assert all(r[k] == "" for r in log_rows for k in mrq.REPR_METRICS)
+    assert all(r["updates"] != "" for r in train) and list(train[0]) == mrq.Logs.FIELDS["train"]
+    assert float(train[-1]["updates"]) > 0 and np.isfinite(float(train[-1]["value_loss"]))
+    # representation metrics: repr.csv, a row per evaluation once the probe exists (not at step 0, before seeding)
+    repr_rows = read_csv(run / "repr.csv")
+    assert [r["step"] for r in repr_rows] == ["1200", "2400"] and list(repr_rows[0]) == mrq.Logs.FIELDS[
+        "repr"
+    ]
     for r in repr_rows:
         vals = {k: float(r[k]) for k in mrq.REPR_METRICS}
         assert all(np.isfinite(v) for v in vals.values()) and vals["srank_zs"] >= 1 and vals["pca95_zs"] >= 1
@@ -701,7 +701,7 @@ def test_smoke_multitask_run_and_resume(tmp_path, capsys):
     assert ckpt["counters"]["global_step"] == 3000 and 88 <= ckpt["agent"]["updates"] <= 91  # 0.05 x 1800
     first_probe = torch.load(run / "checkpoints" / "step_2400.pt", weights_only=False)["probe"]
     assert torch.equal(ckpt["probe"]["obs"], first_probe["obs"])  # the resumed run kept its probe set
-    assert [r["step"] for r in read_csv(run / "train.csv") if r["srank_zs"] != ""] == ["1200", "2400", "3000"]
+    assert [r["step"] for r in read_csv(run / "repr.csv")] == ["1200", "2400", "3000"]
     # eval-only from a step checkpoint, finetune on another task from latest.pt (either file works for both)
     p = run_script("--checkpoint", str(run / "checkpoints" / "step_2400.pt"), "--eval-only", *TINY,
                    "--run-dir", str(tmp_path / "ev"))  # fmt: skip
@@ -923,13 +923,11 @@ def test_torchrun_two_processes_run_resume_and_single_process_reads(tmp_path, ca
     assert abs(np.mean([float(r["score"]) for r in rows[-2:]]) - float(out[-1].split("avg_score=")[1])) < 1e-3
     assert json.loads((run / "config.json").read_text())["world_size"] == 2
     assert sorted(f for f in os.listdir(run) if not f.startswith("events.out")) == [
-        "checkpoints", "config.json", "eval.csv", "features.npz", "train.csv"]  # fmt: skip
+        "checkpoints", "config.json", "eval.csv", "features.npz", "repr.csv", "train.csv"]  # fmt: skip
     assert len([f for f in os.listdir(run) if f.startswith("events.out")]) == 1
     train = read_csv(run / "train.csv")
-    assert [r["step"] for r in train if r["srank_zs"] != ""] == ["400"]  # the probe covers both ranks' tasks
-    assert (
-        float([r for r in train if r["updates"] != ""][-1]["updates"]) == 20
-    )  # 0.1 x (400 - 200), all ranks
+    assert [r["step"] for r in read_csv(run / "repr.csv")] == ["400"]  # the probe covers both ranks' tasks
+    assert float(train[-1]["updates"]) == 20  # 0.1 x (400 - 200), all ranks
     feats = np.load(run / "features.npz")
     assert np.bincount(feats["task_ids"]).tolist() == [32, 32] and feats["task_names"].tolist() == DDP_TASKS
     latest, rank1, step = (

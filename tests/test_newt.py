@@ -718,13 +718,11 @@ def test_smoke_two_tasks_with_planning(smoke_run):
     train = read_csv(run_dir / "train.csv")
     assert train and {"value_loss", "policy_loss", "q_mean"} <= set(train[0])
     assert any(r["value_loss"] for r in train)
-    # representation metrics: one extra row per evaluation from the end of seeding (step 1000: 500-step episodes)
-    assert set(nm.REPR_METRICS) <= set(train[0])
-    repr_rows = [r for r in train if r["srank_z"]]
+    # representation metrics: repr.csv, a row per evaluation from the end of seeding (step 1000: 500-step episodes)
+    assert not set(nm.REPR_METRICS) & set(train[0])
+    repr_rows = read_csv(run_dir / "repr.csv")
+    assert list(repr_rows[0]) == ["step", "wallclock_s", *nm.REPR_METRICS]
     assert [int(r["step"]) for r in repr_rows] == [1000, 2000]
-    assert not any(r["value_loss"] for r in repr_rows) and not any(
-        r["srank_z"] for r in train if r["value_loss"]
-    )
     assert all(np.isfinite(float(r[k])) for r in repr_rows for k in nm.REPR_METRICS)
     assert all(
         1 <= float(r["srank_z"]) <= 128 and 0 <= float(r["dormant_tau0_critic"]) <= 1 for r in repr_rows
@@ -779,7 +777,7 @@ def test_resume_eval_only_and_finetune(smoke_run, tmp_path):
     assert (run_dir / "checkpoints" / "step_2500.pt").exists()
     probe_after = torch.load(ckpt, weights_only=False)["probe"]
     assert all(torch.equal(a, b) for a, b in zip(probe_before, probe_after, strict=True))  # the probe is kept
-    assert [int(r["step"]) for r in read_csv(run_dir / "train.csv") if r["srank_z"]][-1] == 2500
+    assert [int(r["step"]) for r in read_csv(run_dir / "repr.csv")][-1] == 2500
 
     res = run_script("--tasks", *tasks, "--checkpoint", ckpt, "--eval-only", "--no-mpc", *TINY)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -895,9 +893,11 @@ def test_torchrun_two_processes(torchrun_run):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["world_size"] == 2 and config["args"]["learning_starts"] == 200
     train = read_csv(run_dir / "train.csv")
-    assert any(r["value_loss"] for r in train) and [int(r["step"]) for r in train if r["srank_z"]] == [1000]
+    assert any(r["value_loss"] for r in train) and [
+        int(r["step"]) for r in read_csv(run_dir / "repr.csv")
+    ] == [1000]
     files = sorted(f.name for f in run_dir.iterdir() if not f.name.startswith("events.out"))
-    assert files == ["checkpoints", "config.json", "eval.csv", "features.npz", "train.csv"]
+    assert files == ["checkpoints", "config.json", "eval.csv", "features.npz", "repr.csv", "train.csv"]
     assert len(list(run_dir.glob("events.out*"))) == 1
     checkpoints = sorted(f.name for f in (run_dir / "checkpoints").iterdir())
     assert checkpoints == ["latest.pt", "latest.rank1.pt", "step_1000.pt", "step_500.pt"]

@@ -14,7 +14,7 @@ from conftest import ROOT
 EVAL_HEADER = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
 
 
-def _write_run(folder, config, scores, train=None, features=False):
+def _write_run(folder, config, scores, train=None, features=False, table="train.csv"):
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(config))
     with open(folder / "eval.csv", "w", newline="") as f:
@@ -24,7 +24,7 @@ def _write_run(folder, config, scores, train=None, features=False):
             for task, suite in (("walker-walk", "dmcontrol"), ("cartpole-balance", "dmcontrol")):
                 w.writerow([step, 10.0 * i, task, suite, 1000 * scores[i], scores[i], ""])
     if train:
-        with open(folder / "train.csv", "w", newline="") as f:
+        with open(folder / table, "w", newline="") as f:  # repr.csv, or train.csv with them (older runs)
             w = csv.writer(f)
             w.writerow(["step", "wallclock_s", *train])
             for i in range(3):
@@ -50,8 +50,9 @@ def _make_runs(root):
             "seed": seed,
         }
         scores = [0.1, 0.3 + 0.1 * seed, 0.5 + (size == "base") * 0.1]
+        table = "repr.csv" if algo == "mrq_multitask" else "train.csv"
         _write_run(
-            root / f"{algo}__{size}__{utd}__{seed}", config, scores, metrics, features=algo == "mrq_multitask"
+            root / f"{algo}__{size}__{utd}__{seed}", config, scores, metrics, algo == "mrq_multitask", table
         )
     for size in ("small", "medium"):
         for mb_rep in (False, True):
@@ -85,6 +86,10 @@ def test_seeds_of_one_setting_are_pooled(tmp_path):
         runs = plot_results.find_runs([tmp_path / "runs"])
     groups = plot_results._group(r for r in runs if r.algo == "mrq_multitask")
     assert sorted(len(m) for m in groups.values()) == [1, 1, 2]
+    by_algo = {r.algo: r for r in runs}  # repr.csv; an older run's metrics come from its train.csv
+    assert by_algo["mrq_multitask"].repr["srank_zs"].tolist() == [10.0, 11.0, 12.0]
+    newt = by_algo["newt_multitask"]
+    assert not by_algo["mrq_multitask"].train and newt.repr is newt.train
 
 
 def test_score_vs_data_pools_seeds_per_budget(tmp_path):
@@ -125,3 +130,12 @@ def test_no_runs_is_an_error(tmp_path):
         [sys.executable, "plot_results.py", str(tmp_path)], cwd=ROOT, capture_output=True, text=True
     )
     assert out.returncode == 2 and out.stderr.count("\n") == 1
+
+
+def test_the_committed_cpu_results_redraw(tmp_path):
+    """README's Results figures come from the committed CSVs of results/cpu-dmc-mini (MR.Q, Newt, TD3)."""
+    runs = plot_results.find_runs([ROOT / "results" / "cpu-dmc-mini"])
+    assert sorted(r.algo for r in runs) == ["mrq_multitask"] * 2 + ["newt_multitask"] + ["td3_multitask"] * 2
+    assert plot_results.main([str(ROOT / "results" / "cpu-dmc-mini"), "--out", str(tmp_path)]) == 0
+    for name in ("score_vs_steps_dmcontrol", "score_vs_hours_dmcontrol", "per_task_dmcontrol"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 1000

@@ -753,21 +753,17 @@ def test_smoke_multitask_run_writes_every_output(smoke_run):
     assert {r["task"]: r["suite"] for r in rows} == suites
     assert all(r["success"] == "" for r in rows)  # none of the three tasks has a success notion
     assert np.mean([float(r["score"]) for r in rows if r["step"] == "3000"]) == pytest.approx(score, abs=1e-3)
-    all_rows = read_csv(run_dir / "train.csv")
-    assert list(all_rows[0]) == td3.TRAIN_COLUMNS
-    train = [
-        r for r in all_rows if r["sps"]
-    ]  # training-log rows; the others are the per-evaluation metric rows
+    train = read_csv(run_dir / "train.csv")
+    assert list(train[0]) == td3.LOG_COLUMNS and all(r["sps"] for r in train)
     assert [int(r["step"]) for r in train] == list(range(300, 3001, 300))
-    assert all(r[k] == "" for r in train for k in td3.METRIC_COLUMNS)
-    probe_rows = [r for r in all_rows if not r["sps"]]
+    probe_rows = read_csv(run_dir / "repr.csv")
+    assert list(probe_rows[0]) == td3.REPR_COLUMNS
     assert [int(r["step"]) for r in probe_rows] == [
         1500,
         3000,
     ]  # the step-0 evaluation is in the seeding phase
     for r in probe_rows:
-        assert r["wallclock_s"] and all(r[k] == "" for k in td3.LOG_COLUMNS[2:])
-        assert all(math.isfinite(float(r[k])) for k in td3.METRIC_COLUMNS)
+        assert r["wallclock_s"] and all(math.isfinite(float(r[k])) for k in td3.METRIC_COLUMNS)
         assert 1 <= int(r["srank_input"]) <= 150 and int(r["srank_critic_hidden"]) >= 1
         assert all(0.0 <= float(r[k]) <= 1.0 for k in td3.METRIC_COLUMNS if k.startswith("dormant"))
     feats = np.load(run_dir / "features.npz")
@@ -807,10 +803,13 @@ def test_smoke_resume_continues_the_run(smoke_run, tmp_path):
     assert final_line(proc)[0] == 4500
     steps = [int(r["step"]) for r in read_csv(resumed / "eval.csv")]
     assert sorted(set(steps)) == [0, 1500, 3000, 4500] and steps.count(3000) == 3
-    all_rows = read_csv(resumed / "train.csv")
-    train = [r for r in all_rows if r["sps"]]
+    train = read_csv(resumed / "train.csv")
     assert [int(r["step"]) for r in train] == list(range(300, 4501, 300))
-    assert [int(r["step"]) for r in all_rows if not r["sps"]] == [1500, 3000, 4500]  # probe kept on resume
+    assert [int(r["step"]) for r in read_csv(resumed / "repr.csv")] == [
+        1500,
+        3000,
+        4500,
+    ]  # probe kept on resume
     ckpt = torch.load(resumed / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
     first = torch.load(run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
     assert torch.equal(ckpt["probe"]["obs"], first["probe"]["obs"])
@@ -1055,13 +1054,12 @@ def test_torchrun_two_processes_train_evaluate_and_save_one_set_of_files(ddp_run
     config = json.loads((run_dir / "config.json").read_text())
     assert config["world_size"] == 2 and config["num_envs"] == 2
     files = {p.name for p in run_dir.iterdir() if not p.name.startswith("events.")}
-    assert files == {"checkpoints", "config.json", "eval.csv", "train.csv", "features.npz"}
+    assert files == {"checkpoints", "config.json", "eval.csv", "train.csv", "repr.csv", "features.npz"}
     assert len(list(run_dir.glob("events.out.tfevents.*"))) == 1
-    all_rows = read_csv(run_dir / "train.csv")
-    train = [r for r in all_rows if r["sps"]]
+    train = read_csv(run_dir / "train.csv")
     assert [int(r["step"]) for r in train] == list(range(DDP_LOG, DDP_STEPS + 1, DDP_LOG))
     assert int(train[-1]["updates"]) == int((DDP_STEPS - DDP_STARTS) * 0.075)  # --utd over all ranks' envs
-    probe_steps = [int(r["step"]) for r in all_rows if not r["sps"]]
+    probe_steps = [int(r["step"]) for r in read_csv(run_dir / "repr.csv")]
     assert probe_steps == [s for s in evals if s >= DDP_STARTS]  # the metrics over both ranks' probe states
     feats = np.load(run_dir / "features.npz")
     assert np.bincount(feats["task_ids"]).tolist() == [20, 20] and list(feats["task_names"]) == DDP_TASKS
