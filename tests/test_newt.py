@@ -515,6 +515,7 @@ def test_step_checkpoint_is_a_small_fraction_of_latest(tmp_path):
     counters = dict(
         global_step=8, num_updates=1, utd_tokens=0.0, wallclock=lambda: 0.0, train_scores=[], probe=None
     )
+    counters |= dict(evaluations=1, wandb_id=None)
     run = SimpleNamespace(
         args=small_args(), tasks=["t"] * 21, dist=nm.SINGLE_PROCESS, agent=agent, buffer=buf, run_dir=tmp_path
     )
