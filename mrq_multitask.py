@@ -1471,8 +1471,8 @@ def open_outputs(run: Run):
 
 
 class Logs:
-    """Rank 0's outputs: eval.csv, train.csv, TensorBoard (W&B with --track), videos. A resume goes on in them from
-    its checkpoint's step: the rows and events a killed run wrote after it are dropped (the run writes them again)."""
+    """Rank 0's outputs: eval.csv, train.csv, repr.csv, TensorBoard (W&B with --track), videos. A resume goes on in
+    them from its checkpoint's step: the rows and events a killed run wrote after it are dropped (written again)."""
 
     FIELDS = dict(eval=["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])
     FIELDS["train"] = ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS]
@@ -1489,14 +1489,8 @@ class Logs:
 
             self.wandb_id = wandb_id or wandb.util.generate_id()
             name, config = os.path.basename(args.run_dir), dataclasses.asdict(args)
-            where = dict(name=name, id=self.wandb_id, resume="allow")
-            wandb.init(
-                project=args.wandb_project_name,
-                entity=args.wandb_entity,
-                config=config,
-                sync_tensorboard=True,
-                **where,
-            )
+            where = dict(name=name, entity=args.wandb_entity, id=self.wandb_id, resume="allow")
+            wandb.init(project=args.wandb_project_name, config=config, sync_tensorboard=True, **where)
         purge = None if resumed_at is None else resumed_at + 1  # TensorBoard hides the later events
         self.args, self.writer = args, SummaryWriter(args.run_dir, purge_step=purge)
         self.tb_video = args.capture_video and tensorboard_video_ok()
@@ -1870,9 +1864,8 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
-    for name, hint in typing.get_type_hints(
-        Args, include_extras=True
-    ).items():  # tyro's aliases: CleanRL's names
+    # tyro's aliases (CleanRL's names) take the same values
+    for name, hint in typing.get_type_hints(Args, include_extras=True).items():
         for meta in getattr(hint, "__metadata__", ()):
             kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value

@@ -1527,9 +1527,8 @@ def save(run: Run):
     latest = rank_file(folder / "latest.pt", run.dist.rank)
     save_checkpoint(latest, {**state, "buffer": run.buffer.state_dict()})
     if run.dist.is_main and run.args.keep_checkpoints:  # the newest N step_N.pt files
-        for old in sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))[
-            : -run.args.keep_checkpoints
-        ]:
+        steps = sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))
+        for old in steps[: -run.args.keep_checkpoints]:
             old.unlink()
 
 
@@ -1625,11 +1624,8 @@ def resume(run: Run, ckpt: dict):
     run.global_step, run.num_updates = counters["global_step"], counters["num_updates"]
     run.utd_tokens, run.start_time = counters["utd_tokens"], run.start_time - counters["wallclock_s"]
     run.train_scores.extend(counters["train_scores"])
-    run.resumed, run.wandb_id, run.evaluations = (
-        True,
-        counters.get("wandb_id"),
-        counters.get("evaluations", 0),
-    )
+    run.resumed, run.wandb_id = True, counters.get("wandb_id")
+    run.evaluations = counters.get("evaluations", 0)  # --video-every goes on counting
     run.buffer.load_state_dict(ckpt["buffer"])
     if ckpt["probe"] is not None:
         run.probe = tuple(x.to(run.device) for x in ckpt["probe"])
@@ -1882,9 +1878,8 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
-    for name, hint in typing.get_type_hints(
-        Args, include_extras=True
-    ).items():  # tyro's aliases: CleanRL's names
+    # tyro's aliases (CleanRL's names) take the same values
+    for name, hint in typing.get_type_hints(Args, include_extras=True).items():
         for meta in getattr(hint, "__metadata__", ()):
             kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value

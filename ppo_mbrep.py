@@ -904,9 +904,8 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
-    for name, hint in typing.get_type_hints(
-        Args, include_extras=True
-    ).items():  # tyro's aliases: CleanRL's names
+    # tyro's aliases (CleanRL's names) take the same values
+    for name, hint in typing.get_type_hints(Args, include_extras=True).items():
         for meta in getattr(hint, "__metadata__", ()):
             kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value

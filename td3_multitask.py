@@ -1235,9 +1235,8 @@ def save(run: Run) -> None:
         torch.save(obj, folder / f".{name}.tmp")
         os.replace(folder / f".{name}.tmp", folder / name)
     if run.dist.is_main and run.args.keep_checkpoints:  # the newest N step_N.pt files
-        for old in sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))[
-            : -run.args.keep_checkpoints
-        ]:
+        steps = sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))
+        for old in steps[: -run.args.keep_checkpoints]:
             old.unlink()
 
 
@@ -1446,9 +1445,8 @@ class HostToDevice:
 
 def validate(args: Args, world_size: int = 1) -> list[str]:
     """The value checks: a ValueError with a one-line message for a bad input; returns the resolved task list."""
-    minimums = dict.fromkeys(
-        "total_timesteps learning_starts utd eval_every save_every keep_checkpoints seed".split(), 0
-    )
+    minimums = dict.fromkeys("total_timesteps learning_starts utd eval_every save_every seed".split(), 0)
+    minimums |= dict(keep_checkpoints=0)
     minimums |= dict.fromkeys("batch_size buffer_size q_horizon eval_episodes log_every".split(), 1)
     minimums |= dict.fromkeys("policy_delay probe_size envs_per_task frame_stack video_every".split(), 1)
     for name, low in minimums.items():
@@ -1487,9 +1485,8 @@ def check_flags(argv: list[str]) -> None:
     """Exits 2 with one line at the first flag or value of argv that Args does not take."""
     hints = typing.get_type_hints(Args)
     kinds = {"--" + f.name.replace("_", "-"): hints[f.name] for f in dataclasses.fields(Args)}
-    for name, hint in typing.get_type_hints(
-        Args, include_extras=True
-    ).items():  # tyro's aliases: CleanRL's names
+    # tyro's aliases (CleanRL's names) take the same values
+    for name, hint in typing.get_type_hints(Args, include_extras=True).items():
         for meta in getattr(hint, "__metadata__", ()):
             kinds |= dict.fromkeys(getattr(meta, "aliases", None) or (), hints[name])
     switches = {flag for flag, kind in kinds.items() if kind is bool}  # --x / --no-x, no value
