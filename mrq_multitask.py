@@ -1291,7 +1291,7 @@ def main(argv: list[str] | None = None):
         if crossed(before, run.global_step, args.save_every) and run.global_step < args.total_timesteps:
             save(run)
         if signum := preempted(run):
-            return stop(run, signum)
+            return teardown(run, signum)
     teardown(run)
 
 
@@ -1548,15 +1548,16 @@ def tensorboard_video_ok() -> bool:
     return True
 
 
-def teardown(run: Run):
-    """The last evaluation and checkpoint, --save-features, and the closing line."""
+def teardown(run: Run, signum: int = 0):
+    """The last evaluation and checkpoint, --save-features, and the closing line. Preempted (`signum`: SIGTERM or
+    SIGUSR1): the checkpoint only, a line naming it, and exit 128 + signum (the run has not finished)."""
     args, dist, probe = run.args, run.dist, run.probe
     run.bar.close()
-    if run.evaluated_at != run.global_step:
+    if run.evaluated_at != run.global_step and not signum:
         evaluate(run, run.global_step)
     if not args.eval_only:
         save(run)
-    if args.save_features and dist.rank == 0 and not args.eval_only:
+    if args.save_features and dist.rank == 0 and not args.eval_only and not signum:
         if probe is None:
             print("--save-features: no probe set (the run ended before the seeding phase)", file=sys.stderr)
         else:
@@ -1565,11 +1566,16 @@ def teardown(run: Run):
             np.savez(os.path.join(args.run_dir, "features.npz"), zs=zs, task_ids=task_ids, task_names=names)
     run.vec.close()
     run.eval_vec.close()
+    latest = os.path.join(args.run_dir, "checkpoints", "latest.pt")
     if dist.rank == 0:
         run.logs.writer.close()
-        print(f"final: step={run.global_step} avg_score={run.last_score:.3f}")
+        name = signal.Signals(signum).name if signum else ""
+        stopped = f"{name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
+        print(stopped if signum else f"final: step={run.global_step} avg_score={run.last_score:.3f}")
     if dist.world_size > 1:
         tdist.destroy_process_group()
+    if signum:
+        sys.exit(128 + signum)
 
 
 # --- checkpoints ---------------------------------------------------------------------------------------------
@@ -1608,23 +1614,6 @@ def preempted(run: Run) -> int:
     if run.dist.world_size == 1:
         return run.stop_signal
     return int(all_reduce(torch.tensor([run.stop_signal], device=run.device), run.dist, "max").item())
-
-
-def stop(run: Run, signum: int):
-    """Preempted: latest.pt of this step, the logs closed, one line; exit 128 + signal (the run has not finished)."""
-    save(run)
-    run.bar.close()
-    run.vec.close()
-    run.eval_vec.close()
-    latest = os.path.join(run.args.run_dir, "checkpoints", "latest.pt")
-    if run.dist.rank == 0:
-        run.logs.writer.close()
-        print(
-            f"{signal.Signals(signum).name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
-        )
-    if run.dist.world_size > 1:
-        tdist.destroy_process_group()
-    sys.exit(128 + signum)
 
 
 def read_checkpoint(path: str, mmap: bool = False) -> dict:

@@ -1144,7 +1144,7 @@ def main(argv: list[str] | None = None):
             next_save += args.save_every
             save(run)
         if signum := preempted(run):
-            return stop(run, signum)
+            return teardown(run, signum)
     teardown(run)
 
 
@@ -1244,14 +1244,15 @@ def log_probe(run: Run):
     run.repr_log.writerow(cells)
 
 
-def teardown(run: Run):
-    """The last evaluation (unless the loop just made it), --save-features, the last checkpoint; closes the run."""
+def teardown(run: Run, signum: int = 0):
+    """The last evaluation (unless the loop just made it), --save-features, the last checkpoint; closes the run.
+    Preempted (`signum`: SIGTERM or SIGUSR1): the checkpoint only, a line naming it, exit 128 + signum."""
     args = run.args
     run.bar.close()
-    if run.last_eval_step != run.global_step:
+    if run.last_eval_step != run.global_step and not signum:
         log_eval(run)
     if not args.eval_only:
-        if args.save_features and run.probe is not None and run.dist.is_main:
+        if args.save_features and run.probe is not None and run.dist.is_main and not signum:
             z = probe_metrics(run.agent.model, *run.probe)[1].float().cpu().numpy()
             task_ids, names = run.probe[1].cpu().numpy().astype(np.int64), np.array(run.tasks, dtype=str)
             np.savez(run.run_dir / "features.npz", z=z, task_ids=task_ids, task_names=names)
@@ -1262,7 +1263,12 @@ def teardown(run: Run):
     run.eval_vec.close()
     if run.dist.world_size > 1:
         torch_dist.destroy_process_group()
-    run.print(f"final: step={run.global_step} avg_score={run.last_avg:.3f}")
+    latest = run.run_dir / "checkpoints" / "latest.pt"
+    name = signal.Signals(signum).name if signum else ""
+    stopped = f"{name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
+    run.print(stopped if signum else f"final: step={run.global_step} avg_score={run.last_avg:.3f}")
+    if signum:
+        sys.exit(128 + signum)
 
 
 # ==============================================================================================================
@@ -1539,23 +1545,6 @@ def preempted(run: Run) -> int:
     flag = torch.tensor([run.stop_signal], device=run.device)
     torch_dist.all_reduce(flag, op=torch_dist.ReduceOp.MAX)
     return int(flag.item())
-
-
-def stop(run: Run, signum: int):
-    """Preempted: latest.pt of this step, the logs closed, one line; exit 128 + signal (the run has not finished)."""
-    save(run)
-    run.bar.close()
-    run.vec.close()
-    run.eval_vec.close()
-    if run.writer is not None:
-        run.writer.close()
-    latest = run.run_dir / "checkpoints" / "latest.pt"
-    run.print(
-        f"{signal.Signals(signum).name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
-    )
-    if run.dist.world_size > 1:
-        torch_dist.destroy_process_group()
-    sys.exit(128 + signum)
 
 
 def save_checkpoint(path: Path, state: dict):

@@ -902,7 +902,8 @@ def main(argv: list[str] | None = None) -> None:
         if c["global_step"] < args.total_timesteps and due(run, args.save_every):
             save(run)
         if signum := preempted(run):
-            return stop(run, signum)
+            save(run)
+            return teardown(run, signum)
     if run.last_eval_step != c["global_step"]:
         evaluate(run)
     save(run)
@@ -1174,13 +1175,14 @@ def build(run: Run, ckpt: dict | None, vision, embeddings: np.ndarray) -> Run:
     return run
 
 
-def teardown(run: Run) -> None:
-    """Closes the envs and logs; rank 0 writes features.npz (--save-features) and prints the final line."""
+def teardown(run: Run, signum: int = 0) -> None:
+    """Closes the envs and logs; rank 0 writes features.npz (--save-features) and prints the final line. Preempted
+    (`signum`: SIGTERM or SIGUSR1, the checkpoint written): a line naming it instead, then exit 128 + signum."""
     args, dist = run.args, run.dist
     for item in (run.train_env, run.eval_env, run.bar):
         if item is not None:
             item.close()
-    if dist.is_main and args.save_features and not args.eval_only:
+    if dist.is_main and args.save_features and not args.eval_only and not signum:
         if run.features is None:
             print("--save-features: no probe set yet (the run ended in the seeding phase); nothing written")
         else:
@@ -1193,9 +1195,14 @@ def teardown(run: Run) -> None:
             import wandb
 
             wandb.finish()
-        print(f"final: step={run.counters['global_step']} avg_score={run.avg_score:.3f}")
+        step, latest = run.counters["global_step"], run.run_dir / "checkpoints" / "latest.pt"
+        name = signal.Signals(signum).name if signum else ""
+        stopped = f"{name}: saved {latest} at step {step}; resume: --checkpoint {latest}"
+        print(stopped if signum else f"final: step={step} avg_score={run.avg_score:.3f}")
     if dist.world_size > 1:
         tdist.destroy_process_group()
+    if signum:
+        sys.exit(128 + signum)
 
 
 def tensorboard_video_support() -> bool:
@@ -1247,21 +1254,6 @@ def preempted(run: Run) -> int:
     flag = torch.tensor([run.stop_signal], device=run.device)
     tdist.all_reduce(flag, op=tdist.ReduceOp.MAX)
     return int(flag.item())
-
-
-def stop(run: Run, signum: int) -> None:
-    """Preempted: latest.pt of this step, the logs closed, one line; exit 128 + signal (the run has not finished)."""
-    save(run)
-    for item in (run.train_env, run.eval_env, run.bar):
-        item.close()
-    latest = run.run_dir / "checkpoints" / "latest.pt"
-    if run.dist.is_main:
-        run.writer.close()
-        step = run.counters["global_step"]
-        print(f"{signal.Signals(signum).name}: saved {latest} at step {step}; resume: --checkpoint {latest}")
-    if run.dist.world_size > 1:
-        tdist.destroy_process_group()
-    sys.exit(128 + signum)
 
 
 def load_checkpoint(path: str | Path) -> dict:
