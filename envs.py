@@ -664,6 +664,37 @@ def _torch_module():
     return torch
 
 
+def _load_pretrained(path_or_name: str):
+    """The Hugging Face model of a local folder (config.json + weights) or of the local cache; never downloads."""
+    transformers = require("transformers", "transformers")
+    folder = Path(path_or_name).expanduser()
+    if folder.is_dir() and not (folder / "config.json").is_file():
+        raise NotAvailableError(
+            f"{folder} holds no config.json: pass a folder with config.json and the "
+            "weights (e.g. a huggingface snapshot of facebook/dinov2-base)"
+        )
+    source = str(folder) if folder.is_dir() else path_or_name
+    transformers.utils.logging.disable_progress_bar()  # no "Loading weights" bar per encoder
+    try:
+        return transformers.AutoModel.from_pretrained(source, local_files_only=True)
+    except (OSError, ValueError) as exc:  # not in the local cache (and never fetched), or a bad folder
+        raise NotAvailableError(
+            f"vision encoder weights '{path_or_name}' are not on this machine ({type(exc).__name__}); on a "
+            f'machine with internet run `hf download {path_or_name}` (or `python -c "from huggingface_hub '
+            f"import snapshot_download; snapshot_download('{path_or_name}')\"`) and copy the Hugging Face "
+            "cache (HF_HOME) here, or pass a folder holding config.json and the weights"
+        ) from None
+
+
+def _input_size(h: int, w: int, patch: int, image_size: int | None) -> tuple[int, int]:
+    """`image_size` square where set; else the frame's own size, rounded to a multiple of the patch size."""
+    if image_size is not None:
+        return image_size, image_size
+    if h % patch == 0 and w % patch == 0:
+        return h, w
+    return max(1, round(h / patch)) * patch, max(1, round(w / patch)) * patch
+
+
 def _vision_encoder_class():
     torch = _torch_module()
 
@@ -683,7 +714,6 @@ def _vision_encoder_class():
             self, path_or_name: str = VISION_MODEL, device="cpu", dtype=None, image_size: int | None = None
         ):
             super().__init__()
-            transformers = require("transformers", "transformers")
             self.device_ = torch.device(device)
             if dtype not in (None, torch.float32, torch.bfloat16):
                 raise ValueError(f"dtype must be None, torch.float32 or torch.bfloat16, got {dtype}")
@@ -692,26 +722,7 @@ def _vision_encoder_class():
                     "bf16 autocast for the vision encoder is for CUDA only; use dtype=None on the CPU"
                 )
             self.autocast = dtype == torch.bfloat16
-            folder = Path(path_or_name).expanduser()
-            if folder.is_dir() and not (folder / "config.json").is_file():
-                raise NotAvailableError(
-                    f"{folder} holds no config.json: pass a folder with config.json and the "
-                    "weights (e.g. a huggingface snapshot of facebook/dinov2-base)"
-                )
-            source = str(folder) if folder.is_dir() else path_or_name
-            transformers.utils.logging.disable_progress_bar()  # no "Loading weights" bar per encoder
-            try:
-                model = transformers.AutoModel.from_pretrained(source, local_files_only=True)
-            except (
-                OSError,
-                ValueError,
-            ) as exc:  # not in the local cache (and never fetched), or a bad folder
-                raise NotAvailableError(
-                    f"vision encoder weights '{path_or_name}' are not on this machine ({type(exc).__name__}); on a "
-                    f'machine with internet run `hf download {path_or_name}` (or `python -c "from huggingface_hub '
-                    f"import snapshot_download; snapshot_download('{path_or_name}')\"`) and copy the Hugging Face "
-                    "cache (HF_HOME) here, or pass a folder holding config.json and the weights"
-                ) from None
+            model = _load_pretrained(path_or_name)
             self.model = model.to(self.device_).eval().requires_grad_(False)
             self.name = str(path_or_name)
             self.patch_size = int(getattr(model.config, "patch_size", 1))
@@ -732,14 +743,6 @@ def _vision_encoder_class():
             self.model.eval()  # frozen: dropout and the like stay off whatever the caller's mode
             return self
 
-        def _input_size(self, h: int, w: int) -> tuple[int, int]:
-            if self.image_size is not None:
-                return self.image_size, self.image_size
-            if h % self.patch_size == 0 and w % self.patch_size == 0:
-                return h, w
-            p = self.patch_size
-            return max(1, round(h / p)) * p, max(1, round(w / p)) * p
-
         def preprocess(self, frames) -> torch.Tensor:
             """(B, H, W, 3) uint8 -> the model's (B, 3, H', W') float32 input."""
             frames = torch.as_tensor(frames)
@@ -748,7 +751,7 @@ def _vision_encoder_class():
                     f"expected uint8 frames (B, H, W, 3), got {tuple(frames.shape)} {frames.dtype}"
                 )
             x = frames.to(self.device_).permute(0, 3, 1, 2).float() / 255.0
-            size = self._input_size(*x.shape[-2:])
+            size = _input_size(*x.shape[-2:], self.patch_size, self.image_size)
             if tuple(x.shape[-2:]) != size:
                 x = torch.nn.functional.interpolate(
                     x, size=size, mode="bilinear", antialias=True, align_corners=False

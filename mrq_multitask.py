@@ -405,10 +405,8 @@ class QEnsemble(nn.Module):
 
 
 def network_io(native_shapes: bool, obs_dim: int, action_dim: int, task_dim: int, rgb_dim: int = 0) -> dict:
-    """Input/output widths of the networks. Padded (multitask): every MMBench task fits (obs 128, action 16) and
-    the task embedding is an input, so a finetune on other tasks keeps the shapes; the run's narrower data skip
-    the padded columns (MLP.forward, Encoder.zsa, Policy.forward). Native: MR.Q's own networks for one task.
-    Under --obs rgb, `rgb` is the width of the stacked image features the state encoder also takes."""
+    """The networks' widths. Padded (multitask): every MMBench task fits (obs 128, action 16) and the embedding is an
+    input, so a finetune on other tasks keeps the shapes. Native: MR.Q's own. rgb: the stacked features' width."""
     if native_shapes:
         io = dict(obs=obs_dim, action=action_dim, task=0)
     else:
@@ -1176,8 +1174,6 @@ def run_episodes(agent: MRQAgent, vec, episodes: int, seed: int, video: bool = F
 
 @dataclass
 class Run:
-    """One process's run: what `setup` builds, and the counters of the loop."""
-
     args: Args
     dist: Dist
     device: torch.device
@@ -1307,7 +1303,8 @@ def crossed(before: int, after: int, every: int) -> bool:
 
 def setup(args: Args) -> Run:
     """Everything that can fail is checked and built before torchrun's process group is joined, so a bad input
-    fails every rank alike, in one line with exit 2; then the process group, the run dir and its outputs."""
+    fails every rank alike, in one line with exit 2; then the process group, the run dir (every rank writes its
+    latest file there), the progress bar and rank 0's logs."""
     env = os.environ  # torchrun's; rank 0 of 1 without it
     dist = Dist(int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0)))
     try:  # the flags, the tasks (a resume or an evaluation defaults to its checkpoint's), the checkpoint, the run
@@ -1328,7 +1325,20 @@ def setup(args: Args) -> Run:
         timeout, cuda = timedelta(seconds=args.dist_timeout), args.device == "cuda"
         tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
         dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
-    open_outputs(run)
+    if args.run_dir is None:  # named after rank 0's clock
+        label = f"{len(tasks)}tasks" if args.tasks else args.suite
+        label = tasks[0] if len(tasks) == 1 else label
+        box = [os.path.join("runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}")]
+        if dist.world_size > 1:
+            tdist.broadcast_object_list(box, src=0, group=dist.group)
+        args.run_dir = box[0]
+    os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
+    # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
+    bar = dict(total=args.total_timesteps, initial=run.global_step, disable=dist.rank > 0 or args.eval_only)
+    run.bar = tqdm(**bar, unit="step", mininterval=0.1 if sys.stderr.isatty() else 30)
+    run.last_log = (run.global_step, time.time())
+    if dist.rank == 0:
+        run.logs = Logs(run)
     # a scheduler's notice (SIGTERM, SIGUSR1): the loop saves and exits at its step's end
     for sig in (signal.SIGTERM, signal.SIGUSR1):
         signal.signal(sig, lambda signum, _frame: setattr(run, "stop_signal", signum))
@@ -1415,83 +1425,57 @@ def seed_everything(seed: int):
     torch.manual_seed(seed)
 
 
-def open_outputs(run: Run):
-    """The run dir (every rank writes its latest file there); rank 0 alone prints, writes config.json and logs."""
-    args, dist, agent, buffer, v = run.args, run.dist, run.agent, run.buffer, run.vision
-    if args.run_dir is None:  # named after rank 0's clock
-        label = f"{len(run.tasks)}tasks" if args.tasks else args.suite
-        label = run.tasks[0] if len(run.tasks) == 1 else label
-        box = [os.path.join("runs", f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}")]
-        if dist.world_size > 1:
-            tdist.broadcast_object_list(box, src=0, group=dist.group)
-        args.run_dir = box[0]
-    os.makedirs(os.path.join(args.run_dir, "checkpoints"), exist_ok=True)
-    hide = dist.rank > 0 or args.eval_only
-    # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
-    run.bar = tqdm(
-        total=args.total_timesteps,
-        initial=run.global_step,
-        unit="step",
-        disable=hide,
-        mininterval=0.1 if sys.stderr.isatty() else 30,
-    )
-    run.last_log = (run.global_step, time.time())
-    if dist.rank > 0:
-        return
-    n, record = agent.param_counts(), buffer.nbytes // (buffer.num_envs * buffer.capacity)
-    embedding = "none" if args.native_shapes else args.embedding
-    print(
-        f"task embedding: {embedding} ({agent.emb.shape[1]}-d); parameters: encoder {n['encoder']:,}, value "
-        f"({args.num_q} Q) {n['value']:,}, policy {n['policy']:,}, total {sum(n.values()):,}"
-    )
-    print(
-        f"{'replay buffer' if dist.world_size == 1 else 'replay per rank'}: {buffer.num_envs} envs x "
-        f"{buffer.capacity:,} records of {record} B = {buffer.nbytes / 2**20:,.1f} MiB on {run.device}, "
-        f"sampling {args.sampling}{' + LAP' if args.prioritized else ''}"
-    )
-    if v is not None:
-        dtype = "bfloat16" if args.vision_bf16 else "float32"
-        print(
-            f"vision: {v.name} frozen ({v.num_parameters:,} parameters, {dtype} on {run.device}), "
-            f"{v.feature_dim}-d CLS features x {args.frame_stack} frame(s) beside the {agent.obs_dim}-d state"
-        )
-    try:  # no git, or not a checkout: null
-        git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
-        commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
-    except OSError:
-        commit = None
-    versions = {m: importlib.metadata.version(m) for m in ("torch", "numpy", "gymnasium", "mujoco", "tyro")}
-    config = dict(args=dataclasses.asdict(args), tasks=run.tasks, world_size=dist.world_size, parameters=n)
-    config |= dict(network_io=agent.io, replay_bytes=buffer.nbytes, records_per_env=buffer.capacity)
-    config |= dict(versions=dict(python=sys.version.split()[0], **versions), git_commit=commit)
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    run.logs = Logs(args, run.global_step if run.resumed else None, run.wandb_id)
-    run.wandb_id = run.logs.wandb_id
-
-
 class Logs:
-    """Rank 0's outputs: eval.csv, train.csv, repr.csv, TensorBoard (W&B with --track), videos. A resume goes on in
-    them from its checkpoint's step: the rows and events a killed run wrote after it are dropped (written again)."""
+    """Rank 0's outputs: the start-up lines, config.json, eval.csv, train.csv, repr.csv, TensorBoard (W&B with
+    --track) and videos. A resume goes on in them from its checkpoint's step: the rows and events a killed run wrote
+    after it are dropped (written again)."""
 
     FIELDS = dict(eval=["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"])
     FIELDS["train"] = ["step", "wallclock_s", "sps", "avg_score", "updates", *METRICS]
     FIELDS["repr"] = ["step", "wallclock_s", *REPR_METRICS]
 
-    def __init__(self, args: Args, resumed_at: int | None, wandb_id: str | None):
+    def __init__(self, run: Run):
         from torch.utils.tensorboard import SummaryWriter
 
-        for name in self.FIELDS if resumed_at is not None else ():
-            drop_rows_after(os.path.join(args.run_dir, f"{name}.csv"), resumed_at)
-        self.wandb_id = wandb_id
+        args, agent, buffer, vision = run.args, run.agent, run.buffer, run.vision
+        n, embedding = agent.param_counts(), "none" if args.native_shapes else args.embedding
+        counts = ", ".join(f"{k} {v:,}" for k, v in n.items())
+        print(
+            f"task embedding: {embedding} ({agent.emb.shape[1]}-d); parameters {counts} = {sum(n.values()):,}"
+        )
+        where = "replay buffer" if run.dist.world_size == 1 else "replay per rank"
+        record = buffer.nbytes // (buffer.num_envs * buffer.capacity)
+        layout = f"{buffer.num_envs} envs x {buffer.capacity:,} records of {record} B"
+        print(f"{where}: {layout} = {buffer.nbytes / 2**20:,.1f} MiB on {run.device}")
+        if vision is not None:
+            print(
+                f"vision: {vision.name} frozen ({vision.num_parameters:,} parameters, {vision.feature_dim}-d)"
+            )
+        try:  # no git, or not a checkout: null
+            git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
+            commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
+        except OSError:
+            commit = None
+        versions = {
+            m: importlib.metadata.version(m) for m in ("torch", "numpy", "gymnasium", "mujoco", "tyro")
+        }
+        config = dict(
+            args=dataclasses.asdict(args), tasks=run.tasks, world_size=run.dist.world_size, parameters=n
+        )
+        config |= dict(network_io=agent.io, replay_bytes=buffer.nbytes, records_per_env=buffer.capacity)
+        config |= dict(versions=dict(python=sys.version.split()[0], **versions), git_commit=commit)
+        with open(os.path.join(args.run_dir, "config.json"), "w") as f:
+            json.dump(config, f, indent=2)
+        for name in self.FIELDS if run.resumed else ():
+            drop_rows_after(os.path.join(args.run_dir, f"{name}.csv"), run.global_step)
         if args.track:
             import wandb
 
-            self.wandb_id = wandb_id or wandb.util.generate_id()
-            name, config = os.path.basename(args.run_dir), dataclasses.asdict(args)
-            where = dict(name=name, entity=args.wandb_entity, id=self.wandb_id, resume="allow")
-            wandb.init(project=args.wandb_project_name, config=config, sync_tensorboard=True, **where)
-        purge = None if resumed_at is None else resumed_at + 1  # TensorBoard hides the later events
+            run.wandb_id = run.wandb_id or wandb.util.generate_id()
+            name, project = os.path.basename(args.run_dir), args.wandb_project_name
+            where = dict(name=name, entity=args.wandb_entity, id=run.wandb_id, resume="allow")
+            wandb.init(project=project, config=config["args"], sync_tensorboard=True, **where)
+        purge = run.global_step + 1 if run.resumed else None  # TensorBoard hides the later events
         self.args, self.writer = args, SummaryWriter(args.run_dir, purge_step=purge)
         self.tb_video = args.capture_video and tensorboard_video_ok()
         if args.capture_video and not self.tb_video:
@@ -1602,9 +1586,7 @@ def save(run: Run):
         torch.save(obj, os.path.join(folder, name + ".tmp"))
         os.replace(os.path.join(folder, name + ".tmp"), os.path.join(folder, name))
     if rank == 0 and run.args.keep_checkpoints:  # the newest N step_N.pt files
-        steps = sorted(
-            int(f[5:-3]) for f in os.listdir(folder) if f.startswith("step_") and f.endswith(".pt")
-        )
+        steps = sorted(int(f[5:-3]) for f in os.listdir(folder) if f[:5] == "step_" and f[-3:] == ".pt")
         for step in steps[: -run.args.keep_checkpoints]:
             os.remove(os.path.join(folder, f"step_{step}.pt"))
 
@@ -1678,8 +1660,6 @@ def set_rng_states(states: dict, agent: MRQAgent):
 
 @dataclass
 class Dist:
-    """This process's place in a torchrun job (rank 0 of 1 without torchrun)."""
-
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
@@ -1702,7 +1682,6 @@ def average_gradients(params: list[torch.Tensor], world_size: int):
 
 @torch.compiler.disable  # (called under torchrun only)
 def all_gather(x: torch.Tensor, world_size: int) -> torch.Tensor:
-    """Every rank's x (same shape on all) concatenated along dim 0 in rank order."""
     out = x.new_empty((world_size * x.shape[0], *x.shape[1:]))
     tdist.all_gather_single(out, x.contiguous())
     return out
@@ -1730,16 +1709,12 @@ def gather_to_main(obj, dist: Dist) -> list | None:
 
 
 class CudaGraphed:
-    """`fn(*args)` replayed as one CUDA graph per key: the non-tensor arguments and the tensors' shapes and dtypes.
-
-    The first `warmup` calls of a key run eagerly on a side stream (the optimisers' lazy state, cuBLAS workspaces,
-    --compile's compilation); the next captures fn on static copies of its tensors (a Batch's fields included) and
-    replays it; later calls copy their tensors into those and replay. The outputs are the graph's own tensors,
-    overwritten by the next call of the key. fn must update its state in place (a rebound attribute stays frozen
-    in the graph) and not sync with the host. Each graph has a private memory pool: graphs sharing one can hand
-    one graph's live buffers (a gradient another capture freed) to another's outputs; private pools cost memory,
-    not correctness, and need no copies of the outputs.
-    """
+    """`fn(*args)` as one CUDA graph per key (the non-tensor arguments, the tensors' shapes and dtypes; a Batch
+    gives its fields): `warmup` eager calls on a side stream (lazy optimiser state, cuBLAS workspaces, compilation),
+    then a capture on static copies of the tensors, then replays on them. The outputs are the graph's own, rewritten
+    by the next replay; fn updates its state in place (a rebound attribute stays frozen in the graph) and never
+    syncs with the host. Each graph has a memory pool of its own: graphs that share one can hand one graph's live
+    buffers (a gradient another capture freed) to another's outputs; private pools cost memory, not correctness."""
 
     def __init__(self, fn, warmup: int = 3):
         self.fn, self.warmup = fn, warmup
@@ -1805,9 +1780,7 @@ class HostToDevice:
         return out
 
 
-def replay_capacity(
-    args: Args, specs: list, num_envs: int, record: int, device: torch.device, saved=None
-) -> int:
+def replay_capacity(args: Args, specs: list, num_envs: int, record: int, device, saved=None) -> int:
     """Records per env ring (a resume: its checkpoint's): --buffer-size transitions shared by every rank's envs plus
     their episodes' last observations, capped at what the run can fill, and at least one whole episode (an episode
     never overwrites itself). This rank's rings and their sampling scratch (LAP: float weights and their cumulative

@@ -102,8 +102,7 @@ class Args:
     tasks: list[str] | None = None
     """explicit task list; overrides --suite; one task = a single-task run"""
     obs: Literal["state", "rgb"] = "state"
-    """what the networks observe: state (the padded state) or rgb (as Newt: the state and the frozen DINOv2's
-    CLS features of a 224 x 224 render of every env, computed once per env step)"""
+    """what the networks observe: the padded state, or rgb (as Newt: state and frozen DINOv2 features)"""
     vision_model: str = envs.VISION_MODEL
     """--obs rgb: the frozen image encoder, a model in the local Hugging Face cache or a folder (no fetch)"""
     frame_stack: int = 1
@@ -115,8 +114,7 @@ class Args:
     video_every: int = 1
     """with --capture-video: record at every k-th evaluation of this process (the first one always)"""
     embedding: Literal["mmbench", "minilm", "clip", "onehot"] = "mmbench"
-    """the task vector of every network: mmbench (MMBench's 512-d CLIP vectors, as Newt), minilm (384-d) or
-    clip (512-d, local weights) of the project's instructions (tasks MMBench lacks), onehot (task index)"""
+    """task vector: MMBench's 512-d CLIP one (as Newt), MiniLM / CLIP ones of the instructions, or one-hot"""
     envs_per_task: int = 1
     """parallel environments per task (Newt: 1)"""
     model_size: Literal["small", "base", "large", "xlarge"] = "base"
@@ -198,8 +196,7 @@ class Args:
     buffer_size: int = 10_000_000
     """replay capacity in transitions over all envs (capped at --total-timesteps); Newt: 10M"""
     sampling: Literal["episodes", "windows"] = "episodes"
-    """replay sampling: episodes = one stored episode uniformly, then a window inside it (Newt's SliceSampler: a
-    task's share of a batch is proportional to 1 / its episode length); windows = uniform over all windows"""
+    """replay windows: an episode uniformly, then a window in it (Newt's SliceSampler), or all alike"""
     lr: Annotated[float, tyro.conf.arg(aliases=("--learning-rate",))] = 3e-4
     """Adam learning rate of the world model and of the policy prior"""
     enc_lr_scale: float = 0.3
@@ -249,9 +246,7 @@ LOSSES = ("total_loss", "consistency_loss", "reward_loss", "value_loss", "policy
 TRAIN_METRICS = (*LOSSES, "q_mean", "pi_entropy", "pi_scale", "grad_norm", "pi_grad_norm")
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Networks
-# ---------------------------------------------------------------------------------------------------------------
+# --- Networks -----------------------------------------------------------------------------------------------
 
 
 class SimNorm(nn.Module):
@@ -293,11 +288,10 @@ def expand_task(task: torch.Tensor, lead: torch.Size) -> torch.Tensor:
 
 
 class TaskLinear(nn.Linear):
-    """Linear over [x, e_task] called as `layer((x, task_emb, task))`: W [x, e] + b = W_x x + (W_e e + b)[task].
-
-    The task block is computed once per task and looked up instead of multiplied for every row: the embedding is
-    half of every first layer's input, a third of the planner's matmul work. The weight is one (out, in + E) matrix.
-    """
+    """Linear over [x, e_task] called as `layer((x, task_emb, task))`:
+    W [x, e] + b = W_x x + (W_e e + b)[task]. The task block is computed once per task and looked up instead
+    of multiplied for every row (the embedding is half of every first layer's input, a third of the planner's
+    matmul work). The weight is one (out, in + E) matrix."""
 
     def __init__(self, in_dim: int, task_dim: int, out_dim: int):
         super().__init__(in_dim + task_dim, out_dim)
@@ -412,10 +406,8 @@ def init_linear(m: nn.Module):
 
 class WorldModel(nn.Module):
     """Encoder, latent dynamics, reward, policy prior and Q ensemble (+ EMA target), all task-conditioned.
-
     `task` indexes rows of the task tables (embedding, action mask, discount); its shape is a prefix of the
-    input's leading shape. With `rgb_dim` the encoder's input is [padded state (128), image features, e].
-    """
+    input's leading shape. With `rgb_dim` the encoder's input is [padded state (128), image features, e]."""
 
     def __init__(self, args: Args, task_emb: np.ndarray, action_masks, discounts, rgb_dim: int = 0):
         super().__init__()
@@ -486,19 +478,15 @@ class WorldModel(nn.Module):
         return values.min(0).values if reduce == "min" else values.mean(0)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# The losses and the update
-# ---------------------------------------------------------------------------------------------------------------
+# --- The losses and the update ------------------------------------------------------------------------------
 
 
 class Agent:
-    """World model, its two Adam optimizers and the running Q scale S; `update` and `act` make no host sync.
-
-    Every state tensor is updated in place, so a captured CUDA graph updates the live state. Under torchrun
+    """World model, its two Adam optimizers and the running Q scale S; `update` and `act` make no host sync,
+    and update every state tensor in place (so a captured CUDA graph updates the live state). Under torchrun
     `update` takes this rank's share of the global batch and makes the single-process update of the whole
     batch: gradients averaged over the ranks, the scale's percentiles over the gathered Q(z_0), and the two
-    random ensemble members from `update_rng`, seeded alike on every rank (one process: the global RNG).
-    """
+    random ensemble members from `update_rng`, seeded alike on every rank (one process: the global RNG)."""
 
     def __init__(self, args: Args, vec, device, dist: Dist | None = None, rgb_dim: int = 0):
         self.args, self.device, self.dist = args, device, dist or SINGLE_PROCESS
@@ -642,7 +630,13 @@ class Agent:
             return
         for optim, key in ((self.model_optim, "model_optim"), (self.pi_optim, "pi_optim")):
             optim.load_state_dict(state[key])
-            match_capturable(optim, self.capturable)
+            # this run's `capturable` (load_state_dict adopts the saved one), and the step counters on the
+            # device torch.optim keeps them on (the parameter's when capturable, else the CPU)
+            for group in optim.param_groups:
+                group["capturable"] = self.capturable
+            for p, saved in optim.state.items():
+                if "step" in saved:
+                    saved["step"] = saved["step"].to(p.device if self.capturable else "cpu", torch.float32)
         self.scale.copy_(state["scale"])
         if self.update_rng is not None and "update_rng" in state:
             self.update_rng.set_state(state["update_rng"])
@@ -656,9 +650,7 @@ def percentile(x: torch.Tensor, p: float) -> torch.Tensor:
     return torch.lerp(ordered[low], ordered[min(low + 1, x.shape[0] - 1)], pos - low)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# The planner: MPPI in latent space
-# ---------------------------------------------------------------------------------------------------------------
+# --- The planner: MPPI in latent space ----------------------------------------------------------------------
 
 
 def estimate_value(wm, z, actions, task):
@@ -692,10 +684,9 @@ def initial_distribution(prev_mean, is_first, pi_actions, pi_weight, cfg):
 @torch.no_grad()
 def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg):
     """MPPI over all envs at once. obs (N, 128), task (N,), prev_mean (N, H, A), is_first (N,) bool,
-    pi_weight: 0-dim tensor (constrained-planning blend). Returns (action (N, A), mean (N, H, A)).
-
-    `wm` needs encode/next/reward/pi/q and action_mask/discount tables (the WorldModel, or a hand-made model);
-    `cfg` the MPPI settings of Args (iterations, num_samples, num_elites, num_pi_trajs, min/max std, temperature,
+    pi_weight: 0-dim tensor (constrained-planning blend). Returns (action (N, A), mean (N, H, A)). `wm` needs
+    encode/next/reward/pi/q and action_mask/discount tables (the WorldModel, or a hand-made model); `cfg` the
+    MPPI settings of Args (iterations, num_samples, num_elites, num_pi_trajs, min/max std, temperature,
     constrained_planning)."""
     n, h, a_dim = prev_mean.shape
     s, p, k = cfg.num_samples, cfg.num_pi_trajs, cfg.num_elites
@@ -732,9 +723,7 @@ def plan(wm, obs, task, prev_mean, is_first, pi_weight, explore: bool, cfg):
     return action, mean
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Replay
-# ---------------------------------------------------------------------------------------------------------------
+# --- Replay -------------------------------------------------------------------------------------------------
 
 
 def replay_slots(capacity: int, env_lengths: np.ndarray, total_envs: int | None = None) -> np.ndarray:
@@ -750,33 +739,22 @@ def replay_bytes(capacity: int, env_lengths, obs_dim: int, action_dim: int, tota
 
 
 class EpisodeReplay:
-    """Whole episodes per env in rings on the training device, sampled as (horizon+1)-record windows.
-
-    Env i owns one contiguous region: `slots[i]` episode slots of T_i + 1 records (as Newt): record 0 is the
-    reset observation, record k holds (obs_k, a_{k-1}, r_{k-1}), the last one the true last observation. Every
+    """Whole episodes per env in rings on the training device, sampled as (horizon+1)-record windows. Env i
+    owns one contiguous region: `slots[i]` episode slots of T_i + 1 records (as Newt): record 0 is the reset
+    observation, record k holds (obs_k, a_{k-1}, r_{k-1}), the last one the true last observation. Every
     MMBench episode has exactly T_i steps, so all indexing is arithmetic on per-env counters (on the host,
     mirrored on the device). Observations come and go as [padded state (128), `feature_dim` image features]
     and are stored at the mixture's largest native state size, actions at its largest native action size
     (padding restored at sampling). A finished episode has T_i - H + 1 windows, the open one pos_i - H + 1
     (the sampling rule: the module docstring). `capacity` counts transitions over `total_envs` envs (default:
-    these; under torchrun each rank holds its envs' single-process share).
-    """
+    these; under torchrun each rank holds its envs' single-process share)."""
 
     def __init__(
-        self,
-        capacity,
-        task_ids,
-        episode_lengths,
-        obs_dim,
-        action_dim,
-        horizon,
-        device,
-        sampling="episodes",
-        total_envs=None,
-        feature_dim=0,
+        self, capacity, tasks, lengths, obs_dim, action_dim, horizon, device, total_envs=None, feature_dim=0
     ):
-        n = len(task_ids)
-        self.T = episode_lengths[task_ids].astype(np.int64)
+        """`tasks`: each env's task id, `lengths`: each task's episode length."""
+        n = len(tasks)
+        self.T = lengths[tasks].astype(np.int64)
         self.slots = replay_slots(capacity, self.T, total_envs)
         rows = self.slots * (self.T + 1)
         self.base = np.concatenate([[0], np.cumsum(rows)[:-1]]).astype(np.int64)  # first row of each env
@@ -786,11 +764,11 @@ class EpisodeReplay:
         self.obs_dim, self.action_dim, self.feature_dim = obs_dim, action_dim, feature_dim
         self.pos = np.zeros(n, dtype=np.int64)  # record index inside the current episode
         self.episodes = np.zeros(n, dtype=np.int64)  # finished episodes per env
-        self.horizon, self.device, self.sampling, self.env_ids = horizon, device, sampling, np.arange(n)
+        self.horizon, self.device, self.env_ids = horizon, device, np.arange(n)
         self._T, self._slots, self._base = (
             torch.as_tensor(x, device=device) for x in (self.T, self.slots, self.base)
         )
-        self.task = torch.as_tensor(task_ids, device=device)
+        self.task = torch.as_tensor(tasks, device=device)
         self._pos = torch.zeros(n, dtype=torch.long, device=device)  # refilled in place every vector step
         self._sync_counts()
 
@@ -850,12 +828,13 @@ class EpisodeReplay:
         state, features = self.obs[rows].split([self.obs_dim, self.feature_dim], dim=-1)
         return torch.cat([F.pad(state, (0, envs.MAX_OBS_DIM - self.obs_dim)), features], dim=-1)
 
-    def sample(self, batch_size: int):
-        """(obs (B, H+1, 128 [+ features]), action (B, H, 16), reward (B, H), task (B,)) without host syncs."""
+    def sample(self, batch_size: int, sampling: str = "episodes"):
+        """(obs (B, H+1, 128 [+ features]), action (B, H, 16), reward (B, H), task (B,)) without host syncs,
+        by the `--sampling` rule."""
         B, H, dev = batch_size, self.horizon, self.device
         per_finished = (self._T - H + 1).clamp_min(0)  # windows of a finished episode
         per_open = (self._pos - H + 1).clamp_min(0)  # windows of the episode being written
-        if self.sampling == "episodes":  # episodes with a window, then one of them uniformly
+        if sampling == "episodes":  # episodes with a window, then one of them uniformly
             finished, opened = self._available * (per_finished > 0), (per_open > 0).long()
         else:  # windows, then one of them uniformly
             finished, opened = self._available * per_finished, per_open
@@ -865,7 +844,7 @@ class EpisodeReplay:
         pick = torch.minimum(pick, counts[env] - 1)
         finished_part = finished[env]
         is_open = pick >= finished_part
-        if self.sampling == "episodes":
+        if sampling == "episodes":
             back = pick
             offset = torch.rand(B, device=dev, dtype=torch.float64)
             offset = (offset * torch.where(is_open, per_open[env], per_finished[env])).long()
@@ -904,9 +883,7 @@ class EpisodeReplay:
         self._sync_counts()
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Evaluation, and representation metrics on a fixed probe set of replay states
-# ---------------------------------------------------------------------------------------------------------------
+# --- Evaluation, and representation metrics on a fixed probe set of replay states ---------------------------
 
 
 DORMANT_TAUS = (0.0, 0.025)
@@ -930,11 +907,9 @@ def pca_dim(features: torch.Tensor, share: float = 0.95) -> int:
 
 def dormant_fractions(nets: list[nn.Module], forward, taus=DORMANT_TAUS) -> dict[float, float]:
     """Fraction of hidden units with normalised score s_i = mean_x |h_i| / mean_j mean_x |h_j| <= tau (Sokar 2023).
-
     Hidden units are the outputs of the Mish modules inside `nets` (each call of one is a layer), recorded while
     `forward()` runs; scores are normalised within each layer. In a QEnsemble (activations (num_q, B, units)) each
-    (member, unit) is a unit, normalised within its member's layer. Aggregated over all layers of `nets`.
-    """
+    (member, unit) is a unit, normalised within its member's layer. Aggregated over all layers of `nets`."""
     scores: list[torch.Tensor] = []
 
     def hook(batched: bool):
@@ -985,7 +960,6 @@ def draw_probe(buffer: EpisodeReplay, env_tasks: np.ndarray, size: int, seed: in
 
 def probe_metrics(model: WorldModel, obs: torch.Tensor, task: torch.Tensor) -> tuple[dict, torch.Tensor]:
     """SRank / 95%-d of the latent z and dormant fractions of actor, critic and model on the probe, in eval mode.
-
     The policy's action is its deterministic tanh(mean) (no sampling, so the global RNG is not consumed)."""
     was_training = model.training
     model.eval()
@@ -1042,9 +1016,7 @@ def evaluate(agent: Agent, vec, episodes: int, seed, step: int, use_plan: bool) 
     return rows
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# The training loop
-# ---------------------------------------------------------------------------------------------------------------
+# --- The training loop --------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -1062,38 +1034,34 @@ class Run:
     n_global: int  # the envs of all ranks together
     train_scores: deque  # recent episodes' scores (this rank's)
     run_dir: Path | None = None
-    writer: object = None  # rank 0 alone writes files
-    eval_log: object = None  # csv writers
-    train_log: object = None
-    repr_log: object = None
+    logs: Logs | None = None  # rank 0 alone writes files
     bar: object = None
-    global_step: int = 0
+    global_step: int = 0  # global_step ... wandb_id: the checkpoint's counters (COUNTERS)
     num_updates: int = 0
     utd_tokens: float = 0.0
+    evaluations: int = 0
+    wandb_id: str | None = None  # --track: the W&B run a resume continues
     # a resume moves it back by the run's wallclock so far
     start_time: float = dataclasses.field(default_factory=time.time)
     last_log: tuple = (0, 0.0)  # (step, time) of the last train.csv row, for its sps
     probe: tuple | None = None  # rank 0: every task's probe states (obs, task); other ranks: their own part
     metrics: dict | None = None  # the last update's
     replay_ready: bool = False  # every rank's replay holds a window (never reverts)
-    evaluations: int = 0
     last_avg: float = float("nan")
     last_eval_step: int = -1
     resumed: bool = False
-    wandb_id: str | None = None  # --track: the W&B run a resume continues
     stop_signal: int = 0  # SIGTERM / SIGUSR1 received: save and exit at the end of this step
 
     def wallclock(self) -> float:
         return time.time() - self.start_time
 
-    def print(self, message: str):
-        if self.dist.is_main:  # the other ranks print only errors
-            print(message)
-
     def env_seeds(self, seed: int) -> list[int]:
         """Env k of task t resets with seed + t x envs_per_task + k, as in a single process."""
         per_task = self.args.envs_per_task
         return [seed + int(t) * per_task + i % per_task for i, t in enumerate(self.vec.task_ids)]
+
+
+COUNTERS = ("global_step", "num_updates", "utd_tokens", "evaluations", "wandb_id")
 
 
 def main(argv: list[str] | None = None):
@@ -1166,15 +1134,22 @@ def learn(run: Run):
     if not run.replay_ready:
         return
     run.utd_tokens += run.n_global * args.utd
+    batch = args.batch_size // run.dist.world_size  # this rank's share of the global batch
     for _ in range(int(run.utd_tokens)):
-        run.metrics = run.agent.update(*run.buffer.sample(args.batch_size // run.dist.world_size))
+        run.metrics = run.agent.update(*run.buffer.sample(batch, args.sampling))
         run.num_updates += 1
     run.utd_tokens -= int(run.utd_tokens)
 
 
 def log_train(run: Run):
     """A train.csv and TensorBoard row: the last update's metrics (the mean over the ranks), recent scores, sps."""
-    values = mean_over_ranks(run.metrics, run.dist) if run.metrics is not None else {}
+    values = {}
+    if run.metrics is not None:  # one all-reduce of the stacked scalars
+        stacked = torch.stack([v.detach().float().reshape(()) for v in run.metrics.values()])
+        if run.dist.world_size > 1:
+            torch_dist.all_reduce(stacked)
+            stacked = stacked / run.dist.world_size
+        values = dict(zip(run.metrics, stacked.tolist(), strict=True))
     if not run.dist.is_main:
         return
     step, now = run.global_step, time.time()
@@ -1182,17 +1157,19 @@ def log_train(run: Run):
     run.last_log = (step, now)
     avg_score = float(np.mean(run.train_scores)) if run.train_scores else float("nan")
     for k, v in dict(sps=sps, avg_score=avg_score, num_updates=run.num_updates, **values).items():
-        run.writer.add_scalar(f"losses/{k}" if k in LOSSES or "grad" in k else f"charts/{k}", v, step)
+        run.logs.writer.add_scalar(f"losses/{k}" if k in LOSSES or "grad" in k else f"charts/{k}", v, step)
     metrics = [fmt(values.get(k)) for k in TRAIN_METRICS]
     row = [step, f"{run.wallclock():.1f}", f"{sps:.1f}", fmt(avg_score), *metrics]
-    run.train_log.writerow(row)
+    run.logs.csv["train.csv"].writerow(row)
     run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.last_avg:.3f}")
 
 
 def log_eval(run: Run):
-    """Every rank evaluates its own tasks; rank 0 writes all rows in task-list order (eval.csv, TensorBoard) and,
-    with --capture-video (every --video-every-th evaluation), the videos every rank recorded of its tasks. Then the
-    probe's metrics."""
+    """Every rank evaluates its own tasks; rank 0 writes all rows in task-list order (eval.csv, TensorBoard)
+    and, with --capture-video (every --video-every-th evaluation), the videos every rank recorded of its
+    tasks. Then the probe's representation metrics (repr.csv). The probe is drawn once, at the first
+    evaluation past seeding with a finished episode of every task: each rank draws its own tasks' states, rank
+    0 gathers them."""
     args, dist, step = run.args, run.dist, run.global_step
     record = args.capture_video and run.evaluations % args.video_every == 0
     run.evaluations += 1
@@ -1205,28 +1182,20 @@ def log_eval(run: Run):
     if dist.is_main:
         rows = sorted((r for part, _ in gathered for r in part), key=lambda r: run.tasks.index(r["task"]))
         if record:
-            write_videos(run, {name: mp4 for _, part in gathered for name, mp4 in part.items()})
-        wall = f"{run.wallclock():.1f}"
+            run.logs.videos({name: mp4 for _, part in gathered for name, mp4 in part.items()}, step)
+        wall, writer = f"{run.wallclock():.1f}", run.logs.writer
         for r in rows:
             cells = [fmt(r["episode_return"]), fmt(r["score"]), fmt(r["success"])]
-            run.eval_log.writerow([step, wall, r["task"], r["suite"], *cells])
-            run.writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
-            run.writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
+            run.logs.csv["eval.csv"].writerow([step, wall, r["task"], r["suite"], *cells])
+            writer.add_scalar(f"eval/score/{r['task']}", r["score"], step)
+            writer.add_scalar(f"eval/return/{r['task']}", r["episode_return"], step)
         for suite in sorted({r["suite"] for r in rows}):
             suite_score = np.mean([r["score"] for r in rows if r["suite"] == suite])
-            run.writer.add_scalar(f"eval/suite_score/{suite}", suite_score, step)
+            writer.add_scalar(f"eval/suite_score/{suite}", suite_score, step)
         run.last_avg = float(np.mean([r["score"] for r in rows]))
-        run.writer.add_scalar("eval/avg_score", run.last_avg, step)
+        writer.add_scalar("eval/avg_score", run.last_avg, step)
         run.bar.set_postfix(score=f"{run.last_avg:.3f}")
-    log_probe(run)
-
-
-def log_probe(run: Run):
-    """The probe's representation metrics (rank 0, a repr.csv row). The probe is drawn once, at the
-    first evaluation past seeding with a finished episode of every task: each rank draws its own tasks' states and
-    rank 0 gathers them in task order."""
-    args, dist = run.args, run.dist
-    if run.probe is None and run.buffer is not None and run.global_step >= args.learning_starts:
+    if run.probe is None and run.buffer is not None and step >= args.learning_starts:
         local = draw_probe(run.buffer, run.vec.task_ids, args.probe_size, args.seed + EVAL_SEED_OFFSET)
         if all(all_gather_object(local is not None, dist)):
             run.probe = local
@@ -1235,13 +1204,13 @@ def log_probe(run: Run):
                 obs, task = (torch.cat(xs) for xs in zip(*parts, strict=True))
                 order = torch.argsort(task, stable=True)  # a single process's order: task by task
                 run.probe = (obs[order].to(run.device), task[order].to(run.device))
-    if run.probe is None or not dist.is_main:
-        return
-    values, _ = probe_metrics(run.agent.model, *run.probe)
-    for k, v in values.items():
-        run.writer.add_scalar(f"repr/{k}", v, run.global_step)
-    cells = [run.global_step, f"{run.wallclock():.1f}", *[fmt(values[k]) for k in REPR_METRICS]]
-    run.repr_log.writerow(cells)
+    if run.probe is not None and dist.is_main:
+        values, _ = probe_metrics(run.agent.model, *run.probe)
+        for k, v in values.items():
+            run.logs.writer.add_scalar(f"repr/{k}", v, step)
+        run.logs.csv["repr.csv"].writerow(
+            [step, f"{run.wallclock():.1f}", *[fmt(values[k]) for k in REPR_METRICS]]
+        )
 
 
 def teardown(run: Run, signum: int = 0):
@@ -1257,8 +1226,8 @@ def teardown(run: Run, signum: int = 0):
             task_ids, names = run.probe[1].cpu().numpy().astype(np.int64), np.array(run.tasks, dtype=str)
             np.savez(run.run_dir / "features.npz", z=z, task_ids=task_ids, task_names=names)
         save(run)
-    if run.writer is not None:
-        run.writer.close()
+    if run.logs is not None:
+        run.logs.writer.close()
     run.vec.close()
     run.eval_vec.close()
     if run.dist.world_size > 1:
@@ -1266,7 +1235,8 @@ def teardown(run: Run, signum: int = 0):
     latest = run.run_dir / "checkpoints" / "latest.pt"
     name = signal.Signals(signum).name if signum else ""
     stopped = f"{name}: saved {latest} at step {run.global_step}; resume: --checkpoint {latest}"
-    run.print(stopped if signum else f"final: step={run.global_step} avg_score={run.last_avg:.3f}")
+    if run.dist.is_main:  # the other ranks print only errors
+        print(stopped if signum else f"final: step={run.global_step} avg_score={run.last_avg:.3f}")
     if signum:
         sys.exit(128 + signum)
 
@@ -1279,9 +1249,14 @@ def teardown(run: Run, signum: int = 0):
 def setup(args: Args) -> Run:
     """Checks every input and builds the run before torchrun's process group is joined (a bad input raises a
     one-line ValueError on every rank alike), then joins it and opens the outputs."""
-    dist = read_dist()
+    env = os.environ  # torchrun's, read before anything else (nothing is joined yet)
+    dist = Dist(int(env.get("RANK", "0")), int(env.get("WORLD_SIZE", "1")), int(env.get("LOCAL_RANK", "0")))
     validate(args, dist)
-    device = pick_device(args, dist)
+    device = torch.device("cpu")  # validate checked CUDA's presence; under torchrun this process's GPU
+    if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
+        device = torch.device("cuda", dist.local_rank) if dist.world_size > 1 else torch.device("cuda")
+    if device.index is not None:
+        torch.cuda.set_device(device)
     torch.set_float32_matmul_precision(args.matmul_precision)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     tasks = envs.resolve_tasks(args.suite, args.tasks)
@@ -1303,8 +1278,15 @@ def setup(args: Args) -> Run:
             raise ValueError(f"checkpoint networks do not fit this run ({detail})") from None
         if args.eval_only:
             run.global_step = ckpt["counters"]["global_step"]
-    if resumed:
-        resume(run, ckpt)
+    if resumed:  # the counters, this rank's replay, recent scores and probe (the RNG states: last, below)
+        for key in COUNTERS:
+            setattr(run, key, ckpt["counters"][key])
+        run.start_time -= ckpt["counters"]["wallclock_s"]
+        run.train_scores.extend(ckpt["counters"]["train_scores"])
+        run.buffer.load_state_dict(ckpt["buffer"])
+        run.resumed = True
+        if ckpt["probe"] is not None:
+            run.probe = tuple(x.to(run.device) for x in ckpt["probe"])
     if dist.world_size > 1:  # joined once everything is checked and built: NCCL on CUDA, gloo on the CPU
         timeout, cuda = timedelta(seconds=args.dist_timeout), device.type == "cuda"
         torch_dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
@@ -1313,8 +1295,13 @@ def setup(args: Args) -> Run:
     # a scheduler's notice (SIGTERM, SIGUSR1): the loop saves and exits at its step's end
     for sig in (signal.SIGTERM, signal.SIGUSR1):
         signal.signal(sig, lambda signum, _frame: setattr(run, "stop_signal", signum))
-    if resumed:  # last, so that nothing draws from them before the loop
-        set_rng_state(ckpt["rng"])
+    if resumed:  # the RNG states last, so that nothing draws from them before the loop
+        rng = ckpt["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        torch.set_rng_state(rng["torch"])
+        if rng["cuda"] is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state(rng["cuda"])
     return run
 
 
@@ -1355,17 +1342,17 @@ def build(args: Args, dist: Dist, device, tasks: list[str], vision, resumed_args
         seed_everything(args.seed + dist.rank)
     buffer = None
     if not args.eval_only:
-        dims = (obs_dim, action_dim, args.horizon, device, args.sampling, n_global, rgb_dim)
+        dims = (obs_dim, action_dim, args.horizon, device, n_global, rgb_dim)
         buffer = EpisodeReplay(args.buffer_size, vec.task_ids, vec.episode_lengths, *dims)
     scores = deque(maxlen=max(vec.num_envs, 10))
     return Run(args, dist, device, tasks, vec, eval_vec, agent, buffer, n_global, scores)
 
 
 def open_outputs(run: Run, vision):
-    """The run dir, the start-up lines and rank 0's files: config.json, TensorBoard (W&B), eval.csv, train.csv."""
+    """The run dir, the progress bar, and on rank 0 the start-up lines, config.json and the logs."""
     from tqdm import tqdm
 
-    args, dist, tasks, buf, world = run.args, run.dist, run.tasks, run.buffer, run.dist.world_size
+    args, dist, tasks, buf = run.args, run.dist, run.tasks, run.buffer
     if args.run_dir is not None:
         run.run_dir = Path(args.run_dir)
     elif args.checkpoint and not args.finetune:  # a resume's or evaluation's: the checkpoint's run
@@ -1375,98 +1362,105 @@ def open_outputs(run: Run, vision):
         label = args.suite if args.tasks is None else label
         name = f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"
         run.run_dir = Path("runs") / all_gather_object(name, dist)[0]
-    num_params = sum(p.numel() for p in run.agent.model.parameters() if p.requires_grad)
-    embedding_dim = int(run.vec.task_embeddings.shape[1])
-    processes = f" in {world} processes" if world > 1 else ""
-    run.print(
-        f"newt: {len(tasks)} tasks, {run.n_global} envs{processes}, model {args.model_size} ({num_params:,} "
-        f"params), {args.embedding} task embedding ({embedding_dim}-d), device {run.device}, run dir "
-        f"{run.run_dir}"
-    )
-    if buf is not None:  # each rank holds its envs' single-process share
-        cap = args.buffer_size
-        held = f"{cap * run.vec.num_envs // run.n_global:,} of {cap:,} transitions on rank 0"
-        held = f"{cap:,} transitions" if world == 1 else held
-        images = f" ({buf.feature_dim} of them image features)" if buf.feature_dim else ""
-        run.print(
-            f"replay: {held}, {buf.nbytes:,} bytes on {run.device}, {buf.obs.shape[1]} floats per observation"
-            f"{images}, sampling {args.sampling}"
-        )
-    if vision is not None:
-        run.print(
-            f"observations: state + {args.frame_stack} x {vision.feature_dim}-d CLS features of "
-            f"{vision.name} ({vision.num_parameters:,} params, frozen)"
-        )
-    if args.capture_video and not tensorboard_video_available():
-        run.print("--capture-video: MP4 files only (TensorBoard's add_video needs moviepy 1.x)")
-    hide = not dist.is_main or args.eval_only
     # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
+    hide, every = not dist.is_main or args.eval_only, 0.1 if sys.stderr.isatty() else 30
     run.bar = tqdm(
-        total=args.total_timesteps,
-        initial=run.global_step,
-        unit="step",
-        dynamic_ncols=True,
-        disable=hide,
-        mininterval=0.1 if sys.stderr.isatty() else 30,
+        total=args.total_timesteps, initial=run.global_step, unit="step", disable=hide, mininterval=every
     )
     run.last_log = (run.global_step, time.time())
     if not dist.is_main:
         return
-    run.run_dir.mkdir(parents=True, exist_ok=True)
-    config = dict(args=asdict(args), tasks=tasks, device=str(run.device), world_size=world, **run_versions())
-    config.update(model=MODEL_SIZES[args.model_size], num_params=num_params, embedding_dim=embedding_dim)
-    config.update(replay_bytes=None if buf is None else buf.nbytes, vision=None)
+    num_params = sum(p.numel() for p in run.agent.model.parameters() if p.requires_grad)
+    embedding_dim, world = int(run.vec.task_embeddings.shape[1]), dist.world_size
+    git = dict(capture_output=True, text=True, cwd=Path(__file__).parent, timeout=10)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], **git).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):  # no git
+        commit = None
+    libraries = ("torch", "numpy", "gymnasium", "mujoco", "dm_control")
+    versions = {k: importlib.metadata.version(k) for k in libraries}
+    config = dict(args=asdict(args), tasks=tasks, device=str(run.device), world_size=world, git_commit=commit)
+    config.update(versions=dict(python=sys.version.split()[0], **versions), num_params=num_params)
+    config.update(embedding_dim=embedding_dim, replay_bytes=None if buf is None else buf.nbytes, vision=None)
+    processes = f" in {world} processes" if world > 1 else ""
+    print(
+        f"newt: {len(tasks)} tasks, {run.n_global} envs{processes}, {num_params:,} params, {args.embedding} "
+        f"task embedding ({embedding_dim}-d), run dir {run.run_dir}"
+    )
+    if buf is not None:
+        held = f"{args.buffer_size:,} transitions"
+        if world > 1:  # each rank holds its envs' single-process share
+            held = f"{args.buffer_size * run.vec.num_envs // run.n_global:,} of {held} on rank 0"
+        print(
+            f"replay: {held}, {buf.nbytes:,} bytes on {run.device}, {buf.obs.shape[1]} floats per observation"
+        )
     if vision is not None:
+        print(
+            f"observations: state + {args.frame_stack} x {vision.feature_dim}-d CLS features of {vision.name}"
+        )
         config["vision"] = dict(
             name=vision.name, params=vision.num_parameters, feature_dim=vision.feature_dim
         )
-    if not args.eval_only:
-        (run.run_dir / "config.json").write_text(json.dumps(config, indent=2))
-    open_logs(run, config)
+    run.logs = Logs(run, config)
 
 
-def open_logs(run: Run, config: dict):
-    """Rank 0's TensorBoard (and W&B) and CSVs; a resume first drops what a killed run logged past its checkpoint."""
-    from torch.utils.tensorboard import SummaryWriter
+class Logs:
+    """Rank 0's files: config.json, eval.csv, train.csv and repr.csv (appended, line-buffered: a killed run
+    keeps every row), TensorBoard (and W&B with --track) and the videos. A resume first drops the rows and
+    events a killed run logged past its checkpoint (the resumed run logs those steps again)."""
 
-    args = run.args
-    for name in ("eval.csv", "train.csv", "repr.csv") if run.resumed else ():
-        drop_rows_after(run.run_dir / name, run.global_step)
-    if args.track:
-        import wandb
+    COLUMNS = {
+        "eval.csv": ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"],
+        "train.csv": ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS],
+        "repr.csv": ["step", "wallclock_s", *REPR_METRICS],
+    }
 
-        run.wandb_id = run.wandb_id or wandb.util.generate_id()
-        where = dict(name=run.run_dir.name, entity=args.wandb_entity, id=run.wandb_id, resume="allow")
-        wandb.init(project=args.wandb_project_name, config=config, sync_tensorboard=True, **where)
-    purge = run.global_step + 1 if run.resumed else None  # TensorBoard hides a killed run's later events
-    run.writer = SummaryWriter(str(run.run_dir), purge_step=purge)
-    columns = ["step", "wallclock_s", "task", "suite", "episode_return", "score", "success"]
-    run.eval_log = open_csv(run.run_dir / "eval.csv", columns)
-    if not args.eval_only:
-        columns = ["step", "wallclock_s", "sps", "avg_score", *TRAIN_METRICS]
-        run.train_log = open_csv(run.run_dir / "train.csv", columns)
-        run.repr_log = open_csv(run.run_dir / "repr.csv", ["step", "wallclock_s", *REPR_METRICS])
+    def __init__(self, run: Run, config: dict):
+        from torch.utils.tensorboard import SummaryWriter
 
+        args, folder = run.args, run.run_dir
+        folder.mkdir(parents=True, exist_ok=True)
+        if not args.eval_only:
+            (folder / "config.json").write_text(json.dumps(config, indent=2))
+        self.csv, self.track = {}, args.track
+        for name in ["eval.csv"] if args.eval_only else self.COLUMNS:
+            path = folder / name
+            if run.resumed:
+                drop_rows_after(path, run.global_step)
+            new = not path.exists() or path.stat().st_size == 0
+            self.csv[name] = csv.writer(open(path, "a", newline="", buffering=1))
+            if new:
+                self.csv[name].writerow(self.COLUMNS[name])
+        if args.track:
+            import wandb
 
-def run_versions() -> dict:
-    """The library versions and the git commit (config.json)."""
-    git = dict(capture_output=True, text=True, cwd=Path(__file__).parent, timeout=10)
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], **git).stdout
-    except (OSError, subprocess.SubprocessError):  # no git
-        commit = ""
-    libraries = ("torch", "numpy", "gymnasium", "mujoco", "dm_control")
-    versions = {"python": sys.version.split()[0], **{k: importlib.metadata.version(k) for k in libraries}}
-    return {"versions": versions, "git_commit": commit.strip() or None}
+            run.wandb_id = run.wandb_id or wandb.util.generate_id()
+            where = dict(name=folder.name, entity=args.wandb_entity, id=run.wandb_id, resume="allow")
+            wandb.init(project=args.wandb_project_name, config=config, sync_tensorboard=True, **where)
+        purge = run.global_step + 1 if run.resumed else None  # TensorBoard hides a killed run's later events
+        self.writer = SummaryWriter(str(folder), purge_step=purge)
+        # SummaryWriter.add_video needs `moviepy.editor`, which only moviepy 1.x has (with 2.x it writes
+        # nothing)
+        self.tensorboard_videos = tensorboard_video_available()
+        if args.capture_video and not self.tensorboard_videos:
+            print("--capture-video: MP4 files only (TensorBoard's add_video needs moviepy 1.x)")
+        self.folder, self.tasks = folder, run.tasks
 
+    def videos(self, clips: dict[str, bytes], step: int):
+        """runs/<run>/videos/<task>/step_N.mp4, also to TensorBoard (if it can) and W&B (--track)."""
+        clips = {t: clips[t] for t in self.tasks if t in clips}
+        for name, path in envs.write_videos(self.folder / "videos", step, clips).items():
+            if self.tensorboard_videos:
+                import imageio
 
-def open_csv(path: Path, header: list[str]):
-    """A csv.writer appending to `path` (the header once), line-buffered: a killed run keeps every row."""
-    new = not path.exists() or path.stat().st_size == 0
-    writer = csv.writer(open(path, "a", newline="", buffering=1))
-    if new:
-        writer.writerow(header)
-    return writer
+                frames = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+                self.writer.add_video(
+                    f"videos/{name}", frames.transpose(0, 3, 1, 2)[None], step, fps=envs.VIDEO_FPS
+                )
+            if self.track:
+                import wandb
+
+                wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4")})
 
 
 def drop_rows_after(path: Path, step: int):
@@ -1481,37 +1475,18 @@ def drop_rows_after(path: Path, step: int):
     os.replace(path.with_suffix(".tmp"), path)
 
 
+def tensorboard_video_available() -> bool:
+    find = importlib.util.find_spec
+    return find("moviepy") is not None and find("moviepy.editor") is not None
+
+
 def fmt(x: float) -> str:
     return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.6g}"
 
 
-def write_videos(run: Run, clips: dict[str, bytes]):
-    """runs/<run>/videos/<task>/step_N.mp4 (rank 0), also to TensorBoard (if it can) and W&B (--track)."""
-    clips = {t: clips[t] for t in run.tasks if t in clips}
-    for name, path in envs.write_videos(run.run_dir / "videos", run.global_step, clips).items():
-        if tensorboard_video_available():
-            import imageio
-
-            frames = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
-            clip = frames.transpose(0, 3, 1, 2)[None]
-            run.writer.add_video(f"videos/{name}", clip, run.global_step, fps=envs.VIDEO_FPS)
-        if run.args.track:
-            import wandb
-
-            wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4")})
-
-
-def tensorboard_video_available() -> bool:
-    """SummaryWriter.add_video needs `moviepy.editor`, which only moviepy 1.x has (with 2.x it writes nothing)."""
-    return (
-        importlib.util.find_spec("moviepy") is not None
-        and importlib.util.find_spec("moviepy.editor") is not None
-    )
-
-
 # --- checkpoints: {format, args, tasks, world_size, agent, counters, rng, probe}, the latest files + buffer ---
 
-CHECKPOINT_FORMAT = 2  # 1: c537015 and before
+CHECKPOINT_FORMAT = 3  # 2: without the counters evaluations and wandb_id (issue 27); 1: c537015 and before
 # The flags a checkpoint must share with the run that loads it (network shapes; horizon and obs: the replay)
 SHAPE_FLAGS = ("model_size", "embedding", "horizon", "num_bins", "simnorm_dim", "obs", "frame_stack")
 
@@ -1519,20 +1494,19 @@ SHAPE_FLAGS = ("model_size", "embedding", "horizon", "num_bins", "simnorm_dim", 
 def save(run: Run):
     """step_N.pt (rank 0) and this rank's latest file (latest.pt, or latest.rank{r}.pt on rank r > 0), which
     adds this rank's replay (GBs at the references' 10M transitions: only a resume needs it). No gather."""
-    counters = dict(global_step=run.global_step, num_updates=run.num_updates, utd_tokens=run.utd_tokens)
+    counters = {key: getattr(run, key) for key in COUNTERS}
     counters.update(wallclock_s=run.wallclock(), train_scores=list(run.train_scores))
-    counters.update(evaluations=run.evaluations, wandb_id=run.wandb_id)
     probe = None if run.probe is None else tuple(x.cpu() for x in run.probe)
-    state = dict(
-        format=CHECKPOINT_FORMAT, args=asdict(run.args), tasks=run.tasks, world_size=run.dist.world_size
-    )
-    state.update(agent=run.agent.state_dict(), counters=counters, rng=rng_state(), probe=probe)
-    folder = run.run_dir / "checkpoints"
-    if run.dist.is_main:
+    cuda = torch.cuda.get_rng_state() if torch.cuda.is_available() else None  # this process's device's
+    rng = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(), cuda=cuda)
+    state = dict(format=CHECKPOINT_FORMAT, args=asdict(run.args), tasks=run.tasks, counters=counters, rng=rng)
+    state.update(world_size=run.dist.world_size, agent=run.agent.state_dict(), probe=probe)
+    folder, rank = run.run_dir / "checkpoints", run.dist.rank
+    if rank == 0:
         save_checkpoint(folder / f"step_{run.global_step}.pt", state)
-    latest = rank_file(folder / "latest.pt", run.dist.rank)
+    latest = folder / (f"latest.rank{rank}.pt" if rank else "latest.pt")
     save_checkpoint(latest, {**state, "buffer": run.buffer.state_dict()})
-    if run.dist.is_main and run.args.keep_checkpoints:  # the newest N step_N.pt files
+    if rank == 0 and run.args.keep_checkpoints:  # the newest N step_N.pt files
         steps = sorted(folder.glob("step_*.pt"), key=lambda f: int(f.stem[5:]))
         for old in steps[: -run.args.keep_checkpoints]:
             old.unlink()
@@ -1553,12 +1527,8 @@ def save_checkpoint(path: Path, state: dict):
     os.replace(path.with_suffix(".tmp"), path)  # a run killed while writing keeps the previous file
 
 
-def rank_file(latest: Path, rank: int) -> Path:
-    return latest if rank == 0 else latest.with_name(f"{latest.stem}.rank{rank}{latest.suffix}")
-
-
 def load_checkpoint(path: Path, mmap: bool = False) -> dict:
-    """On the CPU: torch's and the update generator's RNG states must be there; the loaders move the rest."""
+    """On the CPU (the loaders move each part to its device)."""
     if not path.is_file():
         raise ValueError(f"checkpoint '{path}' does not exist")
     try:
@@ -1595,9 +1565,9 @@ def read_checkpoint(args: Args, dist: Dist, tasks: list[str]) -> dict:
             f"resume with torchrun --nproc-per-node {ckpt['world_size']} (1: without torchrun), or use "
             "--finetune or --eval-only"
         )
-    own = rank_file(path, dist.rank)
-    if not dist.rank:
+    if dist.rank == 0:
         return ckpt
+    own = path.with_name(f"{path.stem}.rank{dist.rank}{path.suffix}")
     mine, step = load_checkpoint(own), ckpt["counters"]["global_step"]
     if mine["counters"]["global_step"] != step:
         raise ValueError(
@@ -1605,33 +1575,6 @@ def read_checkpoint(args: Args, dist: Dist, tasks: list[str]) -> dict:
             "the latest files of one save"
         )
     return mine
-
-
-def resume(run: Run, ckpt: dict):
-    """A resume's counters, this rank's replay, recent scores and probe (the RNG states: last, in setup)."""
-    counters = ckpt["counters"]
-    run.global_step, run.num_updates = counters["global_step"], counters["num_updates"]
-    run.utd_tokens, run.start_time = counters["utd_tokens"], run.start_time - counters["wallclock_s"]
-    run.train_scores.extend(counters["train_scores"])
-    run.resumed, run.wandb_id = True, counters.get("wandb_id")
-    run.evaluations = counters.get("evaluations", 0)  # --video-every goes on counting
-    run.buffer.load_state_dict(ckpt["buffer"])
-    if ckpt["probe"] is not None:
-        run.probe = tuple(x.to(run.device) for x in ckpt["probe"])
-
-
-def rng_state() -> dict:
-    """Python's, numpy's and torch's RNG states, and CUDA's of this process's device."""
-    cuda = torch.cuda.get_rng_state() if torch.cuda.is_available() else None
-    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(), cuda=cuda)
-
-
-def set_rng_state(state: dict):
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state(state["cuda"])
 
 
 def seed_everything(seed: int):
@@ -1660,12 +1603,6 @@ class Dist:
 SINGLE_PROCESS = Dist()
 
 
-def read_dist() -> Dist:
-    """torchrun's RANK, WORLD_SIZE and LOCAL_RANK, read before anything else (nothing is joined yet)."""
-    env = os.environ
-    return Dist(int(env.get("RANK", "0")), int(env.get("WORLD_SIZE", "1")), int(env.get("LOCAL_RANK", "0")))
-
-
 @torch.compiler.disable  # a collective: dynamo graph-breaks around it and runs it eagerly
 def average_gradients(params: list[torch.Tensor], world_size: int):
     """Gradients averaged over the ranks in one flat all-reduce. Every rank's loss is the mean over its equal share
@@ -1686,15 +1623,6 @@ def all_gather(x: torch.Tensor) -> torch.Tensor:
     out = x.new_empty((torch_dist.get_world_size() * x.shape[0], *x.shape[1:]))
     torch_dist.all_gather_single(out, x.contiguous())
     return out
-
-
-def mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:
-    """Scalar metrics averaged over the ranks (one all-reduce; called at log steps only)."""
-    stacked = torch.stack([v.detach().float().reshape(()) for v in values.values()])
-    if dist.world_size > 1:
-        torch_dist.all_reduce(stacked)
-        stacked = stacked / dist.world_size
-    return dict(zip(values, stacked.tolist(), strict=True))
 
 
 def all_gather_object(obj, dist: Dist) -> list:
@@ -1720,14 +1648,12 @@ def gather_to_main(obj, dist: Dist) -> list | None:
 
 class CudaGraphed:
     """`fn(*args)` replayed as a CUDA graph per key: the non-tensor arguments, the tensors' shapes and dtypes.
-
     A key's first `warmup` calls run eagerly on a side stream (optimizer state, cuBLAS workspaces,
     compilation); the next captures fn on static copies of its tensors, later ones copy theirs in. The outputs
     are the graph's own, overwritten by the key's next call. fn updates its state in place, without host
     syncs. Each graph has a memory pool of its own: graphs that share one could hand one graph's live buffers
     (a gradient another capture freed) to another's outputs; private pools cost memory, not correctness, and
-    need no output copies.
-    """
+    need no output copies."""
 
     def __init__(self, fn, warmup: int = 3):
         self.fn, self.warmup = fn, warmup
@@ -1785,17 +1711,6 @@ class HostToDevice:
         return out
 
 
-def match_capturable(optim: torch.optim.Optimizer, capturable: bool):
-    """A loaded optimizer takes this run's `capturable` (load_state_dict adopts the saved one), and its step
-    counters the device torch.optim keeps them on (the parameter's when capturable, else the CPU)."""
-    for group in optim.param_groups:
-        group["capturable"] = capturable
-        for p in group["params"]:
-            state = optim.state.get(p, {})
-            if "step" in state:
-                state["step"] = state["step"].to(p.device if capturable else "cpu", torch.float32)
-
-
 # --- validation and the command line ------------------------------------------------------------------------
 
 
@@ -1832,16 +1747,6 @@ def validate(args: Args, dist: Dist):
     for message, ok in checks.items():
         if not ok:
             raise ValueError(message)
-
-
-def pick_device(args: Args, dist: Dist) -> torch.device:
-    """The training device (validate checked CUDA's presence), under torchrun this process's GPU."""
-    if args.device == "cpu" or (args.device == "auto" and not torch.cuda.is_available()):
-        return torch.device("cpu")
-    if dist.world_size == 1:
-        return torch.device("cuda")
-    torch.cuda.set_device(dist.local_rank)
-    return torch.device("cuda", dist.local_rank)
 
 
 def free_memory(device: torch.device) -> int:

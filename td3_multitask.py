@@ -82,6 +82,7 @@ import torch.distributed as tdist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from tqdm import tqdm
 
 import envs
 
@@ -371,8 +372,7 @@ class TD3Agent(nn.Module):
             self.act_fn, self.update_fn = CudaGraphed(self.act_fn), CudaGraphed(self.update_fn)
 
     def forward_f32(self, net: nn.Module, *inputs) -> torch.Tensor:
-        """net(*inputs) in float32, under bf16 autocast with --bf16 (no weight cache: a CUDA graph could not hold
-        it across replays)."""
+        """net(*inputs) in float32, under --bf16's autocast (no weight cache: a CUDA graph can't hold it)."""
         with torch.autocast(self.device_type, torch.bfloat16, enabled=self.args.bf16, cache_enabled=False):
             return net(*inputs).float()
 
@@ -727,8 +727,7 @@ class ReplayBuffer:
         return state | {k: getattr(self, k).copy() for k in self.HOST}
 
     def load_state_dict(self, state: dict) -> None:
-        """A resume's replay (the checkpoint check has matched its shapes). The envs start new episodes, so the
-        open ones just stop with the windows they have."""
+        """A resume's replay; the envs start new episodes, so the open ones end with the windows they have."""
         for k in self.FIELDS:
             self._rings(k)[:, : state[k].shape[1]] = state[k].to(self.device)
         for k in self.HOST:
@@ -788,35 +787,26 @@ def evaluate(run: Run) -> None:
     run.last_eval_step = step
     if not run.dist.is_main:
         return
+    logs = run.logs
     rows = sorted((r for part, _ in parts for r in part), key=lambda r: run.tasks.index(r["task"]))
-    videos = {task: mp4 for _, part in parts for task, mp4 in part.items()}  # every rank's recorded tasks
-    for name, path in envs.write_videos(run.run_dir / "videos", step, videos).items():
-        if tensorboard_video_support():  # read back: the MP4 is what every rank sent; (N, T, C, H, W)
-            import imageio
-
-            clip = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
-            run.writer.add_video(f"videos/{name}", clip.transpose(0, 3, 1, 2)[None], step, fps=envs.VIDEO_FPS)
-        if args.track:
-            import wandb
-
-            wandb.log({f"videos/{name}": wandb.Video(str(path), format="mp4"), "global_step": step})
+    logs.videos(step, {task: mp4 for _, part in parts for task, mp4 in part.items()})  # every rank's tasks
     wall = round(time.time() - run.start_time, 2)
     for row in rows:
-        run.eval_log.write(dict(step=step, wallclock_s=wall, **row))
-        run.writer.add_scalar(f"eval/score/{row['task']}", row["score"], step)
-        run.writer.add_scalar(f"eval/return/{row['task']}", row["episode_return"], step)
+        logs.write("eval", dict(step=step, wallclock_s=wall, **row))
+        logs.writer.add_scalar(f"eval/score/{row['task']}", row["score"], step)
+        logs.writer.add_scalar(f"eval/return/{row['task']}", row["episode_return"], step)
     for suite in sorted({r["suite"] for r in rows}):
         suite_score = np.mean([r["score"] for r in rows if r["suite"] == suite])
-        run.writer.add_scalar(f"eval/suite_score/{suite}", suite_score, step)
+        logs.writer.add_scalar(f"eval/suite_score/{suite}", suite_score, step)
     run.avg_score = float(np.mean([r["score"] for r in rows]))
-    run.writer.add_scalar("eval/avg_score", run.avg_score, step)
+    logs.writer.add_scalar("eval/avg_score", run.avg_score, step)
     if run.bar is not None:
         run.bar.set_postfix(score=f"{run.avg_score:.3f}")
     if run.probe is not None:
         metrics, run.features = run.agent.probe_metrics(run.probe["obs"], run.probe["task"])
-        run.repr_log.write(dict(step=step, wallclock_s=wall, **metrics))
+        logs.write("repr", dict(step=step, wallclock_s=wall, **metrics))
         for k, v in metrics.items():
-            run.writer.add_scalar(f"repr/{k}", v, step)
+            logs.writer.add_scalar(f"repr/{k}", v, step)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -839,6 +829,7 @@ class Run:
     tasks: list[str]
     device: torch.device
     sizes: dict  # config.json's and every checkpoint's: tasks, world size, widths, parameters, replay
+    resuming: bool  # --checkpoint without --finetune / --eval-only
     agent: TD3Agent = None
     train_env: typing.Any = None  # None under --eval-only, as the buffer
     eval_env: typing.Any = None
@@ -847,10 +838,7 @@ class Run:
     probe: dict | None = None  # the fixed probe states {"obs", "task"}, drawn at the first eval after seeding
     features: dict | None = None  # their features at the latest evaluation (--save-features)
     run_dir: Path = None
-    writer: typing.Any = None  # rank 0: TensorBoard (and wandb) and the CSV logs
-    eval_log: CSVLog = None
-    train_log: CSVLog = None
-    repr_log: CSVLog = None
+    logs: Logs | None = None  # rank 0: the CSVs, TensorBoard, W&B, videos
     bar: typing.Any = None  # the progress bar (shown by rank 0)
     sums: dict = dataclasses.field(default_factory=dict)  # update metrics since the last train.csv row
     train_scores: list = dataclasses.field(default_factory=list)  # episode scores since the last row
@@ -934,39 +922,12 @@ def log_train(run: Run) -> None:
     row = dict(step=step, wallclock_s=round(now - run.start_time, 2), sps=round(sps, 1), avg_score=score)
     row |= dict(updates=run.agent.num_updates, policy_scale=run.agent.q_scale.item())
     row |= {k: values.get(k, float("nan")) for k in LOG_COLUMNS if k not in row}
-    run.train_log.write(row)
+    run.logs.write("train", row)
     for k in LOG_COLUMNS[2:]:
         if not math.isnan(row[k]):
             group = "losses" if k.endswith(("loss", "norm")) else "charts"
-            run.writer.add_scalar(f"{group}/{k}", row[k], step)
+            run.logs.writer.add_scalar(f"{group}/{k}", row[k], step)
     run.bar.set_postfix(sps=f"{sps:.0f}", score=f"{run.avg_score:.3f}")
-
-
-def drop_rows_after(path: Path, step: int) -> None:
-    """The CSV's rows up to `step`, written aside and renamed (the resumed run writes the later ones again)."""
-    if not path.exists() or path.stat().st_size == 0:
-        return
-    with open(path, newline="") as f:  # csv's own line ends, kept
-        header, *rows = f.readlines()
-    kept = [r for r in rows if r.split(",", 1)[0].isdigit() and int(r.split(",", 1)[0]) <= step]
-    with open(path.with_suffix(".tmp"), "w", newline="") as f:
-        f.writelines([header, *kept])
-    os.replace(path.with_suffix(".tmp"), path)
-
-
-class CSVLog:
-    """Append-only CSV with a fixed header; every row is flushed so a killed run keeps it."""
-
-    def __init__(self, path: Path, columns: list[str]):
-        new = not path.exists() or path.stat().st_size == 0
-        self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=columns)
-        if new:
-            self.writer.writeheader()
-
-    def write(self, row: dict) -> None:
-        self.writer.writerow({k: "" if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()})
-        self.file.flush()
 
 
 # ==============================================================================================================
@@ -976,89 +937,119 @@ class CSVLog:
 
 def setup(args: Args) -> Run:
     """Checks every input and builds the run on each rank before it joins torchrun's process group (a bad input
-    stops every rank alike, in one line with exit 2, and no rank waits in a collective for one that failed), then
-    opens the outputs."""
+    stops every rank alike, one line, exit 2: no rank waits for one that failed), then opens the outputs."""
     dist = Dist.from_env()
     try:  # the input checks, envs.NotAvailableError (weights, vectors, a renderer missing), a bad checkpoint
-        run = build(*plan(args, dist))
+        run = build(args, dist)
     except ValueError as e:
         fail(str(e))
     if dist.world_size > 1:  # NCCL on CUDA (and gloo for the object collectives), gloo on CPU
         timeout, cuda = timedelta(seconds=args.dist_timeout), run.device.type == "cuda"
         tdist.init_process_group(backend="nccl" if cuda else "gloo", timeout=timeout)
         dist.group = tdist.new_group(backend="gloo", timeout=timeout) if cuda else tdist.group.WORLD
-    # the run dir (rank 0's name on every rank), the clocks, the progress bar; on rank 0 config.json, TensorBoard,
-    # wandb and the CSV logs
+    # the run dir (rank 0's name on every rank), the clocks, the progress bar; rank 0's outputs
     label = (run.tasks[0] if len(run.tasks) == 1 else f"{len(run.tasks)}tasks") if args.tasks else args.suite
     name = [f"{args.exp_name}__{label}__{args.seed}__{int(time.time())}"]
     if dist.world_size > 1:  # one run dir for all ranks: rank 0's clock names it
         tdist.broadcast_object_list(name, src=0, group=dist.group)
-    resuming = bool(args.checkpoint) and not (args.finetune or args.eval_only)
-    default = Path(args.checkpoint).resolve().parent.parent if resuming else Path("runs") / name[0]
+    default = Path(args.checkpoint).resolve().parent.parent if run.resuming else Path("runs") / name[0]
     run.run_dir = Path(args.run_dir) if args.run_dir else default
     run.start_time = time.time() - run.counters["elapsed"]  # a resume's clock goes on
     run.last_log = time.time(), run.counters["global_step"]
-    if not args.eval_only:
-        from tqdm import tqdm
-
+    if not args.eval_only:  # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
         initial = min(run.counters["global_step"], args.total_timesteps)
-        # a log file (stderr no terminal) gets a frame every 30 s, not tqdm's 10 a second
-        bar = dict(
-            unit="step",
-            dynamic_ncols=True,
-            disable=not dist.is_main,
-            mininterval=0.1 if sys.stderr.isatty() else 30,
-        )
+        every = 0.1 if sys.stderr.isatty() else 30
+        bar = dict(unit="step", dynamic_ncols=True, disable=not dist.is_main, mininterval=every)
         run.bar = tqdm(total=args.total_timesteps, initial=initial, **bar)
     # a scheduler's notice (SIGTERM, SIGUSR1): the loop saves and exits at its step's end
     for sig in (signal.SIGTERM, signal.SIGUSR1):
         signal.signal(sig, lambda signum, _frame: setattr(run, "stop_signal", signum))
     if dist.is_main:
-        open_outputs(run, resuming)
+        run.logs = Logs(run)
     return run
 
 
-def open_outputs(run: Run, resuming: bool) -> None:
-    """Rank 0's config.json, TensorBoard (and W&B) and CSVs; a resume first drops what a killed run logged past
-    its checkpoint."""
-    args = run.args
-    installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in metadata.distributions()}
-    names = ("torch", "numpy", "gymnasium", "mujoco", "dm-control", "metaworld", "tyro")
-    versions = {"python": platform.python_version()} | {name: installed.get(name) for name in names}
-    git = ["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"]
-    try:  # the code's commit, where it is a git checkout and git is installed
-        commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
-    except OSError:
-        commit = None
-    config = dict(args=asdict(args), **run.sizes, versions=versions, git_commit=commit)
-    run.run_dir.mkdir(parents=True, exist_ok=True)
-    (run.run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
-    step = run.counters["global_step"]
-    for name in ("eval.csv", "train.csv", "repr.csv") if resuming else ():  # rows logged past the checkpoint
-        drop_rows_after(run.run_dir / name, step)
-    if args.track:  # a resume goes on in the checkpoint's W&B run
-        import wandb
+class Logs:
+    """Rank 0's outputs: config.json, the CSVs (each row flushed: a killed run keeps it), TensorBoard, W&B and
+    the videos. A resume first drops the rows logged past its checkpoint and goes on in its W&B run."""
 
-        run.counters["wandb_id"] = run_id = run.counters.get("wandb_id") or wandb.util.generate_id()
-        where = dict(
-            name=run.run_dir.name, dir=str(run.run_dir), id=run_id, resume="allow", sync_tensorboard=True
-        )
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=config, **where)
-    from torch.utils.tensorboard import SummaryWriter  # slow import, after the input checks
+    def __init__(self, run: Run):
+        args, step, folder = run.args, run.counters["global_step"], run.run_dir
+        dists = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in metadata.distributions()}
+        names = ("torch", "numpy", "gymnasium", "mujoco", "dm-control", "metaworld", "tyro")
+        versions = {"python": platform.python_version()} | {name: dists.get(name) for name in names}
+        git = ["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"]
+        try:  # the code's commit, where it is a git checkout and git is installed
+            commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
+        except OSError:
+            commit = None
+        config = dict(args=asdict(args), **run.sizes, versions=versions, git_commit=commit)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "config.json").write_text(json.dumps(config, indent=2, default=str))
+        self.files, self.csv, self.video_dir, self.wandb = {}, {}, folder / "videos", None
+        columns = dict(eval=EVAL_COLUMNS, train=LOG_COLUMNS, repr=REPR_COLUMNS)
+        for name in ("eval",) if args.eval_only else columns:
+            path = folder / f"{name}.csv"
+            with open(path, "a+", newline="") as f:  # csv's own line ends, kept
+                f.seek(0)
+                lines = f.readlines()
+            if run.resuming and lines:  # the rows logged past the checkpoint go (written aside, renamed)
+                cells = [r.partition(",")[0] for r in lines[1:]]  # the step column
+                kept = [r for r, s in zip(lines[1:], cells, strict=True) if s.isdigit() and int(s) <= step]
+                with open(path.with_suffix(".tmp"), "w", newline="") as f:
+                    f.writelines([lines[0], *kept])
+                os.replace(path.with_suffix(".tmp"), path)
+            self.files[name] = open(path, "a", newline="")
+            self.csv[name] = csv.DictWriter(self.files[name], fieldnames=columns[name])
+            if not lines:
+                self.csv[name].writeheader()
+        if args.track:  # a resume goes on in the checkpoint's W&B run
+            import wandb
 
-    purge = step + 1 if resuming else None  # TensorBoard hides a killed run's events past the checkpoint
-    run.writer = SummaryWriter(str(run.run_dir), purge_step=purge)
-    if args.capture_video and not tensorboard_video_support():
-        print("--capture-video: MP4s under videos/ only; TensorBoard's add_video needs moviepy 1.x (==1.0.3)")
-    run.eval_log = CSVLog(run.run_dir / "eval.csv", EVAL_COLUMNS)
-    if not args.eval_only:
-        run.train_log = CSVLog(run.run_dir / "train.csv", LOG_COLUMNS)
-        run.repr_log = CSVLog(run.run_dir / "repr.csv", REPR_COLUMNS)
+            self.wandb, run_id = wandb, run.counters.get("wandb_id") or wandb.util.generate_id()
+            run.counters["wandb_id"] = run_id
+            where = dict(name=folder.name, dir=str(folder), id=run_id, resume="allow", sync_tensorboard=True)
+            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=config, **where)
+        from torch.utils.tensorboard import SummaryWriter  # slow import, after the input checks
+
+        # a resume: TensorBoard hides a killed run's events past the checkpoint
+        self.writer = SummaryWriter(str(folder), purge_step=step + 1 if run.resuming else None)
+        try:  # SummaryWriter.add_video imports moviepy.editor: only moviepy 1.x has it (torch prints, skips)
+            self.tensorboard_video = importlib.util.find_spec("moviepy.editor") is not None
+        except ImportError:  # no moviepy at all
+            self.tensorboard_video = False
+        if args.capture_video and not self.tensorboard_video:
+            needs = "TensorBoard's add_video needs moviepy 1.x (==1.0.3)"
+            print(f"--capture-video: MP4s under videos/ only; {needs}")
+
+    def write(self, name: str, row: dict) -> None:
+        cells = {k: "" if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}
+        self.csv[name].writerow(cells)
+        self.files[name].flush()
+
+    def videos(self, step: int, clips: dict[str, bytes]) -> None:
+        """Writes the MP4s, logs them to TensorBoard (read back) and with --track to W&B."""
+        for name, path in envs.write_videos(self.video_dir, step, clips).items():
+            if self.tensorboard_video:
+                import imageio
+
+                frames = np.stack(imageio.mimread(str(path), format="FFMPEG", memtest=False))
+                clip = frames.transpose(0, 3, 1, 2)[None]  # (N, T, C, H, W)
+                self.writer.add_video(f"videos/{name}", clip, step, fps=envs.VIDEO_FPS)
+            if self.wandb:
+                video = self.wandb.Video(str(path), format="mp4")
+                self.wandb.log({f"videos/{name}": video, "global_step": step})
+
+    def close(self) -> None:
+        self.writer.close()
+        if self.wandb:
+            self.wandb.finish()
 
 
-def plan(args: Args, dist: Dist) -> tuple:
-    """Checks every input and resolves the derived defaults into `args`, before any env is built: the tasks,
-    device, checkpoint, vision encoder (--obs rgb), task embeddings and the replay's size."""
+def build(args: Args, dist: Dist) -> Run:
+    """Checks every input and resolves the derived defaults into `args` before any env is built (the tasks,
+    device, checkpoint, vision encoder, task embeddings, replay size); then builds the envs, the agent, its
+    replay and what the checkpoint restores, seeded as a single process is."""
     tasks, device = validate(args, dist.world_size), torch.device("cpu")
     if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
         device = torch.device("cuda" if dist.world_size == 1 else f"cuda:{dist.local_rank}")
@@ -1076,23 +1067,62 @@ def plan(args: Args, dist: Dist) -> tuple:
         args.eval_every = 10_000 * num_envs
     if args.save_every is None:
         args.save_every = 5 * (args.eval_every or 10_000 * num_envs)
-    dtype = (
-        torch.bfloat16 if args.vision_bf16 else None
-    )  # refused off CUDA, in one line (as in the other two)
-    # missing weights: envs.NotAvailableError with its one line
+    # missing weights (envs.NotAvailableError) or --vision-bf16 off CUDA (ValueError): one line
+    dtype = torch.bfloat16 if args.vision_bf16 else None
     vision = envs.VisionEncoder(args.vision_model, device=device, dtype=dtype) if args.obs == "rgb" else None
     embeddings = envs.task_embeddings(tasks, args.embedding)  # once (CLIP runs a model)
     feature_dim = vision.feature_dim * args.frame_stack if vision else 0
     sizes = dict(tasks=tasks, world_size=dist.world_size, num_envs=num_envs, device=str(device))
     sizes |= dict(task_dim=embeddings.shape[1], feature_dim=feature_dim)
-    run = Run(args, dist, tasks, device, sizes)
+    run = Run(args, dist, tasks, device, sizes, resuming)
     if not args.eval_only:
         sizes |= size_replay(run)
     if ckpt is not None:
-        ckpt = check_checkpoint(ckpt, run, resuming)
+        ckpt = check_checkpoint(ckpt, run)
     if args.track and dist.is_main and importlib.util.find_spec("wandb") is None:
         raise ValueError("--track needs Weights & Biases: pip install wandb")
-    return run, ckpt, vision, embeddings
+    for seed in (random.seed, np.random.seed, torch.manual_seed):  # the inputs are good: now the building
+        seed(args.seed)
+    # the envs' own embeddings are never read (onehot costs nothing); each rank builds its own tasks' envs
+    shard = dict(encoder="onehot", rank=dist.rank, world_size=dist.world_size)
+    shard |= dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack)
+    if not args.eval_only:
+        run.train_env = envs.make_multitask_env(tasks, args.seed, args.envs_per_task, **shard)
+    run.eval_env = envs.make_multitask_env(tasks, args.seed + EVAL_SEED_OFFSET, **shard)
+    if args.obs == "rgb" or args.capture_video:  # a domain without a renderer fails here, in one line
+        run.eval_env.reset(seed=args.seed)
+        run.eval_env.render_rgb(envs.RENDER_SIZE)
+    torch.set_float32_matmul_precision(args.matmul_precision)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
+    tables = embeddings, run.eval_env.action_masks, run.eval_env.discounts
+    obs_width = envs.MAX_OBS_DIM + feature_dim
+    run.agent = agent = TD3Agent(tables, args, MODEL_SIZES[args.model_size], device, dist, obs_width)
+    for seed in (random.seed, np.random.seed, torch.manual_seed) if dist.rank else ():
+        seed(args.seed + dist.rank)  # the same networks on every rank; then each rank a stream of its own
+    if not args.eval_only:
+        env, widths = run.train_env, (sizes["obs_dim"], sizes["action_dim"])
+        shape = env.num_envs, sizes["replay_records"], args.q_horizon, env.task_ids, *widths, args.sampling
+        run.buffer = ReplayBuffer(*shape, device, feature_dim)
+    run.counters = dict(global_step=0, update_tokens=0.0, elapsed=0.0, evaluations=0)
+    if run.resuming:
+        resume(run, ckpt)
+    elif ckpt is not None:  # task embeddings are inputs: new tasks need no new weights
+        agent.load(ckpt["agent"], networks_only=True)
+        run.counters["global_step"] = ckpt["counters"]["global_step"] if args.eval_only else 0
+    actor, critic = (sum(p.numel() for p in m.parameters()) for m in (agent.actor, agent.critic))
+    sizes |= dict(td3_params=actor + critic, vision_params=vision and vision.num_parameters)
+    sizes["mrq_params"] = mrq_param_count(args.model_size, sizes["task_dim"], feature_dim)
+    inputs = f"{args.model_size}, {args.embedding} task embedding {sizes['task_dim']}-d"
+    counts = f"td3 {actor + critic:,} (actor {actor:,} + {agent.critic.num_q} critics {critic:,})"
+    if dist.is_main:  # the first line: parameters; the second: the vision encoder
+        print(f"params ({inputs}, features {feature_dim}): {counts} | mrq {sizes['mrq_params']:,}")
+    if dist.is_main and vision is not None:
+        features = f"{vision.feature_dim}-d features x {args.frame_stack} frames"
+        features += ", bf16 autocast" if vision.autocast else ""
+        print(f"vision encoder: {vision.name} ({vision.num_parameters:,} params, {features})")
+    return run
 
 
 def size_replay(run: Run) -> dict:
@@ -1101,10 +1131,10 @@ def size_replay(run: Run) -> dict:
     args, dist, tasks, num_envs = run.args, run.dist, run.tasks, run.sizes["num_envs"]
     lengths = [envs.TASKS[t].episode_length for t in tasks]
     one_episode_each = num_envs * max(lengths)  # a ring never overwrites the episode it is collecting
-    if args.buffer_size is not None and args.buffer_size < one_episode_each:
-        raise ValueError(f"--buffer-size must hold one longest episode per env: >= {one_episode_each:,}")
     if args.buffer_size is None:
         args.buffer_size = max(min(args.total_timesteps, 10_000_000), one_episode_each)
+    if args.buffer_size < one_episode_each:
+        raise ValueError(f"--buffer-size must hold one longest episode per env: >= {one_episode_each:,}")
     per_env = -(-args.buffer_size // num_envs)
     records = per_env + -(-per_env // min(lengths)) + 1  # its steps and the final records of their episodes
     if num_envs * records >= 2**31:  # int32 cumulative sums index the records
@@ -1127,54 +1157,6 @@ def size_replay(run: Run) -> dict:
     return dict(obs_dim=obs_dim, action_dim=action_dim, replay_records=records, replay_bytes=nbytes)
 
 
-def build(run: Run, ckpt: dict | None, vision, embeddings: np.ndarray) -> Run:
-    """The envs, the agent and its replay, and what the checkpoint restores; seeded as a single process is."""
-    args, dist, sizes = run.args, run.dist, run.sizes
-    for seed in (random.seed, np.random.seed, torch.manual_seed):
-        seed(args.seed)
-    # the envs' own embeddings are never read (onehot costs nothing); each rank builds its own tasks' envs
-    shard = dict(encoder="onehot", rank=dist.rank, world_size=dist.world_size)
-    shard |= dict(obs=args.obs, vision=vision, frame_stack=args.frame_stack)
-    if not args.eval_only:
-        run.train_env = envs.make_multitask_env(run.tasks, args.seed, args.envs_per_task, **shard)
-    run.eval_env = envs.make_multitask_env(run.tasks, args.seed + EVAL_SEED_OFFSET, **shard)
-    if args.obs == "rgb" or args.capture_video:  # a domain without a renderer fails here, in one line
-        run.eval_env.reset(seed=args.seed)
-        run.eval_env.render_rgb(envs.RENDER_SIZE)
-    torch.set_float32_matmul_precision(args.matmul_precision)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.torch_threads:
-        torch.set_num_threads(args.torch_threads)
-    tables = embeddings, run.eval_env.action_masks, run.eval_env.discounts
-    obs_width = envs.MAX_OBS_DIM + sizes["feature_dim"]
-    run.agent = agent = TD3Agent(tables, args, MODEL_SIZES[args.model_size], run.device, dist, obs_width)
-    for seed in (random.seed, np.random.seed, torch.manual_seed) if dist.rank else ():
-        seed(args.seed + dist.rank)  # the same networks on every rank; then each rank a stream of its own
-    if not args.eval_only:
-        env, widths = run.train_env, (sizes["obs_dim"], sizes["action_dim"])
-        shape = env.num_envs, sizes["replay_records"], args.q_horizon, env.task_ids, *widths, args.sampling
-        run.buffer = ReplayBuffer(*shape, run.device, sizes["feature_dim"])
-    run.counters = dict(global_step=0, update_tokens=0.0, elapsed=0.0, evaluations=0)
-    if ckpt is not None and not (args.finetune or args.eval_only):
-        resume(run, ckpt)
-    elif ckpt is not None:  # task embeddings are inputs: new tasks need no new weights
-        agent.load(ckpt["agent"], networks_only=True)
-        run.counters["global_step"] = ckpt["counters"]["global_step"] if args.eval_only else 0
-    actor, critic = (sum(p.numel() for p in m.parameters()) for m in (agent.actor, agent.critic))
-    sizes |= dict(td3_params=actor + critic, vision_params=vision and vision.num_parameters)
-    sizes["mrq_params"] = mrq_param_count(args.model_size, sizes["task_dim"], sizes["feature_dim"])
-    inputs = f"{args.model_size}, {args.embedding} task embedding {sizes['task_dim']}-d"
-    counts = f"td3 {actor + critic:,} (actor {actor:,} + {agent.critic.num_q} critics {critic:,})"
-    if dist.is_main:  # the first line: parameters; the second: the vision encoder
-        print(f"params ({inputs}, features {sizes['feature_dim']}): {counts} | mrq {sizes['mrq_params']:,}")
-    if dist.is_main and vision is not None:
-        what = (
-            f"{vision.num_parameters:,} params, {vision.feature_dim}-d features x {args.frame_stack} frames"
-        )
-        print(f"vision encoder: {vision.name} ({what}{', bf16 autocast' if vision.autocast else ''})")
-    return run
-
-
 def teardown(run: Run, signum: int = 0) -> None:
     """Closes the envs and logs; rank 0 writes features.npz (--save-features) and prints the final line. Preempted
     (`signum`: SIGTERM or SIGUSR1, the checkpoint written): a line naming it instead, then exit 128 + signum."""
@@ -1190,11 +1172,7 @@ def teardown(run: Run, signum: int = 0) -> None:
             task_ids, names = run.probe["task"].cpu().numpy().astype(np.int64), np.array(run.tasks, dtype=str)
             np.savez(run.run_dir / "features.npz", **arrays, task_ids=task_ids, task_names=names)
     if dist.is_main:
-        run.writer.close()
-        if args.track:
-            import wandb
-
-            wandb.finish()
+        run.logs.close()
         step, latest = run.counters["global_step"], run.run_dir / "checkpoints" / "latest.pt"
         name = signal.Signals(signum).name if signum else ""
         stopped = f"{name}: saved {latest} at step {step}; resume: --checkpoint {latest}"
@@ -1203,14 +1181,6 @@ def teardown(run: Run, signum: int = 0) -> None:
         tdist.destroy_process_group()
     if signum:
         sys.exit(128 + signum)
-
-
-def tensorboard_video_support() -> bool:
-    """SummaryWriter.add_video imports `moviepy.editor`, which only moviepy 1.x has (torch prints and skips)."""
-    try:
-        return importlib.util.find_spec("moviepy.editor") is not None
-    except ImportError:  # no moviepy at all
-        return False
 
 
 # --- checkpoints ------------------------------------------------------------------------------------------
@@ -1269,24 +1239,24 @@ def load_checkpoint(path: str | Path) -> dict:
     return state
 
 
-def check_checkpoint(state: dict, run: Run, resuming: bool) -> dict:
+def check_checkpoint(state: dict, run: Run) -> dict:
     """The checkpoint must fit this run's networks (and its tasks, processes, envs and replay, to resume). Returns
     what this rank starts from: on rank r > 0 of a resume, the latest.rank{r}.pt beside it, of the same step."""
     theirs, mine, path = state["args"] | state["sizes"], asdict(run.args) | run.sizes, run.args.checkpoint
-    for key in NETWORK_KEYS + (RESUME_KEYS if resuming else ()):
+    for key in NETWORK_KEYS + (RESUME_KEYS if run.resuming else ()):
         if theirs[key] != mine[key]:
             flag = FLAGS.get(key, f"--{key.replace('_', '-')}")
             other = ", or --finetune / --eval-only" if key in RESUME_KEYS else ""
             made = f"checkpoint '{path}' was made with {key}={theirs[key]}, this run has {mine[key]}"
             raise ValueError(f"{made}: use the same {flag}{other}")
-    if resuming and run.dist.rank:
+    if run.resuming and run.dist.rank:
         own_path = Path(path).with_name(f"{Path(path).stem}.rank{run.dist.rank}.pt")
         own = load_checkpoint(own_path)
         own_step, step = own["counters"]["global_step"], state["counters"]["global_step"]
         if own_step != step:  # an interrupted save
             raise ValueError(f"'{own_path}' is of step {own_step}, '{path}' of step {step}")
         state = own
-    if resuming and "buffer" not in state:
+    if run.resuming and "buffer" not in state:
         raise ValueError(f"checkpoint '{path}' holds no replay (only latest.pt does): resume from latest.pt")
     return state
 
@@ -1437,10 +1407,9 @@ class HostToDevice:
 
 def validate(args: Args, world_size: int = 1) -> list[str]:
     """The value checks: a ValueError with a one-line message for a bad input; returns the resolved task list."""
-    minimums = dict.fromkeys("total_timesteps learning_starts utd eval_every save_every seed".split(), 0)
-    minimums |= dict(keep_checkpoints=0)
-    minimums |= dict.fromkeys("batch_size buffer_size q_horizon eval_episodes log_every".split(), 1)
-    minimums |= dict.fromkeys("policy_delay probe_size envs_per_task frame_stack video_every".split(), 1)
+    zero = "total_timesteps learning_starts utd eval_every save_every seed keep_checkpoints"
+    one = "batch_size buffer_size q_horizon eval_episodes log_every policy_delay probe_size envs_per_task"
+    minimums = dict.fromkeys(zero.split(), 0) | dict.fromkeys(f"{one} frame_stack video_every".split(), 1)
     for name, low in minimums.items():
         if getattr(args, name) is not None and getattr(args, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")

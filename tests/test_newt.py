@@ -393,11 +393,11 @@ def fill_replay(buf, lengths, steps, num_envs=2):
 def test_replay_windows_stay_inside_episodes(sampling):
     task_ids = np.array([0, 1])
     lengths = np.array([5, 8])
-    buf = nm.EpisodeReplay(40, task_ids, lengths, 128, A, 3, torch.device("cpu"), sampling)
+    buf = nm.EpisodeReplay(40, task_ids, lengths, 128, A, 3, torch.device("cpu"))
     buf.start(np.zeros((2, 128), np.float32))
     assert not buf.ready
     fill_replay(buf, lengths, 40)
-    obs_b, act_b, rew_b, task_b = buf.sample(512)
+    obs_b, act_b, rew_b, task_b = buf.sample(512, sampling)
     assert obs_b.shape == (512, 4, 128) and act_b.shape == (512, 3, A) and rew_b.shape == (512, 3)
     assert (obs_b[:, :, 1] == obs_b[:, :1, 1]).all()  # one episode per window
     assert (obs_b[:, 1:, 0] - obs_b[:, :-1, 0] == 1).all()  # consecutive records
@@ -417,17 +417,13 @@ def test_replay_task_shares_follow_the_sampling_rule(capacity):
     lengths, horizon = np.array([10, 30]), 3
     for sampling in ("episodes", "windows"):
         torch.manual_seed(0)
-        buf = nm.EpisodeReplay(
-            capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"), sampling
-        )
+        buf = nm.EpisodeReplay(capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"))
         buf.start(np.zeros((2, 128), np.float32))
         fill_replay(buf, lengths, horizon - 1)
         assert not buf.ready  # no window yet: the open episodes hold H - 1 steps
         fill_replay(buf, lengths, 1)
         assert buf.ready  # the open episodes' first windows
-        buf = nm.EpisodeReplay(
-            capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"), sampling
-        )
+        buf = nm.EpisodeReplay(capacity, np.array([0, 1]), lengths, 2, A, horizon, torch.device("cpu"))
         buf.start(np.zeros((2, 128), np.float32))
         fill_replay(buf, lengths, 305)  # 30 and 10 finished episodes, and 5 steps of the ones in progress
         finished, open_steps = np.array([30, 10]), 5
@@ -439,7 +435,7 @@ def test_replay_task_shares_follow_the_sampling_rule(capacity):
         else:
             weights = stored * (lengths - horizon + 1) + open_windows
         expected = weights[0] / weights.sum()  # 0.756 / 0.727 (episodes), 0.463 / 0.420 (windows)
-        obs, _, _, task = buf.sample(20_000)
+        obs, _, _, task = buf.sample(20_000, sampling)
         assert abs((task == 0).float().mean().item() - expected) < 0.02, (sampling, capacity, expected)
         episode = obs[:, 0, 1].long()
         finished_t, stored_t = torch.as_tensor(finished)[task], torch.as_tensor(stored)[task]
@@ -566,11 +562,10 @@ def test_checkpoint_round_trip(tmp_path):
     agent = nm.Agent(small_args(), vec, torch.device("cpu"))
     agent.update(*fixed_batch())
     path = tmp_path / "ckpt.pt"
-    nm.save_checkpoint(path, {"agent": agent.state_dict(), "rng": nm.rng_state()})
+    nm.save_checkpoint(path, {"agent": agent.state_dict()})
     restored = nm.Agent(small_args(), vec, torch.device("cpu"))
     state = torch.load(path, weights_only=False)
     restored.load_state_dict(state["agent"])
-    nm.set_rng_state(state["rng"])
     for a, b in zip(agent.model.state_dict().values(), restored.model.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     assert torch.equal(agent.scale, restored.scale)
@@ -1169,7 +1164,7 @@ def test_rgb_smoke_run(rgb_run, tiny_dinov2, capsys):
     assert stdout.strip().splitlines()[-1].startswith("final: step=200 avg_score=")
     assert f"observations: state + 1 x 32-d CLS features of {tiny_dinov2}" in stdout
     # reacher: 11 state floats + 32 feature floats, 2 action dims, 1 reward -> 46 floats per transition
-    assert "43 floats per observation (32 of them image features)" in stdout
+    assert "43 floats per observation" in stdout
     rows = read_csv(run_dir / "eval.csv")
     assert [int(r["step"]) for r in rows] == [0, 100, 200] and all(0 <= float(r["score"]) <= 1 for r in rows)
     assert any(r["value_loss"] for r in read_csv(run_dir / "train.csv"))  # updates happened

@@ -2,6 +2,7 @@
 
 import csv
 import functools
+import importlib.util
 import json
 import math
 import os
@@ -550,9 +551,15 @@ def checkpoint_run(agent: td3.TD3Agent, buf: td3.ReplayBuffer, tmp_path: Path, *
             sizes[key] = value
         else:
             setattr(args, key, value)
-    run = td3.Run(args, td3.Dist(), sizes["tasks"], torch.device("cpu"), sizes, agent, buffer=buf)
+    run = td3.Run(args, td3.Dist(), sizes["tasks"], torch.device("cpu"), sizes, True, agent, buffer=buf)
     run.run_dir, run.start_time = tmp_path, time.time()
     return run
+
+
+def check(state: dict, run: td3.Run, resuming: bool) -> dict:
+    """check_checkpoint for a resume (latest.pt), or for --finetune / --eval-only."""
+    run.resuming = resuming
+    return td3.check_checkpoint(state, run)
 
 
 def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
@@ -573,7 +580,7 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     agent.update(buf.sample(32))  # the original run goes on from the saved RNG state
     expected = params(agent.actor) + params(agent.critic) + params(agent.critic_target)
 
-    assert td3.check_checkpoint(state, run, resuming=True) is state
+    assert check(state, run, resuming=True) is state
     torch.manual_seed(123)  # scrambled RNG, fresh weights and buffer: everything must come from the file
     fresh = checkpoint_run(make_agent(hidden=8, batch_size=32), None, tmp_path)
     fresh.buffer = td3.ReplayBuffer(2, 4500, 3, np.arange(2), 128, 2, "episodes", "cpu")
@@ -586,19 +593,19 @@ def test_checkpoint_round_trip_and_only_latest_holds_the_buffer(tmp_path):
     got = params(fresh.agent.actor) + params(fresh.agent.critic) + params(fresh.agent.critic_target)
     assert same(expected, got)
 
-    td3.check_checkpoint(step_state, run, resuming=False)  # finetune / eval-only: fine
+    check(step_state, run, resuming=False)  # finetune / eval-only: fine
     with pytest.raises(ValueError, match="no replay.*latest.pt"):
-        td3.check_checkpoint(step_state, run, resuming=True)
+        check(step_state, run, resuming=True)
     mismatches = [("model_size", "small"), ("embedding", "minilm"), ("task_dim", 384), ("obs", "rgb")]
     for key, value in mismatches + [("frame_stack", 2), ("feature_dim", 768), ("distributional", False)]:
         with pytest.raises(ValueError, match=f"made with {key}="):
-            td3.check_checkpoint(state, checkpoint_run(agent, buf, tmp_path, **{key: value}), resuming=False)
+            check(state, checkpoint_run(agent, buf, tmp_path, **{key: value}), resuming=False)
     resume_keys = [("tasks", ["a"]), ("world_size", 2), ("envs_per_task", 2), ("buffer_size", 1000)]
     for key, value in resume_keys + [("q_horizon", 2)]:
         changed = checkpoint_run(agent, buf, tmp_path, **{key: value})
-        td3.check_checkpoint(state, changed, resuming=False)  # finetune / eval-only: any tasks, envs, replay
+        check(state, changed, resuming=False)  # finetune / eval-only: any tasks, envs, replay
         with pytest.raises(ValueError, match=f"made with {key}=.*or --finetune"):
-            td3.check_checkpoint(state, changed, resuming=True)
+            check(state, changed, resuming=True)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
         td3.load_checkpoint(str(tmp_path / "junk.pt"))
@@ -1261,7 +1268,11 @@ def test_capture_video_of_a_state_run_under_torchrun(tmp_path):
         assert sorted(p.name for p in (run_dir / "videos" / task).iterdir()) == ["step_0.mp4", "step_200.mp4"]
         assert read_video(run_dir / "videos" / task / "step_0.mp4").shape == (length, 224, 224, 3)
     assert len([r for r in read_csv(run_dir / "eval.csv")]) == 3 * len(RGB_TASKS)
-    if td3.tensorboard_video_support():
+    try:  # SummaryWriter.add_video needs moviepy.editor (moviepy 1.x)
+        tensorboard_video = importlib.util.find_spec("moviepy.editor") is not None
+    except ImportError:
+        tensorboard_video = False
+    if tensorboard_video:
         from tensorboard.backend.event_processing import event_accumulator
 
         events = event_accumulator.EventAccumulator(str(run_dir), size_guidance={"images": 0})
