@@ -861,6 +861,28 @@ def test_learning_cartpole_balance_original(tmp_path):
     assert max(scores) >= 0.8, scores  # reached within the budget (evaluations every 5k steps)
 
 
+@pytest.mark.slow  # 20,000 batch-256 updates on one thread: 2.2 h beside other runs here (5 env steps/s alone)
+def test_learning_cartpole_balance_mmbench(tmp_path):
+    """The paper's agent (--preset mmbench: NormedLinear + Mish, SimNorm, two-hot Q ensemble, EMA targets,
+    running policy scale, episode-uniform replay, MMBench's task vector) at MR.Q's update budget: UTD 1, batch
+    256, 10k seeding steps, small networks. Published range (facebookresearch/MRQ results/dmc_results.txt, MR.Q's
+    own preset, 10 seeds): cartpole-balance scores 0.64-1.00 (median 0.81) at 15k steps, 0.77-1.00 (median 0.99)
+    at 20k. Measured here (seed 1, these flags, 2.2 h on a machine shared with other runs): 0.24-0.25 untrained
+    (0-7.5k), 0.36 / 0.58 / 0.78 at 12.5k / 15k / 17.5k, then 0.67, 0.57, 0.56, 0.74, 0.75 from 20k to 30k: it
+    learns, but below MR.Q's published range at 20k and not to its ~0.99; the threshold (0.6) leaves 0.15 of margin
+    under the measured best, well above the untrained 0.25. One seed so far: the margin is not yet from a spread."""
+    env = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+    flags = ["--tasks", "cartpole-balance", "--model-size", "small", "--utd", "1", "--batch-size", "256",
+             "--learning-starts", "10000", "--total-timesteps", "30000", "--eval-every", "2500",
+             "--eval-episodes", "5", "--torch-threads", "1", "--seed", "1", "--device", "cpu"]  # fmt: skip
+    p = subprocess.run([sys.executable, str(ROOT / "mrq_multitask.py"), *flags, "--run-dir", str(tmp_path)],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=4 * 3600)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    scores = {int(r["step"]): float(r["score"]) for r in read_csv(tmp_path / "eval.csv")}
+    assert scores[0] < 0.4, scores  # the untrained policy does not balance
+    assert max(s for step, s in scores.items() if step >= 20_000) >= 0.6, scores
+
+
 def test_burst_target_latent_cache_matches_direct_encoding():
     agent, buf = two_task_agent("--preset", "original")
     cache = agent.burst_latents(buf)
